@@ -1,0 +1,112 @@
+"""The public renderer: project -> bin -> composite."""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from rtguide_jax.render._binning import bin_gaussians
+from rtguide_jax.render._composite import composite, tile_pixels, untile
+from rtguide_jax.render._project import project
+from rtguide_jax.types import Gaussians, Intrinsics, Pose
+
+DEFAULT_TILE_CAPACITY = 1024
+
+
+class RenderOutput(NamedTuple):
+    color: jax.Array  # (H, W, 3)
+    depth: jax.Array  # (H, W) sum d_i a_i T_i, metres
+    silhouette: jax.Array  # (H, W) sum a_i T_i
+    overflowed_tiles: jax.Array  # () int32 tiles whose list exceeded the capacity
+    pairs: jax.Array  # () int32 (tile, Gaussian) pairs found
+    pairs_dropped: jax.Array  # () int32 pairs cut by the capacity (farthest first)
+
+
+def _check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
+    if not isinstance(g, Gaussians):
+        raise TypeError(f"render expects a Gaussians map, got {type(g).__name__}")
+    if not isinstance(intr, Intrinsics):
+        raise TypeError(f"render expects Intrinsics, got {type(intr).__name__}")
+    if not isinstance(pose, Pose):
+        raise TypeError(f"render expects a Pose, got {type(pose).__name__}")
+    if intr.width <= 0 or intr.height <= 0:
+        raise ValueError(f"image size must be positive, got {intr.width}x{intr.height}")
+    n = g.means.shape[0]
+    chex.assert_shape(g.means, (n, 3))
+    chex.assert_shape(g.colors, (n, 3))
+    chex.assert_shape([g.log_radii, g.logit_opacities, g.active], (n,))
+    chex.assert_type([g.means, g.colors, g.log_radii, g.logit_opacities, g.active], jnp.float32)
+    chex.assert_shape(pose.R, (3, 3))
+    chex.assert_shape(pose.t, (3,))
+
+
+@functools.partial(
+    jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near")
+)
+def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
+    proj = project(g, intr, pose, near=near)
+    tiles = bin_gaussians(
+        proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity, max_pairs=max_pairs
+    )
+    longest = jnp.minimum(jnp.max(tiles.counts), tile_capacity)
+    n_steps = (longest + chunk - 1) // chunk
+    pixels = tile_pixels(intr.width, intr.height, tile_size)
+    col, dep, sil = composite(
+        proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths, tiles.ids, n_steps, chunk, pixels
+    )
+    return RenderOutput(
+        color=untile(col, intr.width, intr.height, tile_size),
+        depth=untile(dep, intr.width, intr.height, tile_size),
+        silhouette=untile(sil, intr.width, intr.height, tile_size),
+        overflowed_tiles=tiles.overflowed_tiles,
+        pairs=tiles.pairs,
+        pairs_dropped=tiles.pairs_dropped,
+    )
+
+
+def render(
+    g: Gaussians,
+    intr: Intrinsics,
+    pose: Pose,
+    *,
+    tile_size: int = 16,
+    tile_capacity: int = DEFAULT_TILE_CAPACITY,
+    max_pairs: int | None = None,
+    chunk: int = 32,
+    near: float = 0.01,
+) -> RenderOutput:
+    """Renders colour, depth and silhouette of ``g`` seen from ``pose``.
+
+    Args:
+      g: the map; inactive slots and slots with a non-finite parameter are left out.
+      intr: pinhole intrinsics (static: a new image size compiles anew).
+      pose: camera-to-world pose, R (3, 3), t (3,).
+      tile_size: tile edge in pixels.
+      tile_capacity: Gaussians kept per tile (the nearest); rounded up to a multiple of ``chunk``.
+      max_pairs: size of the (tile, Gaussian) candidate buffer; default tiles x capacity.
+      chunk: Gaussians composited per loop step.
+      near: near plane in metres; Gaussians closer than this are culled.
+
+    Returns:
+      RenderOutput with color (H, W, 3), depth (H, W), silhouette (H, W) and overflow counts.
+    """
+    _check_inputs(g, intr, pose)
+    tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
+    ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
+    if max_pairs is None:
+        max_pairs = ntiles * tile_capacity
+    return _render(
+        g, intr, pose, tile_size=int(tile_size), tile_capacity=tile_capacity,
+        max_pairs=int(max_pairs), chunk=int(chunk), near=float(near),
+    )
+
+
+def render_batch(g: Gaussians, intr: Intrinsics, poses: Pose, **kwargs) -> RenderOutput:
+    """Renders a batch of poses, R (P, 3, 3), t (P, 3), with one compiled kernel."""
+    chex.assert_rank(poses.R, 3)
+    fn = lambda R, t: render(g, intr, Pose(R, t), **kwargs)  # noqa: E731
+    return jax.lax.map(lambda rt: fn(*rt), (poses.R, poses.t))

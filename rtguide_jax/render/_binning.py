@@ -1,0 +1,116 @@
+"""Tile binning: which Gaussians touch which tile, in depth order.
+
+Every Gaussian's footprint (the ellipse where alpha * exp(-q) >= 1/255, see
+DESIGN.md) is intersected exactly with the rectangle of each tile's pixel
+centres, so binning changes no pixel.  Pairs (tile, Gaussian) are generated in
+global depth order into a buffer of static size ``max_pairs`` and stably sorted
+by tile key, which is the (tile, depth) sort of 3DGS / gsplat with the depth
+already in place.  Each tile keeps its ``tile_capacity`` nearest Gaussians.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from rtguide_jax.render._project import Projected
+
+
+class TileLists(NamedTuple):
+    ids: jax.Array  # (T, K) int32 Gaussian slot per tile, depth order; N = empty
+    counts: jax.Array  # (T,) int32 Gaussians touching each tile (before the capacity cut)
+    overflowed_tiles: jax.Array  # () int32 tiles with more than K Gaussians
+    pairs: jax.Array  # () int32 (tile, Gaussian) pairs found
+    pairs_dropped: jax.Array  # () int32 pairs cut by the per-tile capacity
+    candidates_unexamined: jax.Array  # () int32 bounding-box pairs past max_pairs (not examined)
+
+
+def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:
+    return -(-width // tile_size), -(-height // tile_size)
+
+
+def bin_gaussians(
+    proj: Projected,
+    width: int,
+    height: int,
+    *,
+    tile_size: int,
+    tile_capacity: int,
+    max_pairs: int,
+) -> TileLists:
+    n = proj.depths.shape[0]
+    ntx, nty = tile_grid(width, height, tile_size)
+    num_tiles = ntx * nty
+    ts = float(tile_size)
+
+    means2d = jax.lax.stop_gradient(proj.means2d)
+    radii2d = jax.lax.stop_gradient(proj.radii2d)
+    depths = jax.lax.stop_gradient(proj.depths)
+    u, v = means2d[:, 0], means2d[:, 1]
+    ex = proj.footprint * radii2d[:, 0]  # semi-axes of the footprint ellipse, pixels
+    ey = proj.footprint * radii2d[:, 1]
+
+    # Tile bounding box of the footprint over pixel centres (j + 0.5), conservative by a hair.
+    def tile_range(c, e, ntiles):
+        lo = jnp.floor(jnp.clip((c - e - 0.5) / ts - 1e-4, -1.0, ntiles))
+        hi = jnp.floor(jnp.clip((c + e - 0.5) / ts + 1e-4, -1.0, ntiles))
+        on = (hi >= 0) & (lo <= ntiles - 1)
+        lo = jnp.clip(lo, 0, ntiles - 1).astype(jnp.int32)
+        hi = jnp.clip(hi, 0, ntiles - 1).astype(jnp.int32)
+        return lo, hi, on
+
+    tx0, tx1, on_x = tile_range(u, ex, ntx)
+    ty0, ty1, on_y = tile_range(v, ey, nty)
+    live = proj.visible & on_x & on_y
+    wx = jnp.where(live, tx1 - tx0 + 1, 0)
+    wy = jnp.where(live, ty1 - ty0 + 1, 0)
+    n_boxes = wx * wy  # (N,)
+
+    # Global depth order; culled Gaussians go last with no tiles.
+    order = jnp.argsort(jnp.where(live, depths, jnp.inf)).astype(jnp.int32)
+    n_sorted = n_boxes[order]
+    ends = jnp.cumsum(n_sorted)
+    starts = ends - n_sorted
+    total = ends[-1] if n > 0 else jnp.int32(0)
+
+    # Expand: slot p belongs to the last sorted Gaussian whose start <= p.
+    slot = jnp.arange(max_pairs, dtype=jnp.int32)
+    marks = jnp.zeros((max_pairs,), jnp.int32).at[starts].add(1, mode="drop")
+    pos = jnp.clip(jnp.cumsum(marks) - 1, 0, max(n - 1, 0))
+    gid = order[pos]
+    local = slot - starts[pos]
+    bw = jnp.maximum(wx[gid], 1)
+    tx = tx0[gid] + local % bw
+    ty = ty0[gid] + local // bw
+
+    # Exact ellipse / rectangle test, in coordinates scaled by the footprint's radii.
+    x_lo = tx.astype(jnp.float32) * ts + 0.5
+    x_hi = jnp.minimum((tx + 1).astype(jnp.float32) * ts, float(width)) - 0.5
+    y_lo = ty.astype(jnp.float32) * ts + 0.5
+    y_hi = jnp.minimum((ty + 1).astype(jnp.float32) * ts, float(height)) - 0.5
+    gu, gv = u[gid], v[gid]
+    dx = jnp.maximum(jnp.maximum(x_lo - gu, gu - x_hi), 0.0) / radii2d[gid, 0]
+    dy = jnp.maximum(jnp.maximum(y_lo - gv, gv - y_hi), 0.0) / radii2d[gid, 1]
+    fp = proj.footprint[gid]
+    hit = (dx * dx + dy * dy) <= fp * fp * (1.0 + 1e-5) + 1e-6
+    ok = (slot < total) & hit
+    key = jnp.where(ok, ty * ntx + tx, num_tiles).astype(jnp.int32)
+
+    key_sorted, gid_sorted = jax.lax.sort((key, gid), num_keys=1, is_stable=True)
+    counts = jnp.zeros((num_tiles + 1,), jnp.int32).at[key].add(1)[:num_tiles]
+    tile_start = jnp.cumsum(counts) - counts
+    k = jnp.arange(tile_capacity, dtype=jnp.int32)
+    idx = jnp.clip(tile_start[:, None] + k[None, :], 0, max_pairs - 1)
+    ids = jnp.where(k[None, :] < counts[:, None], gid_sorted[idx], n).astype(jnp.int32)
+
+    pairs = jnp.sum(counts)
+    return TileLists(
+        ids=ids,
+        counts=counts,
+        overflowed_tiles=jnp.sum((counts > tile_capacity).astype(jnp.int32)),
+        pairs=pairs,
+        pairs_dropped=jnp.sum(jnp.maximum(counts - tile_capacity, 0)),
+        candidates_unexamined=jnp.maximum(total - max_pairs, 0).astype(jnp.int32),
+    )
