@@ -24,6 +24,17 @@ class RenderOutput(NamedTuple):
     overflowed_tiles: jax.Array  # () int32 tiles whose list exceeded the capacity
     pairs: jax.Array  # () int32 (tile, Gaussian) pairs found
     pairs_dropped: jax.Array  # () int32 pairs cut by the capacity (farthest first)
+    candidates_unexamined: jax.Array  # () int32 candidate pairs past max_pairs (farthest first)
+
+
+def default_max_pairs(capacity: int, num_tiles: int, tile_capacity: int) -> int:
+    """Candidate-pair buffer: two tiles per Gaussian slot on average, at least 64 per tile.
+
+    Enough for maps seen at mapping distances (a Gaussian of a few pixels touches one
+    to four 8-pixel tiles); never more than every tile full.  Pairs beyond it are
+    counted in ``candidates_unexamined`` and drop the farthest Gaussians first.
+    """
+    return int(min(num_tiles * tile_capacity, max(2 * capacity, 64 * num_tiles)))
 
 
 def _check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
@@ -65,6 +76,7 @@ def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
         overflowed_tiles=tiles.overflowed_tiles,
         pairs=tiles.pairs,
         pairs_dropped=tiles.pairs_dropped,
+        candidates_unexamined=tiles.candidates_unexamined,
     )
 
 
@@ -73,10 +85,10 @@ def render(
     intr: Intrinsics,
     pose: Pose,
     *,
-    tile_size: int = 16,
+    tile_size: int = 8,
     tile_capacity: int = DEFAULT_TILE_CAPACITY,
     max_pairs: int | None = None,
-    chunk: int = 32,
+    chunk: int = 16,
     near: float = 0.01,
 ) -> RenderOutput:
     """Renders colour, depth and silhouette of ``g`` seen from ``pose``.
@@ -85,7 +97,9 @@ def render(
       g: the map; inactive slots and slots with a non-finite parameter are left out.
       intr: pinhole intrinsics (static: a new image size compiles anew).
       pose: camera-to-world pose, R (3, 3), t (3,).
-      tile_size: tile edge in pixels.
+      tile_size: tile edge in pixels.  8, not gsplat's 16: map Gaussians are a few
+        pixels wide, so smaller tiles halve the (pixel, Gaussian) work; measured 2x
+        faster on CPU (experiments/bench_render.py).
       tile_capacity: Gaussians kept per tile (the nearest); rounded up to a multiple of ``chunk``.
       max_pairs: size of the (tile, Gaussian) candidate buffer; default tiles x capacity.
       chunk: Gaussians composited per loop step.
@@ -98,7 +112,7 @@ def render(
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
     ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
     if max_pairs is None:
-        max_pairs = ntiles * tile_capacity
+        max_pairs = default_max_pairs(g.capacity, ntiles, tile_capacity)
     return _render(
         g, intr, pose, tile_size=int(tile_size), tile_capacity=tile_capacity,
         max_pairs=int(max_pairs), chunk=int(chunk), near=float(near),

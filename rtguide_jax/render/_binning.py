@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from rtguide_jax.render._project import Projected
 
@@ -25,6 +26,38 @@ class TileLists(NamedTuple):
     pairs: jax.Array  # () int32 (tile, Gaussian) pairs found
     pairs_dropped: jax.Array  # () int32 pairs cut by the per-tile capacity
     candidates_unexamined: jax.Array  # () int32 bounding-box pairs past max_pairs (not examined)
+
+
+_NEAR_BITS = 0x3C23D70A  # float32 bits of 0.01, below which nothing is live
+_FAR = 1e6
+
+
+def depth_argsort(depths, live):
+    """Exact argsort of ``depths`` over ``live`` slots, ties by index, culled last.
+
+    An LSD radix sort whose passes are single-operand int32 sorts of packed
+    (digit, position) keys: the float32 bit pattern of a positive depth is
+    monotone in the depth, so sorting bits is sorting depths, with no rounding.
+    """
+    n = depths.shape[0]
+    if n <= 1:
+        return jnp.arange(n, dtype=jnp.int32)
+    d = jnp.clip(depths, 0.01, _FAR)
+    bits = jax.lax.bitcast_convert_type(d.astype(jnp.float32), jnp.int32) - _NEAR_BITS
+    far_key = int(np.asarray(np.float32(_FAR)).view(np.int32)) - _NEAR_BITS + 1
+    key = jnp.where(live, jnp.maximum(bits, 0), far_key)
+    key_bits = int(far_key).bit_length()
+    idx_bits = int(n - 1).bit_length()
+    digit_bits = 31 - idx_bits
+    if digit_bits <= 0:
+        return jnp.argsort(key, stable=True).astype(jnp.int32)
+    order = jnp.arange(n, dtype=jnp.int32)
+    position = jnp.arange(n, dtype=jnp.int32)
+    for shift in range(0, key_bits, digit_bits):
+        digit = (key[order] >> shift) & ((1 << digit_bits) - 1)
+        packed = jnp.sort((digit << idx_bits) | position)
+        order = order[packed & ((1 << idx_bits) - 1)]
+    return order
 
 
 def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:
@@ -68,8 +101,8 @@ def bin_gaussians(
     wy = jnp.where(live, ty1 - ty0 + 1, 0)
     n_boxes = wx * wy  # (N,)
 
-    # Global depth order; culled Gaussians go last with no tiles.
-    order = jnp.argsort(jnp.where(live, depths, jnp.inf)).astype(jnp.int32)
+    # Global depth order (ties by slot index); culled Gaussians go last with no tiles.
+    order = depth_argsort(depths, live)
     n_sorted = n_boxes[order]
     ends = jnp.cumsum(n_sorted)
     starts = ends - n_sorted
@@ -98,7 +131,14 @@ def bin_gaussians(
     ok = (slot < total) & hit
     key = jnp.where(ok, ty * ntx + tx, num_tiles).astype(jnp.int32)
 
-    key_sorted, gid_sorted = jax.lax.sort((key, gid), num_keys=1, is_stable=True)
+    # Stable sort by tile: slots are already in depth order.  One packed int32 key
+    # (tile * max_pairs + slot) when it fits: XLA's single-operand integer sort is
+    # several times faster on CPU than a multi-operand one.
+    if (num_tiles + 1) * max_pairs < 2**31:
+        packed = jnp.sort(key * max_pairs + slot)
+        gid_sorted = gid[packed % max_pairs]
+    else:
+        _, gid_sorted = jax.lax.sort((key, gid), num_keys=1, is_stable=True)
     counts = jnp.zeros((num_tiles + 1,), jnp.int32).at[key].add(1)[:num_tiles]
     tile_start = jnp.cumsum(counts) - counts
     k = jnp.arange(tile_capacity, dtype=jnp.int32)

@@ -9,7 +9,10 @@ For pixel p and the depth-sorted Gaussians of its tile (DESIGN.md):
 
 The forward pass walks the tile lists in chunks inside a ``lax.while_loop`` that
 stops once every pixel is saturated or the longest list is exhausted, so the
-work follows the map, not the capacity.  ``lax.while_loop`` has no reverse-mode
+work follows the map, not the capacity.  Within a chunk the Gaussian terms are
+computed vectorised (T, C, P) and the blend runs sequentially over the chunk,
+unrolled, which reproduces the 3DGS loop's products exactly and lets XLA fuse
+the chunk into one pass over the pixels.  ``lax.while_loop`` has no reverse-mode
 derivative, so ``composite`` is a ``jax.custom_vjp`` whose backward pass replays
 the same chunks front to back (as the 3DGS backward replays its blend), using
 the closed form
@@ -69,60 +72,54 @@ def _gather_chunk(ids, start, chunk, params):
     )
 
 
-def _chunk_alpha(pix, ok, m2, r2, alpha):
-    """Per-pixel alphas of one chunk, for one tile.
+def _chunk_alpha(pixels, ok, m2, r2, alpha):
+    """Alphas of one chunk for every tile, laid out (T, C, P) so that slices are contiguous.
 
-    pix (P, 2); ok (C,); m2, r2 (C, 2); alpha (C,)  ->  a, G, raw, delta, inv  (P, C)...
+    pixels (T, P, 2); ok (T, C); m2, r2 (T, C, 2); alpha (T, C).
+    Returns a (clamped, skipped -> 0), gauss = exp(-q), raw = alpha * gauss, and the
+    scaled offsets zu, zv = (pixel - mean) / radius, all (T, C, P).
     """
-    inv = 1.0 / r2  # (C, 2)
-    delta = pix[:, None, :] - m2[None, :, :]  # (P, C, 2)
-    z = delta * inv[None]
-    q = 0.5 * jnp.sum(z * z, axis=-1)  # (P, C)
-    gauss = jnp.exp(-q)
-    raw = alpha[None, :] * gauss
-    use = ok[None, :] & (raw >= ALPHA_MIN)
-    a = jnp.where(use, jnp.minimum(raw, ALPHA_MAX), 0.0)
-    return a, gauss, raw, delta, inv
+    inv = 1.0 / r2
+    zu = (pixels[:, None, :, 0] - m2[:, :, 0:1]) * inv[:, :, 0:1]
+    zv = (pixels[:, None, :, 1] - m2[:, :, 1:2]) * inv[:, :, 1:2]
+    gauss = jnp.exp(-0.5 * (zu * zu + zv * zv))
+    raw = alpha[:, :, None] * gauss
+    a = jnp.where(ok[:, :, None] & (raw >= ALPHA_MIN), jnp.minimum(raw, ALPHA_MAX), 0.0)
+    return a, gauss, raw, zu, zv
 
 
-def _prefix(log1m, tri):
-    """Inclusive cumulative sum over the chunk axis as a matmul (fast on CPU and GPU)."""
-    return log1m @ tri
+def _blend_step(a, T, done):
+    """One contribution, exactly as the 3DGS blend loop: (T, P) arrays in and out."""
+    test_T = T * (1.0 - a)
+    done = done | ((a > 0.0) & (test_T < T_MIN))
+    use = (a > 0.0) & ~done
+    w = jnp.where(use, a * T, 0.0)
+    return w, use, jnp.where(use, test_T, T), done
 
 
-def _chunk_weights(T_pix, done, a, tri):
-    """Blend weights of one chunk for one tile: (P,), (P,), (P, C) -> w, incl, T_before, T_new, done."""
-    log1m = jnp.log1p(-a)  # (P, C); a <= 0.99 so finite
-    cum = _prefix(log1m, tri)
-    T_after = T_pix[:, None] * jnp.exp(cum)
-    incl = (T_after >= T_MIN) & ~done[:, None]
-    T_before = T_pix[:, None] * jnp.exp(cum - log1m)
-    w = jnp.where(incl, a * T_before, 0.0)
-    T_new = T_pix * jnp.exp(jnp.sum(jnp.where(incl, log1m, 0.0), axis=1))
-    done_new = done | (T_pix * jnp.exp(cum[:, -1]) < T_MIN)
-    return w, incl, T_before, T_new, done_new
+def _loop(n_steps, done_index, body, init):
+    """Walks chunks until n_steps or until every pixel is saturated."""
+
+    def cond(state):
+        return (state[0] < n_steps) & ~jnp.all(state[done_index])
+
+    return jax.lax.while_loop(cond, body, init)
 
 
 def _forward(params, ids, n_steps, pixels, chunk):
     num_tiles, num_pix = pixels.shape[:2]
-    tri = jnp.triu(jnp.ones((chunk, chunk), jnp.float32))
-
-    def tile_step(pix, T_pix, done, col, dep, sil, ok, m2, r2, alpha, color, depth):
-        a, *_ = _chunk_alpha(pix, ok, m2, r2, alpha)
-        w, _, _, T_new, done_new = _chunk_weights(T_pix, done, a, tri)
-        return T_new, done_new, col + w @ color, dep + w @ depth, sil + jnp.sum(w, axis=1)
-
-    def cond(state):
-        step, _, done, *_ = state
-        return (step < n_steps) & ~jnp.all(done)
 
     def body(state):
-        step, T_pix, done, col, dep, sil = state
+        step, T, done, col, dep, sil = state
         _, ok, m2, r2, alpha, color, depth = _gather_chunk(ids, step * chunk, chunk, params)
-        T_pix, done, col, dep, sil = jax.vmap(tile_step)(
-            pixels, T_pix, done, col, dep, sil, ok, m2, r2, alpha, color, depth
-        )
-        return step + 1, T_pix, done, col, dep, sil
+        a, *_ = _chunk_alpha(pixels, ok, m2, r2, alpha)
+        # Sequential over the chunk (unrolled): XLA fuses it into one pass over the pixels.
+        for c in range(chunk):
+            w, _, T, done = _blend_step(a[:, c], T, done)
+            col = col + w[..., None] * color[:, c, None, :]
+            dep = dep + w * depth[:, c, None]
+            sil = sil + w
+        return step + 1, T, done, col, dep, sil
 
     init = (
         jnp.int32(0),
@@ -132,8 +129,8 @@ def _forward(params, ids, n_steps, pixels, chunk):
         jnp.zeros((num_tiles, num_pix), jnp.float32),
         jnp.zeros((num_tiles, num_pix), jnp.float32),
     )
-    _, T_pix, _, col, dep, sil = jax.lax.while_loop(cond, body, init)
-    return col, dep, sil, T_pix
+    _, T, _, col, dep, sil = _loop(n_steps, 2, body, init)
+    return col, dep, sil, T
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(7,))
@@ -161,55 +158,49 @@ def _composite_bwd(chunk, res, cotangents):
     g_col, g_dep, g_sil = cotangents  # (T,P,3), (T,P), (T,P)
     n = params[2].shape[0]
     num_tiles, num_pix = pixels.shape[:2]
-    tri = jnp.triu(jnp.ones((chunk, chunk), jnp.float32))
     # Per pixel, the cotangent-weighted total of all three outputs.
     g_total = jnp.sum(g_col * col, -1) + g_dep * dep + g_sil * sil  # (T, P)
 
-    def tile_step(pix, gc, gd, gs, gtot, T_pix, done, g_pre, ok, m2, r2, alpha, color, depth):
-        a, gauss, raw, delta, inv = _chunk_alpha(pix, ok, m2, r2, alpha)
-        w, incl, T_before, T_new, done_new = _chunk_weights(T_pix, done, a, tri)
-        v = gc @ color.T + gd[:, None] * depth[None, :] + gs[:, None]  # (P, C)
-        wv = w * v
-        g_pre_incl = g_pre[:, None] + wv @ tri
-        g_a = jnp.where(incl, T_before * v - (gtot[:, None] - g_pre_incl) / (1.0 - a), 0.0)
-        # Skipped (a = 0) and clamped (a = 0.99) contributions pass no gradient to alpha, mean, radius.
-        g_a = jnp.where((a > 0.0) & (raw < ALPHA_MAX), g_a, 0.0)
-        g_raw = g_a * a  # d a / d(log raw) where active
-        g_alpha = jnp.sum(g_a * gauss, axis=0)  # (C,)
-        zz = delta * inv[None]  # (P, C, 2)
-        g_m2 = jnp.sum(g_raw[..., None] * zz * inv[None], axis=0)  # (C, 2)
-        g_r2 = jnp.sum(g_raw[..., None] * zz * zz * inv[None], axis=0)  # (C, 2)
-        g_color = w.T @ gc  # (C, 3)
-        g_depth = w.T @ gd  # (C,)
-        g_pre = g_pre + jnp.sum(wv, axis=1)
-        return T_new, done_new, g_pre, g_m2, g_r2, g_alpha, g_color, g_depth
-
-    def cond(state):
-        step, _, done, *_ = state
-        return (step < n_steps) & ~jnp.all(done)
-
     def body(state):
-        step, T_pix, done, g_pre, grads = state
+        step, T, done, g_pre, grads = state
         cid, ok, m2, r2, alpha, color, depth = _gather_chunk(ids, step * chunk, chunk, params)
-        T_pix, done, g_pre, *slot_grads = jax.vmap(tile_step)(
-            pixels, g_col, g_dep, g_sil, g_total, T_pix, done, g_pre, ok, m2, r2, alpha, color, depth
-        )
+        a, gauss, raw, zu, zv = _chunk_alpha(pixels, ok, m2, r2, alpha)
+        # v = d(output . cotangent) / d(weight) of each contribution, (T, C, P).
+        v = jnp.einsum("tpk,tck->tcp", g_col, color) + depth[:, :, None] * g_dep[:, None] + g_sil[:, None]
+        weights, g_as = [], []
+        for c in range(chunk):
+            a_c, v_c = a[:, c], v[:, c]
+            T_before = T
+            w, use, T, done = _blend_step(a_c, T, done)
+            g_pre = g_pre + w * v_c
+            # dL/da_i = T_i v_i - (sum_{j > i} w_j v_j) / (1 - a_i); clamped and skipped pass nothing.
+            live = use & (raw[:, c] < ALPHA_MAX)
+            g_as.append(jnp.where(live, T_before * v_c - (g_total - g_pre) / (1.0 - a_c), 0.0))
+            weights.append(w)
+        w = jnp.stack(weights, 1)  # (T, C, P)
+        g_a = jnp.stack(g_as, 1)
+        g_raw = g_a * a  # d/d(log raw): a = raw where live
+        inv = 1.0 / r2  # (T, C, 2)
+        g_alpha = jnp.sum(g_a * gauss, -1)
+        g_m2 = jnp.stack([jnp.sum(g_raw * zu, -1), jnp.sum(g_raw * zv, -1)], -1) * inv
+        g_r2 = jnp.stack([jnp.sum(g_raw * zu * zu, -1), jnp.sum(g_raw * zv * zv, -1)], -1) * inv
+        g_color = jnp.einsum("tcp,tpk->tck", w, g_col)
+        g_depth = jnp.sum(w * g_dep[:, None], -1)
         target = jnp.where(ok, cid, n).reshape(-1)
         grads = tuple(
             acc.at[target].add(sg.reshape((-1,) + sg.shape[2:]), mode="drop")
-            for acc, sg in zip(grads, slot_grads)
+            for acc, sg in zip(grads, (g_m2, g_r2, g_alpha, g_color, g_depth))
         )
-        return step + 1, T_pix, done, g_pre, grads
+        return step + 1, T, done, g_pre, grads
 
-    zeros = tuple(jnp.zeros_like(p) for p in params)
     init = (
         jnp.int32(0),
         jnp.ones((num_tiles, num_pix), jnp.float32),
         jnp.zeros((num_tiles, num_pix), bool),
         jnp.zeros((num_tiles, num_pix), jnp.float32),
-        zeros,
+        tuple(jnp.zeros_like(p) for p in params),
     )
-    *_, grads = jax.lax.while_loop(cond, body, init)
+    *_, grads = _loop(n_steps, 2, body, init)
     g_m2, g_r2, g_alpha, g_color, g_depth = grads
     return (g_m2, g_r2, g_alpha, g_color, g_depth, None, None, None)
 
