@@ -31,10 +31,11 @@ def default_max_pairs(capacity: int, num_tiles: int, tile_capacity: int) -> int:
     """Candidate-pair buffer: two tiles per Gaussian slot on average, at least 64 per tile.
 
     Enough for maps seen at mapping distances (a Gaussian of a few pixels touches one
-    to four 8-pixel tiles); never more than every tile full.  Pairs beyond it are
-    counted in ``candidates_unexamined`` and drop the farthest Gaussians first.
+    to four 8-pixel tiles).  Candidate pairs beyond it are counted in
+    ``candidates_unexamined`` and drop the farthest Gaussians first.
     """
-    return int(min(num_tiles * tile_capacity, max(2 * capacity, 64 * num_tiles)))
+    del tile_capacity
+    return int(max(2 * capacity, 64 * num_tiles))
 
 
 def _check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
@@ -101,7 +102,10 @@ def render(
         pixels wide, so smaller tiles halve the (pixel, Gaussian) work; measured 2x
         faster on CPU (experiments/bench_render.py).
       tile_capacity: Gaussians kept per tile (the nearest); rounded up to a multiple of ``chunk``.
-      max_pairs: size of the (tile, Gaussian) candidate buffer; default tiles x capacity.
+      max_pairs: size of the (tile, Gaussian) candidate buffer.  None: automatic, starting
+        from ``default_max_pairs`` and growing in powers of two when an eager call finds
+        more candidates (under jit / vmap the current size is used and overflow is reported
+        in ``candidates_unexamined``).
       chunk: Gaussians composited per loop step.
       near: near plane in metres; Gaussians closer than this are culled.
 
@@ -109,14 +113,30 @@ def render(
       RenderOutput with color (H, W, 3), depth (H, W), silhouette (H, W) and overflow counts.
     """
     _check_inputs(g, intr, pose)
+    if g.capacity == 0:  # an empty map renders black; one free slot keeps the kernels' shapes non-empty
+        g = g.with_capacity(1)
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
     ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
-    if max_pairs is None:
-        max_pairs = default_max_pairs(g.capacity, ntiles, tile_capacity)
-    return _render(
-        g, intr, pose, tile_size=int(tile_size), tile_capacity=tile_capacity,
-        max_pairs=int(max_pairs), chunk=int(chunk), near=float(near),
-    )
+    static = dict(tile_size=int(tile_size), tile_capacity=tile_capacity, chunk=int(chunk), near=float(near))
+    if max_pairs is not None:
+        return _render(g, intr, pose, max_pairs=int(max_pairs), **static)
+    # Automatic candidate buffer: start from the default, and when a concrete (not traced)
+    # render finds more candidates than fit, grow to the next power of two and render
+    # again; the size is remembered per map capacity and camera, so it compiles rarely.
+    budget_key = (g.capacity, intr, *static.items())
+    budget = _PAIR_BUDGET.get(budget_key, default_max_pairs(g.capacity, ntiles, tile_capacity))
+    out = _render(g, intr, pose, max_pairs=budget, **static)
+    if isinstance(out.candidates_unexamined, jax.core.Tracer):
+        return out
+    missing = int(out.candidates_unexamined)
+    if missing > 0:
+        budget = 1 << (budget + missing - 1).bit_length()
+        _PAIR_BUDGET[budget_key] = budget
+        out = _render(g, intr, pose, max_pairs=budget, **static)
+    return out
+
+
+_PAIR_BUDGET: dict = {}
 
 
 def render_batch(g: Gaussians, intr: Intrinsics, poses: Pose, **kwargs) -> RenderOutput:
