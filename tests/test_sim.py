@@ -1,0 +1,102 @@
+"""The procedural simulator against analytic geometry."""
+
+import math
+
+import numpy as np
+import pytest
+
+import rtguide_jax as rg
+from rtguide_jax import sim
+
+
+@pytest.fixture(scope="module")
+def room():
+    return sim.ProceduralScene(sim.make_box_room(size=(4.0, 3.0), height=2.5))
+
+
+def test_wall_at_known_distance(room):
+    # Camera at (1, 1.5, 0.5) looking along +x: the wall's inner face is at x = 3.95.
+    intr = rg.Intrinsics.from_fov(64, 48, 60.0)
+    rgb, depth = room.render(intr, rg.camera_pose(1.0, 1.5, 0.0, 0.5))
+    depth = np.asarray(depth)
+    # Central pixels see the wall; z-depth is constant on a fronto-parallel plane.
+    np.testing.assert_allclose(depth[20:28, 28:36], 2.95, atol=1e-4)
+    assert np.all((np.asarray(rgb) >= 0) & (np.asarray(rgb) <= 1))
+
+
+def test_floor_depth_is_analytic(room):
+    intr = rg.Intrinsics.from_fov(64, 48, 60.0)
+    _, depth = room.render(intr, rg.camera_pose(1.0, 1.5, 0.0, 0.5))
+    depth = np.asarray(depth)
+    # Bottom row, centre column: ray (0, (v - cy)/fy, 1) in the camera hits z = 0 at z-depth h * fy / (v - cy).
+    v = 47.5
+    expected = 0.5 * intr.fy / (v - intr.cy)
+    assert depth[47, 32] == pytest.approx(expected, abs=1e-4)
+
+
+def test_box_edge_is_where_geometry_says():
+    geo = sim.make_box_room(size=(6.0, 6.0), height=2.5)
+    # A box from y = 2.5 to 3.5, x = 3 to 4, 1 m tall, in front of the camera.
+    geo = sim.Geometry(**{**geo.__dict__, "box_lo": np.vstack([geo.box_lo, [3.0, 2.5, 0.0]]),
+                          "box_hi": np.vstack([geo.box_hi, [4.0, 3.5, 1.0]]),
+                          "box_color": np.vstack([geo.box_color, [0.2, 0.3, 0.4]])})
+    scene = sim.ProceduralScene(geo)
+    intr = rg.Intrinsics(50.0, 50.0, 50.0, 25.0, 100, 50)
+    _, depth = scene.render(intr, rg.camera_pose(1.0, 3.0, 0.0, 0.5))
+    depth = np.asarray(depth)
+    row = depth[25]  # the horizon row, at camera height (below the box top)
+    # Box face at x = 3 (depth 2) spans lateral offsets |y - 3| <= 0.5: |u - cx| <= fx * 0.5 / 2.
+    u = np.arange(100) + 0.5
+    on_box = np.abs(u - 50.0) < 50.0 * 0.5 / 2.0 - 0.5
+    off_box = np.abs(u - 50.0) > 50.0 * 0.5 / 2.0 + 0.5
+    np.testing.assert_allclose(row[on_box], 2.0, atol=1e-4)
+    assert np.all(row[off_box] > 2.5)
+
+
+def test_truncation_and_noise():
+    scene = sim.make_scene("box_room", max_depth=2.0)
+    intr = rg.Intrinsics.from_fov(32, 24, 60.0)
+    _, depth = scene.render(intr, rg.camera_pose(0.5, 1.5, 0.0, 0.5))
+    assert np.all(np.asarray(depth) <= 2.0)
+    assert np.any(np.asarray(depth) == 0.0)
+    import jax
+    noisy = sim.make_scene("box_room", depth_noise_var=0.1)
+    _, d0 = sim.make_scene("box_room").render(intr, rg.camera_pose(0.5, 1.5, 0.0, 0.5))
+    _, d1 = noisy.render(intr, rg.camera_pose(0.5, 1.5, 0.0, 0.5), key=jax.random.PRNGKey(0))
+    resid = np.asarray(d1 - d0)[np.asarray(d0) > 0]
+    assert abs(resid.var() - 0.1) < 0.03
+
+
+def test_free_space_and_samples_are_consistent():
+    scene = sim.make_scene("apartment0")
+    lo, hi = scene.bounds
+    poses = scene.test_poses(20, seed=1)
+    xy = np.asarray(poses.t)[:, :2]
+    assert np.all(scene.is_free(xy, 0.25))
+    assert np.all(np.asarray(poses.t)[:, 2] == pytest.approx(0.5))
+    assert not scene.is_free(np.array([[lo[0] - 1.0, lo[1]]]), 0.25)[0]
+    pts = scene.surface_samples(2000, seed=0)
+    assert pts.shape == (2000, 3)
+    assert np.all(pts >= lo - 1e-3) and np.all(pts <= hi + 1e-3)
+    # Each sample lies on a visible surface: from 2 cm off it along one of the six axis
+    # directions (the face normal, for box faces, floor and ceiling), the ray caster sees it at 2 cm.
+    intr = rg.Intrinsics(10.0, 10.0, 0.5, 0.5, 1, 1)
+    rng = np.random.default_rng(0)
+    axes = [np.eye(3)[i] * s for i in range(3) for s in (1.0, -1.0)]
+    seen = 0
+    picks = pts[rng.choice(len(pts), 24, replace=False)]
+    for p in picks:
+        for d in axes:
+            x = np.cross(d, [0.3, 0.5, 0.7]); x /= np.linalg.norm(x)
+            R = np.stack([x, np.cross(d, x), d], 1)
+            _, depth = scene.render(intr, rg.Pose(R, p - 0.02 * d))
+            if abs(float(depth[0, 0]) - 0.02) < 1e-3:
+                seen += 1
+                break
+    n_cyl_side = 0 if not len(scene.geometry.cyl) else 2  # curved sides need not face an axis
+    assert seen >= len(picks) - n_cyl_side - 1
+
+
+def test_unknown_scene_fails_clearly():
+    with pytest.raises(KeyError, match="unknown scene"):
+        sim.make_scene("nope")
