@@ -1,0 +1,78 @@
+"""Image and geometry metrics of the paper (Sec. V): PSNR, SSIM, depth RMSE, coverage.
+
+Images are (H, W, 3) float in [0, 1]; depth (H, W) metres with 0 = no measurement.
+PSNR and SSIM come from dm-pix (SSIM: 11x11 Gaussian window, sigma 1.5, as 3DGS).
+"""
+
+from __future__ import annotations
+
+import chex
+import dm_pix
+import jax.numpy as jnp
+import numpy as np
+
+
+def _check_images(a, b):
+    a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    if a.shape != b.shape:
+        raise ValueError(f"image shapes differ: {a.shape} vs {b.shape}")
+    chex.assert_rank(a, 3)
+    return a, b
+
+
+def psnr(pred, target) -> float:
+    """Peak signal-to-noise ratio in dB for images in [0, 1]."""
+    a, b = _check_images(pred, target)
+    return float(dm_pix.psnr(jnp.clip(a, 0, 1), b))
+
+
+def ssim(pred, target) -> float:
+    a, b = _check_images(pred, target)
+    return float(dm_pix.ssim(jnp.clip(a, 0, 1), b, filter_size=11, filter_sigma=1.5))
+
+
+def depth_rmse(pred, target) -> float:
+    """RMSE in metres over pixels where the target has a valid (finite, > 0) depth."""
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if pred.shape != target.shape:
+        raise ValueError(f"depth shapes differ: {pred.shape} vs {target.shape}")
+    valid = np.isfinite(target) & (target > 0) & np.isfinite(pred)
+    if not valid.any():
+        return float("nan")
+    return float(np.sqrt(np.mean((pred[valid] - target[valid]) ** 2)))
+
+
+def _nearest_distances(queries, points, chunk=4096):
+    """Distance from every query (Q, 3) to its nearest point (P, 3); brute force in chunks."""
+    queries = np.asarray(queries, np.float32)
+    points = np.asarray(points, np.float32)
+    if len(points) == 0:
+        return np.full(len(queries), np.inf)
+    try:
+        from scipy.spatial import cKDTree
+
+        return cKDTree(points).query(queries)[0]
+    except ImportError:  # pragma: no cover - scipy comes with scikit-image
+        out = np.empty(len(queries))
+        pn = np.sum(points**2, 1)
+        for i in range(0, len(queries), chunk):
+            q = queries[i : i + chunk]
+            d2 = np.sum(q**2, 1)[:, None] + pn[None] - 2 * q @ points.T
+            out[i : i + chunk] = np.sqrt(np.maximum(d2.min(1), 0))
+        return out
+
+
+def coverage(map_points, surface_points, *, threshold=0.05) -> dict:
+    """Geometry of a map against ground-truth surface samples.
+
+    coverage: fraction of surface samples within ``threshold`` (5 cm) of a map point;
+    completion_cm: mean distance from surface samples to the map;
+    accuracy_cm: mean distance from map points to the surface samples.
+    """
+    to_map = _nearest_distances(surface_points, map_points)
+    to_surface = _nearest_distances(map_points, surface_points)
+    return {
+        "coverage": float(np.mean(to_map < threshold)),
+        "completion_cm": float(np.mean(to_map) * 100.0),
+        "accuracy_cm": float(np.mean(to_surface) * 100.0) if len(to_surface) else float("nan"),
+    }
