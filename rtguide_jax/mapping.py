@@ -1,0 +1,271 @@
+"""SplaTAM-style online mapping with known poses (paper Sec. III-IV-A).
+
+Pure pieces:
+  mapping_loss      DESIGN.md / paper eq. 4: mean |D^ - D| over valid depth
+                    + 0.4 mean |C^ - C| + 0.1 (1 - SSIM(C^, C)).
+  densify_mask      pixels where the map is missing: silhouette < 0.5, or the
+                    rendered depth lies behind the measurement by more than 50x
+                    the median depth error (SplaTAM's rule).
+  backproject       new Gaussians from masked pixels: radius depth / f, opacity 0.5,
+                    the pixel's colour (SplaTAM).
+  prune_mask        opacity below 0.005 or radius above a bound (3DGS / SplaTAM).
+  make_optimizer    optax Adam with per-parameter learning rates (multi_transform).
+
+The stateful shell :class:`OnlineMapper` owns the map, the optimiser state, the
+keyframes and capacity growth, and returns the means before and after every
+mapping round (the uncertainty of the information module is their displacement).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import dm_pix
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from rtguide_jax import render as _render
+from rtguide_jax.types import Gaussians, Intrinsics, Pose
+
+
+@dataclasses.dataclass(frozen=True)
+class MapperConfig:
+    iterations: int = 10  # per frame: 10 for real time, 50 for view-selection experiments
+    # SplaTAM's TUM learning rates (means, colours, log radii, opacity logits).
+    lr_means: float = 1e-4
+    lr_colors: float = 2.5e-3
+    lr_log_radii: float = 1e-3
+    lr_opacities: float = 0.05
+    color_weight: float = 0.4  # lambda_1
+    ssim_weight: float = 0.1  # lambda_2
+    silhouette_threshold: float = 0.5
+    depth_error_factor: float = 50.0
+    new_opacity: float = 0.5
+    prune_opacity: float = 0.005
+    max_radius: float = 0.5  # metres; larger Gaussians are pruned
+    keyframe_window: int = 8
+    keyframe_every: int = 1
+    tile_capacity: int = 1024
+
+
+class Frame(NamedTuple):
+    rgb: jax.Array  # (H, W, 3)
+    depth: jax.Array  # (H, W), 0 = no measurement
+    pose: Pose
+
+
+def sanitize_depth(depth):
+    """NaN, inf, negative and zero depths all mean "no measurement" (0)."""
+    depth = jnp.asarray(depth, jnp.float32)
+    return jnp.where(jnp.isfinite(depth) & (depth > 0), depth, 0.0)
+
+
+def _check_frame(rgb, depth, intr: Intrinsics):
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth)
+    if rgb.shape != (intr.height, intr.width, 3):
+        raise ValueError(f"rgb has shape {rgb.shape}, expected {(intr.height, intr.width, 3)}")
+    if depth.shape != (intr.height, intr.width):
+        raise ValueError(f"depth has shape {depth.shape}, expected {(intr.height, intr.width)}")
+
+
+def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig, max_pairs: int | None = None):
+    out = _render.render(g, intr, frame.pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs)
+    valid = frame.depth > 0
+    n_valid = jnp.maximum(jnp.sum(valid), 1)
+    depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
+    color_l1 = jnp.mean(jnp.abs(out.color - frame.rgb))
+    ssim = dm_pix.ssim(out.color, frame.rgb, filter_size=11, filter_sigma=1.5)
+    return depth_l1 + cfg.color_weight * color_l1 + cfg.ssim_weight * (1.0 - ssim)
+
+
+def densify_mask(out, depth, cfg: MapperConfig):
+    """(H, W) bool: pixels with a measurement that the map does not explain."""
+    valid = depth > 0
+    err = jnp.abs(out.depth - depth)
+    median = jnp.nanmedian(jnp.where(valid, err, jnp.nan))
+    median = jnp.where(jnp.isfinite(median), median, 0.0)
+    behind = (out.depth > depth) & (err > cfg.depth_error_factor * median)
+    return valid & ((out.silhouette < cfg.silhouette_threshold) | behind)
+
+
+def backproject(rgb, depth, intr: Intrinsics, pose: Pose, mask, *, opacity=0.5) -> Gaussians:
+    """One candidate Gaussian per pixel (H*W slots), active where ``mask``."""
+    h, w = depth.shape
+    jj, ii = jnp.meshgrid(jnp.arange(w) + 0.5, jnp.arange(h) + 0.5)
+    z = depth.reshape(-1)
+    cam = jnp.stack([(jj.reshape(-1) - intr.cx) / intr.fx * z, (ii.reshape(-1) - intr.cy) / intr.fy * z, z], -1)
+    means = pose.to_world(cam)
+    radii = jnp.maximum(z, 1e-3) / (0.5 * (intr.fx + intr.fy))
+    g = Gaussians.create(means, radii, rgb.reshape(-1, 3), jnp.full((h * w,), opacity))
+    return dataclasses.replace(g, active=mask.reshape(-1).astype(jnp.float32))
+
+
+def prune_mask(g: Gaussians, cfg: MapperConfig):
+    """(N,) bool: active Gaussians to remove."""
+    return (g.active > 0.5) & ((g.opacities < cfg.prune_opacity) | (g.radii > cfg.max_radius) | ~g.valid_mask())
+
+
+def make_optimizer(cfg: MapperConfig) -> optax.GradientTransformation:
+    labels = Gaussians(means="means", colors="colors", log_radii="log_radii", logit_opacities="opacities", active="frozen")
+    return optax.multi_transform(
+        {
+            "means": optax.adam(cfg.lr_means),
+            "colors": optax.adam(cfg.lr_colors),
+            "log_radii": optax.adam(cfg.lr_log_radii),
+            "opacities": optax.adam(cfg.lr_opacities),
+            "frozen": optax.set_to_zero(),
+        },
+        labels,
+    )
+
+
+def _pad_state(state, old_cap, new_cap, fresh_slots):
+    """Pads per-Gaussian optimiser leaves to the new capacity; zeroes moments of fresh slots."""
+
+    def fix(x):
+        if not isinstance(x, jax.Array) or x.ndim == 0 or x.shape[0] != old_cap:
+            return x
+        if new_cap > old_cap:
+            x = jnp.concatenate([x, jnp.zeros((new_cap - old_cap,) + x.shape[1:], x.dtype)])
+        return x.at[fresh_slots].set(0)
+
+    return jax.tree_util.tree_map(fix, state)
+
+
+class MapUpdate(NamedTuple):
+    means_before: np.ndarray  # (N, 3) after densification, before optimisation
+    means_after: np.ndarray  # (N, 3)
+    active: np.ndarray  # (N,) bool after pruning
+    added: int
+    pruned: int
+    loss_first: float
+    loss_last: float
+
+
+class OnlineMapper:
+    """Stateful shell: map, optimiser state, keyframes, capacity growth."""
+
+    def __init__(self, intr: Intrinsics, cfg: MapperConfig = MapperConfig(), *, seed: int = 0, capacity: int = 4096):
+        self.intr = intr
+        self.cfg = cfg
+        self.gaussians = Gaussians.empty(capacity)
+        self.optimizer = make_optimizer(cfg)
+        self.opt_state = self.optimizer.init(self.gaussians)
+        self.keyframes: list[Frame] = []
+        self.rng = np.random.default_rng(seed)
+        self.frames_seen = 0
+        self.max_pairs = 0  # candidate-pair buffer of the renderer; grown by _fit_pairs
+        self._step = jax.jit(functools.partial(_train_step, intr=intr, cfg=cfg, optimizer=self.optimizer),
+                             static_argnames="max_pairs")
+        self._render_jit = jax.jit(
+            lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs),
+            static_argnames="max_pairs")
+
+    # ------------------------------------------------------------------
+    def add_frame(self, rgb, depth, pose: Pose) -> MapUpdate:
+        _check_frame(rgb, depth, self.intr)
+        frame = Frame(jnp.clip(jnp.asarray(rgb, jnp.float32), 0, 1), sanitize_depth(depth), pose)
+        added = self._densify(frame)
+        window = self._window(frame)
+        before = np.asarray(self.gaussians.means)
+        losses = []
+        for _ in range(self.cfg.iterations):
+            kf = window[self.rng.integers(len(window))]
+            self.gaussians, self.opt_state, loss = self._step(self.gaussians, self.opt_state, kf, max_pairs=self.max_pairs)
+            losses.append(loss)
+        pruned = self._prune()
+        if self.frames_seen % self.cfg.keyframe_every == 0:
+            self.keyframes.append(frame)
+        self.frames_seen += 1
+        losses = [float(x) for x in losses] or [float("nan")]
+        return MapUpdate(before, np.asarray(self.gaussians.means), np.asarray(self.gaussians.active) > 0.5,
+                         added, pruned, losses[0], losses[-1])
+
+    def render(self, pose: Pose):
+        """Renders the map, growing the candidate-pair buffer until nothing is left unexamined."""
+        while True:
+            budget = max(self.max_pairs, _render._api.default_max_pairs(self.gaussians.capacity, self._num_tiles(), 0))
+            self.max_pairs = budget
+            out = self._render_jit(self.gaussians, pose, max_pairs=budget)
+            missing = int(out.candidates_unexamined)
+            if missing == 0:
+                return out
+            # Powers of two: the kernels compile a handful of times per exploration.
+            self.max_pairs = 1 << (budget + missing - 1).bit_length()
+
+    def _num_tiles(self, tile_size: int = 8) -> int:
+        return (-(-self.intr.width // tile_size)) * (-(-self.intr.height // tile_size))
+
+    # ------------------------------------------------------------------
+    def _densify(self, frame: Frame) -> int:
+        out = self.render(frame.pose)
+        mask = densify_mask(out, frame.depth, self.cfg)
+        new = backproject(frame.rgb, frame.depth, self.intr, frame.pose, mask, opacity=self.cfg.new_opacity)
+        k = int(np.asarray(mask).sum())
+        if k == 0:
+            return 0
+        old_cap = self.gaussians.capacity
+        was_free = np.asarray(self.gaussians.active) <= 0.5
+        self.gaussians = self.gaussians.append(new)
+        new_cap = self.gaussians.capacity
+        now_active = np.asarray(self.gaussians.active) > 0.5
+        padded_free = np.concatenate([was_free, np.ones(new_cap - old_cap, bool)])
+        fresh = np.flatnonzero(now_active & padded_free)
+        self.opt_state = _pad_state(self.opt_state, old_cap, new_cap, fresh)
+        self.render(frame.pose)  # sizes the pair buffer for the grown map at this view
+        return k
+
+    def _prune(self) -> int:
+        kill = prune_mask(self.gaussians, self.cfg)
+        n = int(np.asarray(kill).sum())
+        if n:
+            self.gaussians = dataclasses.replace(self.gaussians, active=jnp.where(kill, 0.0, self.gaussians.active))
+        return n
+
+    def _window(self, frame: Frame) -> list[Frame]:
+        """The current frame plus the keyframes that overlap it most (SplaTAM's selection).
+
+        Overlap = fraction of the current frame's back-projected points (a subsample)
+        that fall inside a keyframe's image in front of its camera.
+        """
+        k = self.cfg.keyframe_window - 1
+        if k <= 0 or not self.keyframes:
+            return [frame]
+        d = np.asarray(frame.depth)
+        ii, jj = np.nonzero(d > 0)
+        if len(ii) == 0:
+            return [frame] + self.keyframes[-k:]
+        sel = self.rng.choice(len(ii), min(len(ii), 1600), replace=False)
+        intr = self.intr
+        z = d[ii[sel], jj[sel]]
+        cam = np.stack([(jj[sel] + 0.5 - intr.cx) / intr.fx * z, (ii[sel] + 0.5 - intr.cy) / intr.fy * z, z], -1)
+        world = cam @ np.asarray(frame.pose.R).T + np.asarray(frame.pose.t)
+        scores = []
+        for kf in self.keyframes:
+            pc = (world - np.asarray(kf.pose.t)) @ np.asarray(kf.pose.R)
+            zc = pc[:, 2]
+            safe = np.where(zc > 1e-3, zc, 1.0)
+            u = intr.fx * pc[:, 0] / safe + intr.cx
+            v = intr.fy * pc[:, 1] / safe + intr.cy
+            inside = (zc > 1e-3) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+            scores.append(inside.mean())
+        order = np.argsort(scores)[::-1][:k]
+        return [frame] + [self.keyframes[i] for i in order if scores[i] > 0]
+
+
+def _train_step(g, opt_state, frame, *, intr, cfg, optimizer, max_pairs):
+    loss, grads = jax.value_and_grad(mapping_loss)(g, intr, frame, cfg, max_pairs)
+    updates, opt_state = optimizer.update(grads, opt_state, g)
+    g = optax.apply_updates(g, updates)
+    return g, opt_state, loss
+
+
+__all__ = [
+    "MapperConfig", "Frame", "MapUpdate", "OnlineMapper", "mapping_loss", "densify_mask",
+    "backproject", "prune_mask", "make_optimizer", "sanitize_depth",
+]

@@ -1,0 +1,75 @@
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rtguide_jax as rg
+from rtguide_jax import mapping, metrics, sim
+
+INTR = rg.Intrinsics.from_fov(64, 48, 90.0)
+
+
+@pytest.fixture(scope="module")
+def frame():
+    scene = sim.make_scene("apartment0")
+    poses = scene.test_poses(1, seed=3)
+    pose = rg.Pose(poses.R[0], poses.t[0])
+    rgb, depth = scene.render(INTR, pose)
+    return rgb, depth, pose
+
+
+def test_mapping_lowers_the_loss_and_rerenders_the_view(frame):
+    rgb, depth, pose = frame
+    m = mapping.OnlineMapper(INTR, mapping.MapperConfig(iterations=30), capacity=256)
+    first = m.add_frame(rgb, depth, pose)
+    second = m.add_frame(rgb, depth, pose)
+    assert first.added == int(np.sum(np.asarray(depth) > 0))  # an empty map explains nothing
+    assert second.added < first.added // 10
+    assert first.loss_last < 0.8 * first.loss_first and second.loss_last <= second.loss_first
+    assert metrics.psnr(m.render(pose).color, rgb) > 30.0
+    assert m.gaussians.capacity & (m.gaussians.capacity - 1) == 0  # grown in powers of two
+
+
+def test_densify_follows_the_rules():
+    depth = jnp.full((4, 5), 2.0).at[0, 0].set(0.0)
+    out = rg.render.RenderOutput(
+        color=jnp.zeros((4, 5, 3)), depth=jnp.full((4, 5), 2.0).at[1, 1].set(3.0).at[2, 2].set(1.0),
+        silhouette=jnp.ones((4, 5)).at[3, 4].set(0.2).at[0, 0].set(0.1),
+        overflowed_tiles=0, pairs=0, pairs_dropped=0, candidates_unexamined=0,
+    )
+    mask = np.asarray(mapping.densify_mask(out, depth, mapping.MapperConfig()))
+    expected = np.zeros((4, 5), bool)
+    expected[3, 4] = True  # silhouette below 0.5
+    expected[1, 1] = True  # rendered depth behind the measurement by far more than 50x the median error (0)
+    # (0, 0) has no measurement; (2, 2) is in front of the measurement: neither densifies.
+    np.testing.assert_array_equal(mask, expected)
+
+
+def test_prune_removes_faint_and_oversized():
+    g = rg.Gaussians.create(np.zeros((4, 3)), np.array([0.01, 0.01, 2.0, 0.01]), np.zeros((4, 3)),
+                            np.array([0.5, 0.001, 0.5, 0.5]))
+    g = dataclasses.replace(g, active=g.active.at[3].set(0.0))
+    np.testing.assert_array_equal(np.asarray(mapping.prune_mask(g, mapping.MapperConfig())), [False, True, True, False])
+
+
+def test_bad_depth_is_no_measurement(frame):
+    rgb, depth, pose = frame
+    bad = np.asarray(depth).copy()
+    bad[:5] = np.nan
+    bad[5:10] = -1.0
+    bad[10:12] = np.inf
+    m = mapping.OnlineMapper(INTR, mapping.MapperConfig(iterations=3), capacity=256)
+    upd = m.add_frame(rgb, bad, pose)
+    assert upd.added == int(np.sum(np.isfinite(bad) & (bad > 0)))
+    for leaf in (m.gaussians.means, m.gaussians.colors, m.gaussians.log_radii, m.gaussians.logit_opacities):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def test_mismatched_shapes_fail_clearly(frame):
+    rgb, depth, pose = frame
+    m = mapping.OnlineMapper(INTR)
+    with pytest.raises(ValueError, match="rgb has shape"):
+        m.add_frame(rgb[:10], depth, pose)
+    with pytest.raises(ValueError, match="depth has shape"):
+        m.add_frame(rgb, depth[:, :10], pose)
