@@ -52,3 +52,12 @@ def test_mismatched_shapes_fail_clearly():
         metrics.psnr(a, a[:10])
     with pytest.raises(ValueError, match="shapes differ"):
         metrics.depth_rmse(np.zeros((2, 2)), np.zeros((3, 2)))
+
+
+def test_lpips_is_zero_for_identical_and_grows_with_noise():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 1, (64, 64, 3)).astype(np.float32)
+    b = np.clip(a + rng.normal(0, 0.05, a.shape), 0, 1).astype(np.float32)
+    c = np.clip(a + rng.normal(0, 0.3, a.shape), 0, 1).astype(np.float32)
+    assert metrics.lpips(a, a) == pytest.approx(0.0, abs=1e-6)
+    assert 0.0 < metrics.lpips(b, a) < metrics.lpips(c, a)

@@ -19,13 +19,24 @@ SCENES = {
 DEFAULT_SCENE = "apartment0"
 
 
-def make_scene(name: str = DEFAULT_SCENE, **sensor) -> ProceduralScene:
+def load_scene_file(path: str, **sensor):
+    """A mesh file (any format Panda3D loads) as a Scene (extra 'mesh')."""
+    from rtguide_jax.sim.mesh import MeshScene
+
+    return MeshScene(path, **sensor)
+
+
+def make_scene(name: str = DEFAULT_SCENE, **sensor):
     """A built-in scene by name (``SCENES``); sensor options: depth_noise_var, max_depth."""
+    if name == "apartment":  # the furnished mesh apartment of panda3d-assetcoop (extra 'mesh')
+        from rtguide_jax.sim.mesh import MeshScene, assetcoop_apartment_path
+
+        return MeshScene(assetcoop_apartment_path(), name=name, **sensor)
     if name == "box_room":
         return ProceduralScene(make_box_room(), name=name, **sensor)
     if name not in SCENES:
-        raise KeyError(f"unknown scene {name!r}; built-in scenes: {', '.join(['box_room', *SCENES])}")
+        raise KeyError(f"unknown scene {name!r}; built-in scenes: {', '.join(['box_room', *SCENES, 'apartment'])}")
     return ProceduralScene(make_apartment(**SCENES[name]), name=name, **sensor)
 
 
-__all__ = ["Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_scene", "SCENES", "DEFAULT_SCENE"]
+__all__ = ["load_scene_file", "Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_scene", "SCENES", "DEFAULT_SCENE"]

@@ -1,0 +1,73 @@
+"""Panda3D mesh scenes (extra 'mesh'; CI installs it, so these run there)."""
+
+import os
+
+import numpy as np
+import pytest
+
+import rtguide_jax as rg
+from rtguide_jax import sim
+
+pytest.importorskip("panda3d")
+from rtguide_jax.sim import mesh  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def box_pair(tmp_path_factory):
+    geo = sim.make_box_room(size=(4.0, 3.0), height=2.5)
+    # Floor and ceiling slabs as boxes too, so the mesh is the same solid geometry.
+    lo = np.vstack([geo.box_lo, [[-0.05, -0.05, -0.1], [-0.05, -0.05, 2.5]], [[2.5, 1.0, 0.0]]])
+    hi = np.vstack([geo.box_hi, [[4.05, 3.05, 0.0], [4.05, 3.05, 2.6]], [[3.2, 1.8, 0.9]]])
+    path = str(tmp_path_factory.mktemp("mesh") / "box_room.egg")
+    mesh.write_egg(path, lo, hi)
+    ray = sim.ProceduralScene(sim.Geometry(**{**geo.__dict__, "box_lo": np.vstack([geo.box_lo, [[2.5, 1.0, 0.0]]]),
+                                                "box_hi": np.vstack([geo.box_hi, [[3.2, 1.8, 0.9]]]),
+                                                "box_color": np.vstack([geo.box_color, [[0.5, 0.5, 0.5]]])}))
+    return mesh.MeshScene(path), ray
+
+
+@pytest.mark.parametrize("intr", [rg.Intrinsics.from_fov(64, 48, 80.0), rg.Intrinsics(40.0, 44.0, 30.0, 20.0, 64, 48)])
+def test_mesh_depth_matches_ray_caster(box_pair, intr):
+    m, ray = box_pair
+    for x, y, th in [(0.7, 1.5, 0.2), (1.5, 0.6, 1.9), (3.3, 2.4, -2.5)]:
+        pose = rg.camera_pose(x, y, th, 0.5)
+        _, d_mesh = m.render(intr, pose)
+        _, d_ray = ray.render(intr, pose)
+        d_mesh, d_ray = np.asarray(d_mesh), np.asarray(d_ray)
+        both = (d_mesh > 0) & (d_ray > 0)
+        assert both.mean() > 0.9
+        err = np.abs(d_mesh - d_ray)[both]
+        # Depth-buffer precision and edge pixels: nearly every pixel agrees to a millimetre or so.
+        assert np.median(err) < 2e-3 and np.mean(err < 1e-2) > 0.97
+
+
+def test_mesh_free_space_bounds_and_samples(box_pair):
+    m, _ = box_pair
+    lo, hi = m.bounds
+    assert np.allclose(lo, [-0.05, -0.05, -0.1], atol=1e-5) and np.allclose(hi, [4.05, 3.05, 2.6], atol=1e-5)
+    assert m.is_free(np.array([[1.0, 1.5]]), 0.25)[0]
+    assert not m.is_free(np.array([[2.8, 1.4]]), 0.25)[0]  # inside the box
+    assert not m.is_free(np.array([[0.1, 1.5]]), 0.25)[0]  # against the wall
+    pts = m.surface_samples(500)
+    assert pts.shape == (500, 3) and np.all(pts >= lo - 1e-6) and np.all(pts <= hi + 1e-6)
+    poses = m.test_poses(5, seed=0)
+    assert np.all(m.is_free(np.asarray(poses.t)[:, :2], 0.25))
+
+
+def test_bad_scene_files_fail_clearly(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        mesh.MeshScene(str(tmp_path / "missing.bam"))
+    bad = tmp_path / "bad.egg"
+    bad.write_text("this is not an egg file {{{")
+    with pytest.raises(ValueError):
+        mesh.MeshScene(str(bad))
+
+
+def test_named_apartment_loads():
+    pytest.importorskip("assetcoop")
+    scene = sim.make_scene("apartment")
+    intr = rg.Intrinsics.from_fov(64, 48, 90.0)
+    poses = scene.test_poses(2, seed=0)
+    rgb, depth = scene.render(intr, rg.Pose(poses.R[0], poses.t[0]))
+    assert rgb.shape == (48, 64, 3) and float(np.asarray(depth).max()) > 0
+    assert os.path.basename(scene.path) == "appartment.bam"
