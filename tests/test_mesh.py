@@ -44,7 +44,9 @@ def test_mesh_depth_matches_ray_caster(box_pair, intr):
 def test_mesh_free_space_bounds_and_samples(box_pair):
     m, _ = box_pair
     lo, hi = m.bounds
-    assert np.allclose(lo, [-0.05, -0.05, -0.1], atol=1e-5) and np.allclose(hi, [4.05, 3.05, 2.6], atol=1e-5)
+    # The floor slab's top (z = 0) is the walking surface; bounds are its extent (5 cm cells).
+    assert np.allclose(lo, [-0.05, -0.05, 0.0], atol=0.051) and np.allclose(hi, [4.05, 3.05, 2.6], atol=0.051)
+    assert m.floor_z == 0.0
     assert m.is_free(np.array([[1.0, 1.5]]), 0.25)[0]
     assert not m.is_free(np.array([[2.8, 1.4]]), 0.25)[0]  # inside the box
     assert not m.is_free(np.array([[0.1, 1.5]]), 0.25)[0]  # against the wall

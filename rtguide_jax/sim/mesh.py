@@ -21,6 +21,7 @@ import numpy as np
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _BASE = None
+_CELL = 0.05  # floor grid cell, metres
 
 
 def _panda():
@@ -98,10 +99,15 @@ class MeshScene:
         self.triangles = model_triangles(self.model)
         if len(self.triangles) == 0:
             raise ValueError(f"{path} has no triangles")
-        lo = self.triangles.reshape(-1, 3).min(0)
-        hi = self.triangles.reshape(-1, 3).max(0)
-        self._bounds = (lo, hi)
-        self.floor_z = float(lo[2])
+        self.floor_z = _floor_height(self.triangles)
+        self._floor_cells, self._cell_origin = self._floor_grid()
+        # The a-priori known enclosing box: the floor's extent, from the floor up to the
+        # model's top or 3 m above the floor (scenery outside the floor is not mapped).
+        cells = np.argwhere(self._floor_cells)
+        lo_xy = self._cell_origin + cells.min(0) * _CELL
+        hi_xy = self._cell_origin + (cells.max(0) + 1) * _CELL
+        top = min(float(self.triangles[:, :, 2].max()), self.floor_z + 3.0)
+        self._bounds = (np.array([*lo_xy, self.floor_z]), np.array([*hi_xy, top]))
         self._buffers = {}
         self._obstacles = self._obstacle_points(floor_band)
 
@@ -146,8 +152,9 @@ class MeshScene:
         # Film in pixel units, focal length fx; fy != fx is a taller film.
         lens.setFilmSize(intr.width, intr.height * intr.fx / intr.fy)
         lens.setFocalLength(intr.fx)
-        # Principal point off the image centre (v grows downwards in the image, up on the film).
-        lens.setFilmOffset(intr.cx - intr.width / 2.0, -(intr.cy - intr.height / 2.0) * intr.fx / intr.fy)
+        # Principal point off the image centre.  Panda3D's film offset moves the film, not the
+        # axis (x enters negated; film y is up, image v down), checked against the ray caster in tests.
+        lens.setFilmOffset(intr.width / 2.0 - intr.cx, (intr.cy - intr.height / 2.0) * intr.fx / intr.fy)
         lens.setNearFar(self.near, self.far)
         return lens
 
@@ -205,12 +212,37 @@ class MeshScene:
         pts = np.concatenate([pts[keep], tri.reshape(-1, 3)])  # vertices too: thin slivers
         return pts[:, :2]
 
+    def _floor_grid(self):
+        """Boolean grid of 5 cm cells covered by the walking surface's triangles."""
+        tri = self.triangles
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+        floor = (n[:, 2] > 0.95 * norm) & (np.abs(tri[:, :, 2].mean(1) - self.floor_z) < 0.02)
+        ft = tri[floor] if floor.any() else tri
+        area = 0.5 * norm[floor] if floor.any() else 0.5 * norm
+        counts = np.minimum(np.maximum(1, np.ceil(4 * area / _CELL**2)).astype(int), 200000)
+        pts = _sample_triangles(ft[np.repeat(np.arange(len(ft)), counts)], np.random.default_rng(0))
+        pts = np.concatenate([pts, ft.reshape(-1, 3)])[:, :2]
+        origin = pts.min(0)
+        idx = np.floor((pts - origin) / _CELL).astype(int)
+        grid = np.zeros(idx.max(0) + 1, bool)
+        grid[idx[:, 0], idx[:, 1]] = True
+        return grid, origin
+
+    def on_floor(self, xy):
+        xy = np.atleast_2d(np.asarray(xy, np.float64))
+        idx = np.floor((xy - self._cell_origin) / _CELL).astype(int)
+        ok = np.all((idx >= 0) & (idx < np.array(self._floor_cells.shape)), 1)
+        out = np.zeros(len(xy), bool)
+        out[ok] = self._floor_cells[idx[ok, 0], idx[ok, 1]]
+        return out
+
     def is_free(self, xy, robot_radius: float):
         from scipy.spatial import cKDTree
 
         xy = np.atleast_2d(np.asarray(xy, np.float64))
         lo, hi = self._bounds
-        inside = np.all((xy >= lo[:2] + robot_radius) & (xy <= hi[:2] - robot_radius), 1)
+        inside = np.all((xy >= lo[:2] + robot_radius) & (xy <= hi[:2] - robot_radius), 1) & self.on_floor(xy)
         if not hasattr(self, "_tree"):
             self._tree = cKDTree(self._obstacles) if len(self._obstacles) else None
         if self._tree is None:
@@ -239,12 +271,27 @@ class MeshScene:
         return camera_pose(xy[:, 0], xy[:, 1], theta, self.floor_z + self.camera_height)
 
     def surface_samples(self, n: int, seed: int = 0) -> np.ndarray:
-        """(n, 3) points uniformly by area on the mesh's triangles."""
+        """(n, 3) points uniformly by area on the mesh's triangles inside ``bounds``."""
         rng = np.random.default_rng(seed)
-        tri = self.triangles
+        lo, hi = self._bounds
+        c = self.triangles.mean(1)
+        tri = self.triangles[np.all((c >= lo - 1e-6) & (c <= hi + 1e-6), 1)]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         pick = rng.choice(len(tri), n, p=area / area.sum())
         return _sample_triangles(tri[pick], rng)
+
+
+def _floor_height(tri) -> float:
+    """The walking surface: the height holding the most upward-facing horizontal area."""
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+    up = n[:, 2] > 0.95 * norm
+    if not up.any():
+        return float(tri[:, :, 2].min())
+    bins = np.round(tri[up, :, 2].mean(1) * 100).astype(np.int64)
+    values, inverse = np.unique(bins, return_inverse=True)
+    weight = np.bincount(inverse, weights=0.5 * norm[up])
+    return float(values[np.argmax(weight)] / 100.0)
 
 
 def _sample_triangles(tri, rng):
