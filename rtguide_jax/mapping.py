@@ -22,7 +22,6 @@ import dataclasses
 import functools
 from typing import NamedTuple
 
-import dm_pix
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,6 +47,7 @@ class MapperConfig:
     prune_opacity: float = 0.005
     max_radius: float = 0.5  # metres; larger Gaussians are pruned
     keyframe_window: int = 8
+    densify_stride: int = 1  # 1: a Gaussian per pixel (SplaTAM); 2: every other pixel, twice the radius
     keyframe_every: int = 1
     tile_capacity: int = 1024
 
@@ -73,14 +73,49 @@ def _check_frame(rgb, depth, intr: Intrinsics):
         raise ValueError(f"depth has shape {depth.shape}, expected {(intr.height, intr.width)}")
 
 
+def _gaussian_taps(size: int, sigma: float) -> np.ndarray:
+    x = np.arange(size) - (size - 1) / 2.0
+    w = np.exp(-0.5 * (x / sigma) ** 2)
+    return (w / w.sum()).astype(np.float32)
+
+
+def _band(n: int, taps: np.ndarray) -> np.ndarray:
+    """(n - k + 1, n) matrix of a 'valid' 1-D correlation with ``taps``."""
+    k = len(taps)
+    m = np.zeros((n - k + 1, n), np.float32)
+    for i in range(n - k + 1):
+        m[i, i : i + k] = taps
+    return m
+
+
+def ssim(a, b, *, filter_size: int = 11, filter_sigma: float = 1.5, k1: float = 0.01, k2: float = 0.03):
+    """Mean SSIM of two (H, W, C) images in [0, 1] (Gaussian window, 'valid' borders).
+
+    The same definition as dm_pix.ssim (tests check it), with the separable blur of all five
+    moment maps done as two banded matmuls, which is several times faster to differentiate on
+    CPU; the mapper differentiates it every iteration.
+    """
+    h, w, c = a.shape
+    taps = _gaussian_taps(filter_size, filter_sigma)
+    rows, cols = jnp.asarray(_band(h, taps)), jnp.asarray(_band(w, taps))
+    stack = jnp.concatenate([a, b, a * a, b * b, a * b], axis=-1)  # (H, W, 5C)
+    blurred = jnp.einsum("ih,hwc,jw->ijc", rows, stack, cols)
+    mu_a, mu_b, e_aa, e_bb, e_ab = jnp.split(blurred, 5, axis=-1)
+    s_aa, s_bb, s_ab = e_aa - mu_a**2, e_bb - mu_b**2, e_ab - mu_a * mu_b
+    c1, c2 = k1**2, k2**2
+    num = (2 * mu_a * mu_b + c1) * (2 * s_ab + c2)
+    den = (mu_a**2 + mu_b**2 + c1) * (s_aa + s_bb + c2)
+    return jnp.mean(num / den)
+
+
 def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig, max_pairs: int | None = None):
     out = _render.render(g, intr, frame.pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs)
     valid = frame.depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
     color_l1 = jnp.mean(jnp.abs(out.color - frame.rgb))
-    ssim = dm_pix.ssim(out.color, frame.rgb, filter_size=11, filter_sigma=1.5)
-    return depth_l1 + cfg.color_weight * color_l1 + cfg.ssim_weight * (1.0 - ssim)
+    similarity = ssim(out.color, frame.rgb)
+    return depth_l1 + cfg.color_weight * color_l1 + cfg.ssim_weight * (1.0 - similarity)
 
 
 def densify_mask(out, depth, cfg: MapperConfig):
@@ -93,14 +128,18 @@ def densify_mask(out, depth, cfg: MapperConfig):
     return valid & ((out.silhouette < cfg.silhouette_threshold) | behind)
 
 
-def backproject(rgb, depth, intr: Intrinsics, pose: Pose, mask, *, opacity=0.5) -> Gaussians:
-    """One candidate Gaussian per pixel (H*W slots), active where ``mask``."""
+def backproject(rgb, depth, intr: Intrinsics, pose: Pose, mask, *, opacity=0.5, stride: int = 1) -> Gaussians:
+    """One candidate Gaussian per pixel (or per ``stride`` x ``stride`` block), active where ``mask``.
+
+    Radius depth / f (SplaTAM), times ``stride`` when only every stride-th pixel seeds one.
+    """
+    rgb, depth, mask = rgb[::stride, ::stride], depth[::stride, ::stride], mask[::stride, ::stride]
     h, w = depth.shape
-    jj, ii = jnp.meshgrid(jnp.arange(w) + 0.5, jnp.arange(h) + 0.5)
+    jj, ii = jnp.meshgrid(jnp.arange(w) * stride + 0.5, jnp.arange(h) * stride + 0.5)
     z = depth.reshape(-1)
     cam = jnp.stack([(jj.reshape(-1) - intr.cx) / intr.fx * z, (ii.reshape(-1) - intr.cy) / intr.fy * z, z], -1)
     means = pose.to_world(cam)
-    radii = jnp.maximum(z, 1e-3) / (0.5 * (intr.fx + intr.fy))
+    radii = stride * jnp.maximum(z, 1e-3) / (0.5 * (intr.fx + intr.fy))
     g = Gaussians.create(means, radii, rgb.reshape(-1, 3), jnp.full((h * w,), opacity))
     return dataclasses.replace(g, active=mask.reshape(-1).astype(jnp.float32))
 
@@ -124,15 +163,19 @@ def make_optimizer(cfg: MapperConfig) -> optax.GradientTransformation:
     )
 
 
-def _pad_state(state, old_cap, new_cap, fresh_slots):
-    """Pads per-Gaussian optimiser leaves to the new capacity; zeroes moments of fresh slots."""
+def _pad_state(state, old_cap, new_cap, fresh):
+    """Pads per-Gaussian optimiser leaves to the new capacity; zeroes moments where ``fresh``.
+
+    ``fresh`` is an (new_cap,) bool mask, so the update has one shape per capacity bucket.
+    """
+    fresh = jnp.asarray(fresh)
 
     def fix(x):
         if not isinstance(x, jax.Array) or x.ndim == 0 or x.shape[0] != old_cap:
             return x
         if new_cap > old_cap:
             x = jnp.concatenate([x, jnp.zeros((new_cap - old_cap,) + x.shape[1:], x.dtype)])
-        return x.at[fresh_slots].set(0)
+        return jnp.where(fresh.reshape((-1,) + (1,) * (x.ndim - 1)), 0, x)
 
     return jax.tree_util.tree_map(fix, state)
 
@@ -189,7 +232,8 @@ class OnlineMapper:
     def render(self, pose: Pose):
         """Renders the map, growing the candidate-pair buffer until nothing is left unexamined."""
         while True:
-            budget = max(self.max_pairs, _render._api.default_max_pairs(self.gaussians.capacity, self._num_tiles(), 0))
+            # Start small (most of a growing map is out of view) and grow on demand.
+            budget = max(self.max_pairs, 64 * self._num_tiles())
             self.max_pairs = budget
             out = self._render_jit(self.gaussians, pose, max_pairs=budget)
             missing = int(out.candidates_unexamined)
@@ -205,8 +249,9 @@ class OnlineMapper:
     def _densify(self, frame: Frame) -> int:
         out = self.render(frame.pose)
         mask = densify_mask(out, frame.depth, self.cfg)
-        new = backproject(frame.rgb, frame.depth, self.intr, frame.pose, mask, opacity=self.cfg.new_opacity)
-        k = int(np.asarray(mask).sum())
+        new = backproject(frame.rgb, frame.depth, self.intr, frame.pose, mask, opacity=self.cfg.new_opacity,
+                          stride=self.cfg.densify_stride)
+        k = int(np.asarray(new.active).sum())
         if k == 0:
             return 0
         old_cap = self.gaussians.capacity
@@ -215,7 +260,7 @@ class OnlineMapper:
         new_cap = self.gaussians.capacity
         now_active = np.asarray(self.gaussians.active) > 0.5
         padded_free = np.concatenate([was_free, np.ones(new_cap - old_cap, bool)])
-        fresh = np.flatnonzero(now_active & padded_free)
+        fresh = now_active & padded_free
         self.opt_state = _pad_state(self.opt_state, old_cap, new_cap, fresh)
         self.render(frame.pose)  # sizes the pair buffer for the grown map at this view
         return k

@@ -177,9 +177,13 @@ class Gaussians:
         g = self.grow_to_fit(int(np.asarray(self.num_active())) + k)
         free = np.flatnonzero(~(np.asarray(g.active) > 0.5))
         slots = free[:k]
-        return jax.tree_util.tree_map(
-            lambda a, b: a.at[slots].set(b[new_active]), g, other
-        )
+        # On the host: an index update of a new length each call would recompile on device.
+        out = {}
+        for f in dataclasses.fields(Gaussians):
+            arr = np.array(getattr(g, f.name))
+            arr[slots] = np.asarray(getattr(other, f.name))[new_active]
+            out[f.name] = jnp.asarray(arr)
+        return Gaussians(**out)
 
 
 class Intrinsics(NamedTuple):

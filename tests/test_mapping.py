@@ -73,3 +73,16 @@ def test_mismatched_shapes_fail_clearly(frame):
         m.add_frame(rgb[:10], depth, pose)
     with pytest.raises(ValueError, match="depth has shape"):
         m.add_frame(rgb, depth[:, :10], pose)
+
+
+def test_fast_ssim_equals_dm_pix():
+    import dm_pix
+    import jax
+
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.uniform(0, 1, (30, 41, 3)), jnp.float32)
+    b = jnp.clip(a + 0.2 * jnp.asarray(rng.normal(size=a.shape), jnp.float32), 0, 1)
+    assert float(mapping.ssim(a, b)) == pytest.approx(float(dm_pix.ssim(a, b)), abs=1e-5)
+    ga = jax.grad(lambda x: mapping.ssim(x, b))(a)
+    gb = jax.grad(lambda x: dm_pix.ssim(x, b))(a)
+    np.testing.assert_allclose(ga, gb, atol=1e-6)
