@@ -55,3 +55,49 @@ def render_dense(means, colors, log_radii, logit_opacities, active, intr, R, t, 
         sil += w
         T = np.where(use, test_T, T)
     return color, depth, sil
+
+
+def render_dense_jax(params, order, intr, R, t):
+    """The dense definition in plain JAX (every Gaussian at every pixel, in the given order).
+
+    Differentiable by plain autodiff in both modes (jacfwd works): the brute-force oracle for
+    Jacobians.  ``params`` = dict(means, colors, log_radii, logit_opacities); ``order`` lists the
+    Gaussians in front of the camera, nearest first (the order is piecewise constant, so it is
+    taken from the primal values).  Returns (H, W, 4): colour and depth.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    means, colors = params["means"], params["colors"]
+    radii, alphas = jnp.exp(params["log_radii"]), jax.nn.sigmoid(params["logit_opacities"])
+    p_cam = (means - t) @ R
+    d = p_cam[:, 2]
+    H, W = intr.height, intr.width
+    jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    pix = jnp.asarray(np.stack([jj, ii], -1).reshape(-1, 2), jnp.float32)
+    T = jnp.ones(H * W)
+    C = jnp.zeros((H * W, 3))
+    D = jnp.zeros(H * W)
+    done = jnp.zeros(H * W, bool)
+    for k in order:
+        u = intr.fx * p_cam[k, 0] / d[k] + intr.cx
+        v = intr.fy * p_cam[k, 1] / d[k] + intr.cy
+        rx, ry = intr.fx * radii[k] / d[k], intr.fy * radii[k] / d[k]
+        q = 0.5 * (((pix[:, 0] - u) / rx) ** 2 + ((pix[:, 1] - v) / ry) ** 2)
+        a = jnp.minimum(0.99, alphas[k] * jnp.exp(-q))
+        use = (a >= 1.0 / 255.0) & ~done
+        test_T = T * (1.0 - a)
+        stop = use & (test_T < 1e-4)
+        done = done | stop
+        use = use & ~stop
+        w = jnp.where(use, a * T, 0.0)
+        C = C + w[:, None] * colors[k]
+        D = D + w * d[k]
+        T = jnp.where(use, test_T, T)
+    return jnp.concatenate([C, D[:, None]], -1).reshape(H, W, 4)
+
+
+def depth_order(means, R, t, near=0.01):
+    d = (np.asarray(means, np.float64) - np.asarray(t)) @ np.asarray(R)
+    d = d[:, 2]
+    return [int(k) for k in np.argsort(d, kind="stable") if d[k] > near]

@@ -1,0 +1,328 @@
+"""Information gain (paper Sec. IV-A): the cheap heuristic and the exact metrics it stands for.
+
+* Uncertainty bookkeeping: u = |mu_after - mu_before| of each Gaussian over a mapping round;
+  a Gaussian that did not move keeps its last nonzero value (the paper's bookkeeping).  A new
+  Gaussian that has not moved yet starts at the mean u of the Gaussians that moved this round
+  (the paper is silent; new Gaussians sit where the map is least known, so they start neither
+  certain nor maximal).  Variants: ``l2`` (default), ``sq`` (squared, the derivation of eq. 9).
+* Classes H / L / O: u > mean + 0.5 std, u < mean - 0.5 std, the rest, where mean and std are
+  taken over the active Gaussians outside the ground band (which are left out of planning).
+* ``view_utility``: xi(x) = |H and visible| - lambda_xi |L and visible| (eq. 10), or the
+  ``sum`` of u over visible Gaussians (RT-GuIDE-sum); written for one pose, vmapped.
+* ``jacobian_sq_norms``: diag(J^T J) exactly, J the Jacobian of the rendered colour and depth
+  (4 channels per pixel) with respect to all 8 parameters of every Gaussian.  Each pixel
+  depends only on its tile's Gaussians, so a replay of the blend accumulates, per Gaussian,
+  the 5x5 second moment of d a / d(2-D parameters) over its pixels, which the per-Gaussian
+  projection Jacobian then maps to the 8 parameters: exact, in one pass, no per-pixel VJPs.
+* ``exact_trace`` = Tr(J Var J^T) = sum(Var * diag(J^T J)) for diagonal Var (eq. 9);
+  ``hutchinson_trace`` estimates it with VJPs of random output-space probes;
+  ``fisher_score`` is FisherRF's sum(diag(J^T J)_candidate / (H_train + lambda)).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rtguide_jax.render._api import _check_inputs, default_max_pairs
+from rtguide_jax.render._binning import bin_gaussians
+from rtguide_jax.render._composite import _blend_step, _chunk_alpha, _gather_chunk, _loop, composite, tile_pixels
+from rtguide_jax.render._project import ALPHA_MAX, project
+from rtguide_jax.types import Gaussians, Intrinsics, Pose
+
+HIGH, OTHER, LOW, EXCLUDED = 2, 1, 0, -1
+
+
+# ------------------------------------------------------------ bookkeeping
+
+class Uncertainty(NamedTuple):
+    value: jax.Array  # (N,) float32 u per slot (0 for free slots)
+    seen: jax.Array  # (N,) bool: the slot's Gaussian has been through a mapping round
+
+
+def init_uncertainty(capacity: int) -> Uncertainty:
+    return Uncertainty(jnp.zeros((capacity,), jnp.float32), jnp.zeros((capacity,), bool))
+
+
+def update_uncertainty(state: Uncertainty, means_before, means_after, active, *, kind: str = "l2",
+                       eps: float = 1e-9) -> Uncertainty:
+    """One mapping round's bookkeeping.  Grows with the map's capacity (padding free slots).
+
+    Args:
+      state: previous Uncertainty (any capacity <= the map's).
+      means_before, means_after: (N, 3) means around the round (new Gaussians included in both).
+      active: (N,) mask of Gaussians alive after the round (pruned slots reset).
+      kind: "l2" for |d mu|, "sq" for |d mu|^2.
+    """
+    if kind not in ("l2", "sq"):
+        raise ValueError(f"unknown uncertainty kind {kind!r}; use 'l2' or 'sq'")
+    means_before = jnp.asarray(means_before, jnp.float32)
+    means_after = jnp.asarray(means_after, jnp.float32)
+    n = means_after.shape[0]
+    chex.assert_shape([means_before, means_after], (n, 3))
+    active = jnp.asarray(active) > 0.5 if jnp.asarray(active).dtype != bool else jnp.asarray(active)
+    value, seen = state
+    if value.shape[0] < n:
+        pad = n - value.shape[0]
+        value = jnp.concatenate([value, jnp.zeros((pad,), value.dtype)])
+        seen = jnp.concatenate([seen, jnp.zeros((pad,), bool)])
+    sq = jnp.sum((means_after - means_before) ** 2, axis=-1)
+    disp = sq if kind == "sq" else jnp.sqrt(sq)
+    moved = active & (disp > eps)
+    value = jnp.where(moved, disp, value)
+    n_moved = jnp.sum(moved)
+    fresh_value = jnp.where(n_moved > 0, jnp.sum(jnp.where(moved, disp, 0.0)) / jnp.maximum(n_moved, 1), 0.0)
+    fresh = active & ~seen & ~moved
+    value = jnp.where(fresh, fresh_value, value)
+    value = jnp.where(active, value, 0.0)
+    return Uncertainty(value, active)
+
+
+def planning_mask(g: Gaussians, *, ground_band: float = 0.1) -> jax.Array:
+    """(N,) bool: active Gaussians above the ground band (z > ground_band) used for planning."""
+    return g.valid_mask() & (g.means[:, 2] > ground_band)
+
+
+def classify(u, mask) -> jax.Array:
+    """(N,) int: HIGH / OTHER / LOW by mean +- 0.5 std over ``mask``; EXCLUDED outside it."""
+    u = jnp.asarray(u, jnp.float32)
+    m = jnp.asarray(mask, bool)
+    count = jnp.maximum(jnp.sum(m), 1)
+    mean = jnp.sum(jnp.where(m, u, 0.0)) / count
+    std = jnp.sqrt(jnp.sum(jnp.where(m, (u - mean) ** 2, 0.0)) / count)
+    cls = jnp.where(u > mean + 0.5 * std, HIGH, jnp.where(u < mean - 0.5 * std, LOW, OTHER))
+    return jnp.where(m, cls, EXCLUDED).astype(jnp.int32)
+
+
+# ---------------------------------------------------------------- utility
+
+def visible(g: Gaussians, intr: Intrinsics, pose: Pose, *, max_range: float = 5.0, near: float = 0.01,
+            depth_image=None, depth_tolerance: float = 0.1):
+    """(N,) bool v(x, g) for one pose: in front, within range, its projection inside the image.
+
+    "Inside the image" is the renderer's footprint (where a >= 1/255) touching the image, so
+    every Gaussian with a nonzero Jacobian column at the pose counts as visible.  With
+    ``depth_image`` (H, W) (e.g. rendered depth / silhouette at the pose) a Gaussian whose
+    centre projects into the image must also lie no farther than that depth + tolerance there.
+    """
+    proj = project(g, intr, pose, near=near)
+    u, v = proj.means2d[:, 0], proj.means2d[:, 1]
+    ex = proj.footprint * proj.radii2d[:, 0]
+    ey = proj.footprint * proj.radii2d[:, 1]
+    d = proj.depths
+    vis = proj.visible & (d <= max_range)
+    vis = vis & (u + ex >= 0.5) & (u - ex <= intr.width - 0.5) & (v + ey >= 0.5) & (v - ey <= intr.height - 0.5)
+    if depth_image is not None:
+        on = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+        j = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, intr.width - 1)
+        i = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, intr.height - 1)
+        ref = depth_image[i, j]
+        vis = vis & (~on | (ref <= 0) | (d <= ref + depth_tolerance))
+    return vis
+
+
+def _utility_one(pose: Pose, g, cls, u, intr, lambda_xi, mode, max_range):
+    vis = visible(g, intr, pose, max_range=max_range)
+    if mode == "sum":
+        return jnp.sum(jnp.where(vis & (cls != EXCLUDED), u, 0.0))
+    high = jnp.sum((vis & (cls == HIGH)).astype(jnp.float32))
+    low = jnp.sum((vis & (cls == LOW)).astype(jnp.float32))
+    return high - lambda_xi * low
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "ground_band"))
+def _view_utility(g, uncertainty, intr, poses, lambda_xi, mode, max_range, ground_band):
+    mask = planning_mask(g, ground_band=ground_band)
+    cls = classify(uncertainty, mask)
+    fn = lambda R, t: _utility_one(Pose(R, t), g, cls, uncertainty, intr, lambda_xi, mode, max_range)  # noqa: E731
+    return jax.vmap(fn)(poses.R, poses.t)
+
+
+def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, lambda_xi: float = 1.0,
+                 mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1) -> jax.Array:
+    """(P,) heuristic utility xi of P candidate poses (paper eq. 10), one vmapped call.
+
+    Args:
+      g: the map.  uncertainty: (N,) u per slot (``Uncertainty.value``).
+      poses: R (P, 3, 3), t (P, 3) (a single pose is promoted to P = 1).
+      mode: "count" (eq. 10) or "sum" (RT-GuIDE-sum: sum of u over visible Gaussians).
+    """
+    if mode not in ("count", "sum"):
+        raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
+    uncertainty = jnp.asarray(uncertainty, jnp.float32)
+    chex.assert_shape(uncertainty, (g.capacity,))
+    if poses.R.ndim == 2:
+        poses = Pose(poses.R[None], poses.t[None])
+    chex.assert_rank(poses.R, 3)
+    return _view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range), float(ground_band))
+
+
+# ---------------------------------------------------------- exact metrics
+
+def _project_one(theta, intr, pose, near):
+    """8 parameters of one Gaussian -> (u, v, rx, ry, alpha, depth): the 2-D quantities."""
+    mean, log_r, logit = theta[:3], theta[3], theta[4]
+    p = pose.to_camera(mean)
+    d = jnp.where(p[2] > near, p[2], 1.0)
+    r = jnp.exp(log_r)
+    return jnp.stack([intr.fx * p[0] / d + intr.cx, intr.fy * p[1] / d + intr.cy,
+                      intr.fx * r / d, intr.fy * r / d, jax.nn.sigmoid(logit), p[2]])
+
+
+def _moments(params, ids, n_steps, pixels, chunk, outputs, width, height):
+    """Per-Gaussian second moments over the image's pixels: M (N,5,5), b (N,5), c (N,)."""
+    n = params[2].shape[0]
+    # Partial tiles hang over the image's edge: their outside pixels are no measurement.
+    inside = ((pixels[..., 0] < width) & (pixels[..., 1] < height)).astype(jnp.float32)[:, None, :]  # (T, 1, P)
+    num_tiles, num_pix = pixels.shape[:2]
+    col, dep = outputs  # (T, P, 3), (T, P)
+    final = jnp.concatenate([col, dep[..., None]], -1)  # (T, P, 4)
+
+    def body(state):
+        step, T, done, pre, acc = state
+        cid, ok, m2, r2, alpha, color, depth = _gather_chunk(ids, step * chunk, chunk, params)
+        a, gauss, raw, zu, zv = _chunk_alpha(pixels, ok, m2, r2, alpha)
+        value = jnp.concatenate([color, depth[..., None]], -1)  # (T, C, 4)
+        ws, dydas = [], []
+        for c in range(chunk):
+            a_c = a[:, c]
+            T_before = T
+            w, use, T, done = _blend_step(a_c, T, done)
+            pre = pre + w[..., None] * value[:, c, None, :]
+            live = (use & (raw[:, c] < ALPHA_MAX))[..., None]
+            dyda = jnp.where(live, T_before[..., None] * value[:, c, None, :] - (final - pre) / (1.0 - a_c[..., None]), 0.0)
+            ws.append(w)
+            dydas.append(dyda)
+        w = jnp.stack(ws, 1) * inside  # (T, C, P)
+        dyda = jnp.stack(dydas, 1) * inside[..., None]  # (T, C, P, 4)
+        inv = 1.0 / r2  # (T, C, 2)
+        q = jnp.stack([a * zu * inv[..., 0:1], a * zv * inv[..., 1:2], a * zu * zu * inv[..., 0:1],
+                       a * zv * zv * inv[..., 1:2], gauss], -1)  # d a / d(u, v, rx, ry, alpha), (T, C, P, 5)
+        s2 = jnp.sum(dyda * dyda, -1)
+        M = jnp.einsum("tcp,tcpi,tcpj->tcij", s2, q, q)
+        b = jnp.einsum("tcp,tcpi->tci", dyda[..., 3] * w, q)
+        cw = jnp.sum(w * w, -1)
+        target = jnp.where(ok, cid, n).reshape(-1)
+        acc = tuple(x.at[target].add(y.reshape((-1,) + y.shape[2:]), mode="drop") for x, y in zip(acc, (M, b, cw)))
+        return step + 1, T, done, pre, acc
+
+    init = (jnp.int32(0), jnp.ones((num_tiles, num_pix)), jnp.zeros((num_tiles, num_pix), bool),
+            jnp.zeros((num_tiles, num_pix, 4)), (jnp.zeros((n, 5, 5)), jnp.zeros((n, 5)), jnp.zeros((n,))))
+    *_, acc = _loop(n_steps, 2, body, init)
+    return acc
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near"))
+def _sq_norms(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
+    proj = project(g, intr, pose, near=near)
+    tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity,
+                          max_pairs=max_pairs)
+    n_steps = (jnp.minimum(jnp.max(tiles.counts), tile_capacity) + chunk - 1) // chunk
+    pixels = tile_pixels(intr.width, intr.height, tile_size)
+    params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
+    col, dep, _ = composite(*params, tiles.ids, n_steps, chunk, pixels)
+    M, b, c = _moments(params, tiles.ids, n_steps, pixels, chunk, (col, dep), intr.width, intr.height)
+    valid = g.valid_mask()
+    theta = jnp.concatenate([jnp.where(valid[:, None], g.means, 0.0), jnp.where(valid, g.log_radii, 0.0)[:, None],
+                             jnp.where(valid, g.logit_opacities, 0.0)[:, None]], -1)  # (N, 5): colour enters linearly
+    P = jax.vmap(jax.jacfwd(lambda th: _project_one(th, intr, pose, near)))(theta)  # (N, 6, 5)
+    Pa, Pd = P[:, :5, :], P[:, 5, :]  # 2-D quantities a depends on; depth
+    geo = jnp.einsum("nsm,nst,ntm->nm", Pa, M, Pa) + 2.0 * Pd * jnp.einsum("ns,nsm->nm", b, Pa) + c[:, None] * Pd**2
+    geo = jnp.where(proj.visible[:, None], geo, 0.0)
+    colour = jnp.where(proj.visible, c, 0.0)
+    return Gaussians(means=geo[:, :3], colors=jnp.repeat(colour[:, None], 3, 1), log_radii=geo[:, 3],
+                     logit_opacities=geo[:, 4], active=jnp.zeros_like(g.active)), tiles.candidates_unexamined
+
+
+def jacobian_sq_norms(g: Gaussians, intr: Intrinsics, pose: Pose, *, tile_size: int = 8, tile_capacity: int = 1024,
+                      max_pairs: int | None = None, chunk: int = 16, near: float = 0.01) -> Gaussians:
+    """diag(J^T J): for every parameter, the sum over pixels and over (r, g, b, depth) of (dy/dtheta)^2.
+
+    Returns a Gaussians-shaped pytree (``active`` is zero).  Exact, up to float32 rounding, wherever
+    no tile list overflows (as the renderer).
+    """
+    _check_inputs(g, intr, pose)
+    tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
+    ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
+    budget = int(max_pairs) if max_pairs is not None else default_max_pairs(g.capacity, ntiles, tile_capacity)
+    while True:
+        out, missing = _sq_norms(g, intr, pose, tile_size=int(tile_size), tile_capacity=tile_capacity,
+                                 max_pairs=budget, chunk=int(chunk), near=float(near))
+        if max_pairs is not None or isinstance(missing, jax.core.Tracer) or int(missing) == 0:
+            return out
+        budget = 1 << (budget + int(missing) - 1).bit_length()
+
+
+def _tree_dot(a: Gaussians, b: Gaussians):
+    fields = ("means", "colors", "log_radii", "logit_opacities")
+    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in fields)
+
+
+def exact_trace(g: Gaussians, var: Gaussians, intr: Intrinsics, pose: Pose, **kwargs) -> jax.Array:
+    """Tr(J Var J^T) at ``pose`` (paper eq. 9), Var diagonal, given as a Gaussians-shaped pytree."""
+    return _tree_dot(var, jacobian_sq_norms(g, intr, pose, **kwargs))
+
+
+def variance_from_uncertainty(g: Gaussians, u) -> Gaussians:
+    """Var[G] of the paper's heuristic: u on the three mean coordinates, 0 elsewhere."""
+    u = jnp.asarray(u, jnp.float32)
+    z = jnp.zeros_like(u)
+    return Gaussians(means=jnp.repeat(u[:, None], 3, 1), colors=jnp.zeros_like(g.colors), log_radii=z,
+                     logit_opacities=z, active=z)
+
+
+def fisher_score(g: Gaussians, h_train: Gaussians, intr: Intrinsics, pose: Pose, *, lam: float = 1e-6, **kwargs):
+    """FisherRF's acquisition: sum(diag(J^T J) at the candidate / (H_train + lambda))."""
+    h = jacobian_sq_norms(g, intr, pose, **kwargs)
+    fields = ("means", "colors", "log_radii", "logit_opacities")
+    mask = g.valid_mask()
+    total = 0.0
+    for f in fields:
+        ratio = getattr(h, f) / (getattr(h_train, f) + lam)
+        m = mask.reshape((-1,) + (1,) * (ratio.ndim - 1))
+        total = total + jnp.sum(jnp.where(m, ratio, 0.0))
+    return total
+
+
+def add_views(h_train: Gaussians | None, g: Gaussians, intr: Intrinsics, poses, **kwargs) -> Gaussians:
+    """Accumulates diag(J^T J) of training views into H_train (FisherRF's Hessian)."""
+    for i in range(poses.R.shape[0] if poses.R.ndim == 3 else 1):
+        pose = Pose(poses.R[i], poses.t[i]) if poses.R.ndim == 3 else poses
+        h = jacobian_sq_norms(g, intr, pose, **kwargs)
+        h_train = h if h_train is None else jax.tree_util.tree_map(jnp.add, h_train, h)
+    return h_train
+
+
+def hutchinson_trace(key, g: Gaussians, var: Gaussians, intr: Intrinsics, pose: Pose, *, samples: int = 16,
+                     **render_kwargs):
+    """Hutchinson estimate of Tr(J Var J^T): mean over Rademacher z in output space of |Var^1/2 J^T z|^2.
+
+    Returns (estimate, standard error).  One VJP per sample, so it scales to large images.
+    """
+    from rtguide_jax.render import render
+
+    def outputs(g):
+        o = render(g, intr, pose, **render_kwargs)
+        return jnp.concatenate([o.color, o.depth[..., None]], -1)
+
+    y, vjp = jax.vjp(outputs, g)
+    zs = jax.random.rademacher(key, (samples,) + y.shape, dtype=jnp.float32)
+
+    def one(z):
+        (jt,) = vjp(z)
+        return _tree_dot(jax.tree_util.tree_map(lambda a, b: a * b * b, var, jt), jax.tree_util.tree_map(jnp.ones_like, var))
+
+    vals = jax.lax.map(one, zs)
+    return jnp.mean(vals), jnp.std(vals) / np.sqrt(samples)
+
+
+__all__ = [
+    "Uncertainty", "init_uncertainty", "update_uncertainty", "planning_mask", "classify", "visible",
+    "view_utility", "jacobian_sq_norms", "exact_trace", "variance_from_uncertainty", "fisher_score",
+    "add_views", "hutchinson_trace", "HIGH", "OTHER", "LOW", "EXCLUDED",
+]

@@ -1,0 +1,144 @@
+"""Information metrics against brute force: jacfwd of a dense renderer, NumPy loops."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rtguide_jax as rg
+from rtguide_jax import info
+from reference import depth_order, render_dense_jax
+
+FIELDS = ("means", "colors", "log_radii", "logit_opacities")
+
+
+def tiny_map(seed=0, n=7):
+    rng = np.random.default_rng(seed)
+    means = rng.uniform([-0.8, -0.6, 1.0], [0.8, 0.6, 3.0], (n, 3))
+    return rg.Gaussians.create(means, rng.uniform(0.08, 0.3, n), rng.uniform(0, 1, (n, 3)), rng.uniform(0.3, 0.95, n))
+
+
+def brute_sq_norms(g, intr, pose):
+    params = {f: getattr(g, f) for f in FIELDS}
+    order = depth_order(g.means, pose.R, pose.t)
+    jac = jax.jacfwd(lambda p: render_dense_jax(p, order, intr, pose.R, pose.t))(params)
+    return {f: np.sum(np.asarray(jac[f]) ** 2, axis=(0, 1, 2)) for f in FIELDS}
+
+
+INTR = rg.Intrinsics(20.0, 22.0, 12.3, 9.1, 24, 18)
+IDENT = rg.Pose(np.eye(3), np.zeros(3))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_jacobian_sq_norms_equal_brute_force(seed):
+    g = tiny_map(seed)
+    exact = info.jacobian_sq_norms(g, INTR, IDENT)
+    brute = brute_sq_norms(g, INTR, IDENT)
+    for f in FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(exact, f)), brute[f], rtol=1e-4, atol=1e-6 * brute[f].max(), err_msg=f)
+    assert brute["means"].max() > 0
+
+
+def test_exact_trace_and_fisher_equal_brute_force():
+    g = tiny_map(3)
+    rng = np.random.default_rng(0)
+    var = rg.Gaussians(**{f: jnp.asarray(rng.uniform(0, 1, np.shape(getattr(g, f))), jnp.float32) for f in FIELDS},
+                       active=jnp.zeros(7))
+    brute = brute_sq_norms(g, INTR, IDENT)
+    expected = sum(np.sum(np.asarray(getattr(var, f)) * brute[f]) for f in FIELDS)
+    assert float(info.exact_trace(g, var, INTR, IDENT)) == pytest.approx(expected, rel=1e-4)
+    # FisherRF: H_train from two other views.
+    views = [rg.look_at([0.3, 0.1, -0.5], [0.0, 0.0, 2.0]), rg.look_at([-0.4, 0.2, -0.2], [0.1, 0.0, 2.0])]
+    h_train = None
+    for p in views:
+        h_train = info.add_views(h_train, g, INTR, p)
+    train = {f: sum(brute_sq_norms(g, INTR, p)[f] for p in views) for f in FIELDS}
+    expected = sum(np.sum(brute[f] / (train[f] + 1e-6)) for f in FIELDS)
+    assert float(info.fisher_score(g, h_train, INTR, IDENT)) == pytest.approx(expected, rel=1e-3)
+
+
+def test_hutchinson_is_unbiased_and_converges():
+    g = tiny_map(4)
+    var = info.variance_from_uncertainty(g, jnp.linspace(0.1, 1.0, 7))
+    exact = float(info.exact_trace(g, var, INTR, IDENT))
+    errs = []
+    for s, key in zip([8, 128, 2048], jax.random.split(jax.random.PRNGKey(0), 3)):
+        est, se = info.hutchinson_trace(key, g, var, INTR, IDENT, samples=s)
+        assert abs(float(est) - exact) <= 3 * float(se) + 1e-6
+        errs.append(float(se))
+    assert errs[0] > errs[1] > errs[2]
+
+
+def test_nonzero_jacobian_columns_are_visible():
+    g = tiny_map(5, n=30)
+    g = dataclasses.replace(g, means=g.means * jnp.array([3.0, 3.0, 1.0]))  # some off screen
+    sq = info.jacobian_sq_norms(g, INTR, IDENT)
+    col = np.sum(np.asarray(sq.means), 1) + np.asarray(sq.logit_opacities)
+    vis = np.asarray(info.visible(g, INTR, IDENT))
+    assert np.all(vis[col > 0]) and (col > 0).sum() > 3 and (~vis).sum() > 3
+
+
+def test_view_utility_equals_numpy_loop():
+    rng = np.random.default_rng(0)
+    n = 400
+    means = rng.uniform([-4, -4, 0], [4, 4, 2.5], (n, 3))
+    g = rg.Gaussians.create(means, np.full(n, 0.05), np.zeros((n, 3)), np.full(n, 0.5))
+    u = jnp.asarray(rng.exponential(1.0, n), jnp.float32)
+    intr = rg.Intrinsics.from_fov(40, 30, 90)
+    xs, ys, th = rng.uniform(-2, 2, 25), rng.uniform(-2, 2, 25), rng.uniform(-np.pi, np.pi, 25)
+    poses = rg.camera_pose(xs, ys, th, 0.5)
+    got = np.asarray(info.view_utility(g, u, intr, poses))
+    got_sum = np.asarray(info.view_utility(g, u, intr, poses, mode="sum"))
+    un = np.asarray(u)
+    keep = means[:, 2] > 0.1
+    m, s = un[keep].mean(), un[keep].std()
+    for p in range(25):
+        R, t = np.asarray(poses.R[p]), np.asarray(poses.t[p])
+        high = low = 0
+        total = 0.0
+        for k in range(n):
+            if not keep[k]:
+                continue
+            pc = R.T @ (means[k] - t)
+            if pc[2] <= 0.01 or pc[2] > 5.0:
+                continue
+            uu, vv = intr.fx * pc[0] / pc[2] + intr.cx, intr.fy * pc[1] / pc[2] + intr.cy
+            # Footprint (a >= 1/255) touching the pixel centres of the image.
+            e = np.sqrt(2 * np.log(255 * 0.5)) * 0.05 / pc[2]
+            ex, ey = e * intr.fx, e * intr.fy
+            if not (uu + ex >= 0.5 and uu - ex <= intr.width - 0.5 and vv + ey >= 0.5 and vv - ey <= intr.height - 0.5):
+                continue
+            high += un[k] > m + 0.5 * s
+            low += un[k] < m - 0.5 * s
+            total += un[k]
+        assert got[p] == pytest.approx(high - low, abs=1e-3)
+        assert got_sum[p] == pytest.approx(total, rel=1e-4, abs=1e-4)
+
+
+def test_classes_follow_their_definition():
+    u = jnp.array([0.0, 1.0, 2.0, 3.0, 4.0, 100.0])
+    mask = jnp.array([True, True, True, True, True, False])
+    cls = np.asarray(info.classify(u, mask))
+    # mean 2, std sqrt(2) over the first five: H above 2.707, L below 1.293.
+    np.testing.assert_array_equal(cls, [info.LOW, info.LOW, info.OTHER, info.HIGH, info.HIGH, info.EXCLUDED])
+
+
+def test_uncertainty_bookkeeping():
+    st = info.init_uncertainty(4)
+    before = np.zeros((6, 3))
+    after = before.copy()
+    after[0, 0] = 0.3
+    after[1, 1] = 0.1
+    active = np.array([1, 1, 1, 0, 1, 1], np.float32)
+    st = info.update_uncertainty(st, before, after, active)  # grows to 6 slots
+    v = np.asarray(st.value)
+    assert v[0] == pytest.approx(0.3) and v[1] == pytest.approx(0.1)
+    assert v[2] == pytest.approx(0.2) and v[3] == 0.0  # new and still: mean of the movers; free: 0
+    st = info.update_uncertainty(st, after, after, active)  # nothing moves: everyone keeps its value
+    np.testing.assert_allclose(np.asarray(st.value), v, atol=1e-7)
+    sq = info.update_uncertainty(info.init_uncertainty(6), before, after, active, kind="sq")
+    assert float(sq.value[0]) == pytest.approx(0.09)
+    with pytest.raises(ValueError):
+        info.update_uncertainty(st, before, after, active, kind="cube")
