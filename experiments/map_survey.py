@@ -60,7 +60,11 @@ def evaluate(mapper, scene, intr, n_test: int, seed: int = 123):
             shots.append((np.asarray(rgb), np.asarray(out.color), np.asarray(depth), np.asarray(out.depth)))
     mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
     active = np.asarray(mapper.gaussians.active) > 0.5
-    geo = metrics.coverage(np.asarray(mapper.gaussians.means)[active], scene.surface_samples(20000, seed=0))
+    surface = sim.observable_samples(scene, 20000, seed=0, intr=intr)
+    geo = metrics.coverage(np.asarray(mapper.gaussians.means)[active], surface)
+    geo["coverage_all_surfaces"] = metrics.coverage(np.asarray(mapper.gaussians.means)[active],
+                                                    scene.surface_samples(20000, seed=0))["coverage"]
+    geo["observable_fraction"] = len(surface) / 20000
     return {**mean, **geo, "n_gaussians": int(active.sum())}, shots
 
 

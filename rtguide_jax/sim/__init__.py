@@ -19,6 +19,47 @@ SCENES = {
 DEFAULT_SCENE = "apartment0"
 
 
+def observable_samples(scene, n: int, seed: int = 0, *, intr=None, positions: int = 48, yaws: int = 8,
+                       tolerance: float = 0.03):
+    """(m <= n, 3) ground-truth surface samples that the robot's camera can see from somewhere.
+
+    Area-uniform samples (``scene.surface_samples``) are kept when at least one of
+    ``positions`` x ``yaws`` reachable views (free positions, camera height, yaws around the
+    circle) sees them: in the image, within sensor range and within ``tolerance`` of the
+    rendered depth there.  Coverage is measured against these, since a camera riding at a
+    fixed height cannot see, e.g., the tops of tall furniture or the ceiling straight above.
+    """
+    import math
+
+    import numpy as np
+
+    from rtguide_jax.types import Intrinsics, Pose, camera_pose
+
+    intr = intr or Intrinsics.from_fov(160, 120, 90.0)
+    pts = np.asarray(scene.surface_samples(n, seed=seed), np.float64)
+    rng = np.random.default_rng(seed + 1)
+    xy = scene.sample_free(positions, rng)
+    seen = np.zeros(len(pts), bool)
+    height = float(np.asarray(scene.test_poses(1, seed=seed).t)[0, 2])
+    for x, y in xy:
+        offset = rng.uniform(0, 2 * math.pi)
+        for k in range(yaws):
+            pose = camera_pose(x, y, offset + 2 * math.pi * k / yaws, height)
+            _, depth = scene.render(intr, Pose(pose.R, pose.t))
+            depth = np.asarray(depth)
+            pc = (pts - np.asarray(pose.t)) @ np.asarray(pose.R)
+            z = pc[:, 2]
+            ok = z > 0.05
+            u = np.where(ok, intr.fx * pc[:, 0] / np.where(ok, z, 1) + intr.cx, -1)
+            v = np.where(ok, intr.fy * pc[:, 1] / np.where(ok, z, 1) + intr.cy, -1)
+            ok &= (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+            i = np.clip(v.astype(int), 0, intr.height - 1)
+            j = np.clip(u.astype(int), 0, intr.width - 1)
+            d = depth[i, j]
+            seen |= ok & (d > 0) & (np.abs(d - z) < tolerance + 0.01 * z)
+    return pts[seen]
+
+
 def load_scene_file(path: str, **sensor):
     """A mesh file (any format Panda3D loads) as a Scene (extra 'mesh')."""
     from rtguide_jax.sim.mesh import MeshScene
@@ -39,4 +80,4 @@ def make_scene(name: str = DEFAULT_SCENE, **sensor):
     return ProceduralScene(make_apartment(**SCENES[name]), name=name, **sensor)
 
 
-__all__ = ["load_scene_file", "Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_scene", "SCENES", "DEFAULT_SCENE"]
+__all__ = ["observable_samples", "load_scene_file", "Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_scene", "SCENES", "DEFAULT_SCENE"]
