@@ -32,32 +32,40 @@ _NEAR_BITS = 0x3C23D70A  # float32 bits of 0.01, below which nothing is live
 _FAR = 1e6
 
 
+def radix_argsort(keys, key_bits: int):
+    """Stable argsort of non-negative int32 ``keys`` < 2**key_bits (ties by index).
+
+    An LSD radix sort whose passes are single-operand int32 sorts of packed (digit, position)
+    keys: XLA's single-operand integer sort is several times faster on CPU than sorting a key
+    with a payload, and packing keeps every pass exact and stable.
+    """
+    n = keys.shape[0]
+    if n <= 1:
+        return jnp.arange(n, dtype=jnp.int32)
+    idx_bits = int(n - 1).bit_length()
+    digit_bits = 31 - idx_bits
+    if digit_bits <= 0:
+        return jnp.argsort(keys, stable=True).astype(jnp.int32)
+    order = jnp.arange(n, dtype=jnp.int32)
+    position = jnp.arange(n, dtype=jnp.int32)
+    for shift in range(0, max(int(key_bits), 1), digit_bits):
+        digit = (keys[order] >> shift) & ((1 << digit_bits) - 1)
+        packed = jnp.sort((digit << idx_bits) | position)
+        order = order[packed & ((1 << idx_bits) - 1)]
+    return order
+
+
 def depth_argsort(depths, live):
     """Exact argsort of ``depths`` over ``live`` slots, ties by index, culled last.
 
-    An LSD radix sort whose passes are single-operand int32 sorts of packed
-    (digit, position) keys: the float32 bit pattern of a positive depth is
-    monotone in the depth, so sorting bits is sorting depths, with no rounding.
+    The float32 bit pattern of a positive depth is monotone in the depth, so sorting bits
+    (offset by the near plane's) is sorting depths, with no rounding.
     """
-    n = depths.shape[0]
-    if n <= 1:
-        return jnp.arange(n, dtype=jnp.int32)
     d = jnp.clip(depths, 0.01, _FAR)
     bits = jax.lax.bitcast_convert_type(d.astype(jnp.float32), jnp.int32) - _NEAR_BITS
     far_key = int(np.asarray(np.float32(_FAR)).view(np.int32)) - _NEAR_BITS + 1
     key = jnp.where(live, jnp.maximum(bits, 0), far_key)
-    key_bits = int(far_key).bit_length()
-    idx_bits = int(n - 1).bit_length()
-    digit_bits = 31 - idx_bits
-    if digit_bits <= 0:
-        return jnp.argsort(key, stable=True).astype(jnp.int32)
-    order = jnp.arange(n, dtype=jnp.int32)
-    position = jnp.arange(n, dtype=jnp.int32)
-    for shift in range(0, key_bits, digit_bits):
-        digit = (key[order] >> shift) & ((1 << digit_bits) - 1)
-        packed = jnp.sort((digit << idx_bits) | position)
-        order = order[packed & ((1 << idx_bits) - 1)]
-    return order
+    return radix_argsort(key, int(far_key).bit_length())
 
 
 def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:

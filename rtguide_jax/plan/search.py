@@ -1,0 +1,203 @@
+"""Motion-primitive A* (paper Sec. IV-B, low level) and information maximisation (eq. 11).
+
+Cost of a trajectory: lambda_t tau + integral of u^T u; heuristic lambda_t |p_goal - p| / v_max
+(the paper's minimum-time heuristic, scaled by lambda_t so it stays admissible for any
+lambda_t).  Each expansion collision-checks all children of the node in one batched call.  The
+first ``n_traj`` goal-reaching trajectories are kept; the one with the largest sum of xi over its
+segment end states (all candidates' states scored in one ``view_utility`` call) is chosen.  A
+time or expansion limit returns the best partial answer; no path is a status, not an exception.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import math
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rtguide_jax.plan import primitives
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    n_v: int = 3
+    v_max: float = 0.6
+    n_omega: int = 5
+    omega_max: float = 0.9
+    dt: float = 1.0
+    samples_per_primitive: int = 8
+    time_weight: float = 1.0  # lambda_t
+    goal_radius: float = 0.4
+    horizon: float = 5.0  # R_H
+    n_traj: int = 3
+    max_expansions: int = 3000
+    time_limit: float = 2.0  # seconds of wall time
+    robot_radius: float = 0.25
+    radius_scale: float = 3.0  # lambda_g
+    check_heights: tuple = (0.3,)
+    resolution: tuple | None = (0.1, 2 * math.pi / 32)  # closed-set cells (x/y metres, yaw); None: no closed set
+
+
+class Trajectory(NamedTuple):
+    controls: np.ndarray  # (L, 2)
+    states: np.ndarray  # (L + 1, 3) segment end states, start first
+    cost: float
+
+
+class PlanResult(NamedTuple):
+    status: str  # "ok", "timeout", "no_path", "start_in_collision"
+    chosen: Trajectory | None
+    candidates: list  # [Trajectory]
+    utilities: np.ndarray  # (len(candidates),) sum of xi
+    expansions: int
+    time_s: float
+    checked_points: int
+
+
+@jax.jit
+def _expand(state, controls, duration, like):
+    return primitives.expand(state, controls, duration, like.shape[0])
+
+
+def _children(state, controls, cfg: PlannerConfig):
+    """End states (K, 3) and sampled states (K, S, 3) of all children, one compiled call."""
+    like = jnp.zeros((cfg.samples_per_primitive,))
+    ends, samples = _expand(jnp.asarray(state, jnp.float32), jnp.asarray(controls), jnp.float32(cfg.dt), like)
+    return np.asarray(ends), np.asarray(samples)
+
+
+def sample_points(samples, heights):
+    """(K, S, 3) states -> (K * S * len(heights), 3) collision-check points."""
+    k, s = samples.shape[:2]
+    xy = np.repeat(samples[:, :, None, :2], len(heights), axis=2)
+    z = np.broadcast_to(np.asarray(heights, np.float32)[None, None, :, None], (k, s, len(heights), 1))
+    return np.concatenate([xy, z], -1).reshape(-1, 3)
+
+
+def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig()):
+    """A* over the primitive tree.  ``collides(points (M, 3)) -> (M,) bool``.
+
+    Returns (status, list of goal trajectories (best first), best partial trajectory, expansions,
+    checked points).
+    """
+    controls = primitives.control_set(cfg.n_v, cfg.v_max, cfg.n_omega, cfg.omega_max)
+    costs = np.asarray(primitives.control_cost(controls, cfg.dt, cfg.time_weight))
+    goal = np.asarray(goal_xy, np.float64)[:2]
+    start = np.asarray(start, np.float64)
+    h_scale = cfg.time_weight / cfg.v_max
+
+    def h(s):
+        return h_scale * max(0.0, float(np.linalg.norm(s[:2] - goal)) - cfg.goal_radius)
+
+    def key(s):
+        if cfg.resolution is None:
+            return None
+        r, a = cfg.resolution
+        return (int(math.floor(s[0] / r)), int(math.floor(s[1] / r)), int(math.floor((s[2] % (2 * math.pi)) / a)))
+
+    start_points = sample_points(start[None, None, :], cfg.check_heights)
+    checked = len(start_points)
+    if bool(np.any(collides(start_points))):
+        return "start_in_collision", [], None, 0, checked
+    nodes = [(start, 0.0, -1, -1)]  # state, g, parent, control
+    heap = [(h(start), 0, 0)]
+    closed = set()
+    found = []
+    best_partial, best_h = 0, h(start)
+    expansions = 0
+    t0 = time.perf_counter()
+    status = "no_path"
+    tie = 1
+    while heap:
+        if expansions >= cfg.max_expansions or time.perf_counter() - t0 > cfg.time_limit:
+            status = "timeout"
+            break
+        _, _, idx = heapq.heappop(heap)
+        state, g_cost, _, _ = nodes[idx]
+        if np.linalg.norm(state[:2] - goal) <= cfg.goal_radius:
+            found.append(idx)
+            if len(found) >= cfg.n_traj:
+                status = "ok"
+                break
+            continue
+        k = key(state)
+        if k is not None:
+            if k in closed:
+                continue
+            closed.add(k)
+        expansions += 1
+        ends, samples = _children(state, controls, cfg)
+        points = sample_points(samples, cfg.check_heights)
+        checked += len(points)
+        hit = np.asarray(collides(points)).reshape(len(controls), -1).any(axis=1)
+        for c in range(len(controls)):
+            if hit[c]:
+                continue
+            child = ends[c].astype(np.float64)
+            if controls[c, 0] == 0.0 and controls[c, 1] == 0.0:
+                continue  # standing still never helps a shortest path
+            ck = key(child)
+            if ck is not None and ck in closed:
+                continue
+            g_child = g_cost + float(costs[c])
+            nodes.append((child, g_child, idx, c))
+            hc = h(child)
+            heapq.heappush(heap, (g_child + hc, tie, len(nodes) - 1))
+            tie += 1
+            if hc < best_h:
+                best_partial, best_h = len(nodes) - 1, hc
+    if found and status != "ok":
+        status = "ok" if status == "no_path" else status
+
+    def unwind(i):
+        ctrl, states = [], []
+        cost = nodes[i][1]
+        while i >= 0:
+            s, _, parent, c = nodes[i]
+            states.append(s)
+            if c >= 0:
+                ctrl.append(controls[c])
+            i = parent
+        return Trajectory(np.asarray(ctrl[::-1], np.float32).reshape(-1, 2), np.asarray(states[::-1]), float(cost))
+
+    return status, [unwind(i) for i in found], unwind(best_partial), expansions, checked
+
+
+def goal_on_path(path_xy, robot_xy, horizon: float):
+    """The furthest point of the guidance path within ``horizon`` of the robot (paper: R_H)."""
+    pts = np.asarray(path_xy, np.float64).reshape(-1, 2)
+    d = np.linalg.norm(pts - np.asarray(robot_xy)[:2], axis=1)
+    inside = np.flatnonzero(d <= horizon)
+    if len(inside) == 0:
+        # Walk along the first segment up to the horizon.
+        direction = pts[0] - np.asarray(robot_xy)[:2]
+        return np.asarray(robot_xy)[:2] + direction / max(np.linalg.norm(direction), 1e-9) * horizon
+    return pts[inside.max()]
+
+
+def plan(start, goal_xy, collides: Callable, utility: Callable | None = None,
+         cfg: PlannerConfig = PlannerConfig()) -> PlanResult:
+    """A* candidates, then the one with the largest sum of xi at its segment end states (eq. 11).
+
+    ``utility(states (P, 3)) -> (P,)`` scores robot states (x, y, theta) in one batched call.
+    """
+    t0 = time.perf_counter()
+    status, found, partial, expansions, checked = astar(start, goal_xy, collides, cfg)
+    candidates = found if found else ([partial] if partial is not None and len(partial.controls) else [])
+    utilities = np.zeros(len(candidates))
+    chosen = None
+    if candidates:
+        if utility is not None:
+            states = np.concatenate([c.states for c in candidates])
+            xi = np.asarray(utility(states))
+            splits = np.cumsum([len(c.states) for c in candidates])[:-1]
+            utilities = np.array([s.sum() for s in np.split(xi, splits)])
+        chosen = candidates[int(np.argmax(utilities))] if utility is not None else candidates[0]
+    if status == "ok" and not found:
+        status = "no_path"
+    return PlanResult(status, chosen, candidates, utilities, expansions, time.perf_counter() - t0, checked)

@@ -1,0 +1,228 @@
+"""Planner kernels against brute force, ODEs and their laws."""
+
+import itertools
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import rtguide_jax as rg
+from rtguide_jax.plan import collision, graph, primitives, regions, search
+
+
+# ---------------------------------------------------------------- primitives
+
+def rk4(state, u, t, steps=2000):
+    s = np.array(state, np.float64)
+    h = t / steps
+    f = lambda s: np.array([u[0] * math.cos(s[2]), u[0] * math.sin(s[2]), u[1]])  # noqa: E731
+    for _ in range(steps):
+        k1 = f(s); k2 = f(s + h / 2 * k1); k3 = f(s + h / 2 * k2); k4 = f(s + h * k3)
+        s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return s
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3.1, 3.1), st.floats(0, 0.6), st.floats(-0.9, 0.9), st.floats(0.1, 2.0))
+def test_unicycle_matches_ode_and_closed_form(x, y, th, v, w, t):
+    got = np.asarray(primitives.integrate(jnp.array([x, y, th]), jnp.array([v, w]), t))
+    np.testing.assert_allclose(got, rk4((x, y, th), (v, w), t, steps=400), atol=2e-4)
+    if abs(w) > 1e-2:
+        closed = [x + v / w * (math.sin(th + w * t) - math.sin(th)), y - v / w * (math.cos(th + w * t) - math.cos(th)), th + w * t]
+        np.testing.assert_allclose(got, closed, atol=2e-4)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-3.1, 3.1), st.floats(0, 0.6), st.floats(-0.9, 0.9),
+       st.floats(0.1, 1.5), st.floats(0.1, 1.5))
+def test_unicycle_laws(x, y, th, v, w, t1, t2):
+    s = jnp.array([x, y, th])
+    np.testing.assert_allclose(primitives.integrate(s, jnp.zeros(2), t1), s, atol=1e-6)  # zero control stays
+    straight = np.asarray(primitives.integrate(s, jnp.array([v, 0.0]), t1))
+    assert np.linalg.norm(straight[:2] - [x, y]) == pytest.approx(v * t1, abs=1e-4)  # length v dt
+    u = jnp.array([v, w])
+    two = primitives.integrate(primitives.integrate(s, u, t1), u, t2)  # composition
+    np.testing.assert_allclose(two, primitives.integrate(s, u, t1 + t2), atol=2e-4)
+
+
+def test_control_set_is_the_papers_grid():
+    c = primitives.control_set()
+    assert c.shape == (15, 2)
+    np.testing.assert_allclose(sorted(set(np.round(c[:, 0], 6))), [0.0, 0.3, 0.6])
+    np.testing.assert_allclose(sorted(set(np.round(c[:, 1], 6))), [-0.9, -0.45, 0.0, 0.45, 0.9])
+
+
+# ----------------------------------------------------------------- collision
+
+def random_map(seed, n):
+    rng = np.random.default_rng(seed)
+    means = rng.uniform([0, 0, 0], [4, 4, 2], (n, 3))
+    means[: n // 5, 2] = rng.uniform(0, 0.1, n // 5)  # some on the ground plane
+    return rg.Gaussians.create(means, rng.uniform(0.005, 0.15, n), np.zeros((n, 3)), np.full(n, 0.5))
+
+
+def brute_counts(points, g, robot_radius, scale, band):
+    m = np.asarray(g.means)
+    r = np.asarray(g.radii)
+    keep = (np.asarray(g.active) > 0.5) & (m[:, 2] > band)
+    d = np.linalg.norm(points[:, None, :] - m[None], axis=-1)
+    return np.sum((d < robot_radius + scale * r) & keep, axis=1)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), n=st.sampled_from([1, 50, 400]), rr=st.floats(0.05, 0.4), tol=st.integers(0, 3))
+def test_dense_and_culled_collision_equal_brute_force(seed, n, rr, tol):
+    g = random_map(seed, n)
+    rng = np.random.default_rng(seed + 1)
+    pts = rng.uniform([-0.5, -0.5, 0], [4.5, 4.5, 2.0], (64, 3)).astype(np.float32)
+    expected = brute_counts(pts, g, rr, 3.0, 0.1) > tol
+    dense = np.asarray(collision.check(pts, g, rr, 3.0, tolerance=tol))
+    idx = collision.CollisionIndex.build(g, rr, 3.0, tolerance=tol)
+    culled = np.asarray(idx.check(pts))
+    # Points exactly on a boundary may differ by float rounding; there are none at random.
+    np.testing.assert_array_equal(dense, expected)
+    np.testing.assert_array_equal(culled, dense)
+
+
+def test_collision_symmetry_and_monotonicity():
+    g = random_map(3, 200)
+    pts = np.random.default_rng(0).uniform([0, 0, 0.2], [4, 4, 1.5], (100, 3)).astype(np.float32)
+    small = np.asarray(collision.hit_counts(pts, g, 0.1))
+    large = np.asarray(collision.hit_counts(pts, g, 0.3))
+    assert np.all(large >= small) and large.sum() > small.sum()
+    # Symmetry: a point hits Gaussian k exactly when Gaussian k's centre is within reach of it.
+    one = rg.Gaussians.create(pts[:1], np.array([0.05]), np.zeros((1, 3)), np.array([0.5]))
+    back = np.asarray(collision.check(np.asarray(g.means), one, 0.1)) & (np.asarray(g.means)[:, 2] > 0.1)
+    d = np.linalg.norm(np.asarray(g.means) - pts[0], axis=1)
+    assert np.array_equal(back, (d < 0.1 + 3 * 0.05) & (np.asarray(g.means)[:, 2] > 0.1))
+
+
+# ------------------------------------------------------------------ A* search
+
+def box_world():
+    """Two walls of Gaussians with a gap, between start and goal."""
+    ys = np.arange(-2.0, 2.0, 0.05)
+    wall = np.stack([np.full_like(ys, 1.5), ys, np.full_like(ys, 0.3)], 1)
+    wall = wall[np.abs(wall[:, 1] - 0.9) > 0.45]  # gap around y = 0.9
+    return rg.Gaussians.create(wall, np.full(len(wall), 0.02), np.zeros((len(wall), 3)), np.full(len(wall), 0.5))
+
+
+def test_astar_returns_the_exhaustive_optimum():
+    cfg = search.PlannerConfig(resolution=None, goal_radius=0.45, n_traj=1, max_expansions=10**6, time_limit=60)
+    g = box_world()
+    idx = collision.CollisionIndex.build(g, cfg.robot_radius)
+    start, goal = np.array([0.5, 0.0, 0.3]), np.array([1.45, 0.85])
+    status, found, *_ = search.astar(start, goal, idx.check, cfg)
+    assert status == "ok"
+    controls = primitives.control_set()
+    costs = np.asarray(primitives.control_cost(controls, 1.0, cfg.time_weight))
+    best = np.inf
+    for depth in (1, 2, 3):
+        for seq in itertools.product(range(len(controls)), repeat=depth):
+            s = jnp.asarray(start, jnp.float32)
+            ok = True
+            for c in seq:
+                ends, samples = primitives.expand(s, controls[c:c + 1], 1.0, cfg.samples_per_primitive)
+                if bool(np.any(np.asarray(idx.check(search.sample_points(np.asarray(samples), cfg.check_heights))))):
+                    ok = False
+                    break
+                s = ends[0]
+            if ok and np.linalg.norm(np.asarray(s)[:2] - goal) <= cfg.goal_radius:
+                best = min(best, sum(costs[c] for c in seq))
+    assert np.isfinite(best)
+    assert found[0].cost == pytest.approx(best, abs=1e-5)
+
+
+def test_chosen_trajectory_never_collides_and_maximises_utility():
+    g = box_world()
+    cfg = search.PlannerConfig(goal_radius=0.4)
+    idx = collision.CollisionIndex.build(g, cfg.robot_radius)
+    util = lambda states: np.asarray(states)[:, 1]  # noqa: E731 - prefer trajectories to the left
+    res = search.plan(np.array([0.3, 0.0, 0.0]), np.array([2.6, 0.9]), idx.check, util, cfg)
+    assert res.status == "ok" and res.chosen is not None and len(res.candidates) == cfg.n_traj
+    assert res.utilities[np.argmax(res.utilities)] == pytest.approx(np.asarray(res.chosen.states)[:, 1].sum())
+    for traj in res.candidates:
+        s = jnp.asarray(traj.states[0], jnp.float32)
+        for u in traj.controls:
+            _, samples = primitives.expand(s, u[None], cfg.dt, 32)  # finer than the planner's samples
+            dense = collision.check(search.sample_points(np.asarray(samples), cfg.check_heights), g, cfg.robot_radius)
+            assert not bool(np.any(np.asarray(dense)))
+            s = primitives.integrate(s, jnp.asarray(u), cfg.dt)
+
+
+def test_no_path_and_start_in_collision_are_statuses():
+    ys = np.arange(-6, 6, 0.05)
+    wall = np.stack([np.full_like(ys, 1.0), ys, np.full_like(ys, 0.3)], 1)
+    g = rg.Gaussians.create(wall, np.full(len(wall), 0.02), np.zeros((len(wall), 3)), np.full(len(wall), 0.5))
+    idx = collision.CollisionIndex.build(g, 0.25)
+    cfg = search.PlannerConfig(max_expansions=300)
+    res = search.plan(np.array([0.0, 0.0, 0.0]), np.array([2.0, 0.0]), idx.check, None, cfg)
+    assert res.status in ("no_path", "timeout")
+    assert res.chosen is None or np.linalg.norm(res.chosen.states[-1][:2] - [2.0, 0.0]) > cfg.goal_radius
+    res = search.plan(np.array([1.0, 0.0, 0.0]), np.array([2.0, 0.0]), idx.check, None, cfg)
+    assert res.status == "start_in_collision" and res.chosen is None
+
+
+# ------------------------------------------------------------ graph, regions
+
+def test_dijkstra_equals_floyd_warshall():
+    rng = np.random.default_rng(0)
+    n = 30
+    w = np.full((n, n), np.inf)
+    edges = {}
+    for _ in range(80):
+        a, b = rng.integers(n, size=2)
+        if a != b:
+            c = float(rng.uniform(0.1, 3.0))
+            w[a, b] = w[b, a] = min(w[a, b], c)
+    for a in range(n):
+        for b in range(n):
+            if np.isfinite(w[a, b]):
+                edges.setdefault(a, []).append((b, w[a, b]))
+    fw = w.copy()
+    np.fill_diagonal(fw, 0)
+    for k in range(n):
+        fw = np.minimum(fw, fw[:, k:k + 1] + fw[k:k + 1, :])
+    dist, prev = graph.dijkstra(n, edges, 0)
+    np.testing.assert_allclose(dist, fw[0])
+    for t in range(n):
+        if np.isfinite(dist[t]):
+            p = graph.path_to(prev, t)
+            assert p[0] == 0 and p[-1] == t
+            assert sum(w[a, b] for a, b in zip(p, p[1:])) == pytest.approx(dist[t])
+
+
+def test_cost_benefit_picks_its_definition():
+    omega = np.array([1.0, 3.0, 2.0, 5.0])
+    dist = np.array([0.5, 2.0, 0.1, np.inf])
+    s = graph.cost_benefit(omega, dist, scale=1.0)
+    np.testing.assert_allclose(s, [np.exp(-0.5), 3 * np.exp(-2.0), 2 * np.exp(-0.1), 0.0])
+    assert int(np.argmax(s)) == 2
+
+
+def test_guidance_graph_plans_to_the_best_viewpoint():
+    gg = graph.GuidanceGraph(spacing=0.5)
+    for x in np.arange(0, 3.01, 0.25):
+        gg.add_odometry((x, 0.0))
+    assert len(gg.odom) == 7  # one every 0.5 m
+    vps = np.array([[3.2, 0.5, 0.0], [0.2, 0.4, 0.0]])
+    best, path, scores = gg.plan((0.0, 0.0), vps, np.array([1.0, 0.5]), scale=1.0)
+    assert scores[1] > scores[0] and best == 1 and np.allclose(path[-1], [0.2, 0.4])
+
+
+def test_region_utilities_equal_numpy():
+    rng = np.random.default_rng(0)
+    means = rng.uniform([0, 0, 0], [7, 5, 2.6], (500, 3))
+    u = rng.exponential(1.0, 500)
+    mask = rng.uniform(size=500) > 0.2
+    reg = regions.region_utilities(means, jnp.asarray(u, jnp.float32), mask, (np.zeros(3), np.array([7, 5, 2.6])), size=2.5)
+    assert reg.dims == (3, 2, 2)
+    idx = np.minimum((means // 2.5).astype(int), np.array(reg.dims) - 1)
+    flat = (idx[:, 0] * 2 + idx[:, 1]) * 2 + idx[:, 2]
+    for r in range(12):
+        sel = mask & (flat == r)
+        assert float(reg.omega[r]) == pytest.approx(u[sel].mean() if sel.any() else 0.0, rel=1e-5)
+        assert int(reg.counts[r]) == sel.sum()
