@@ -8,8 +8,9 @@ chance constraint: how many hits count).  Two kernels with identical answers:
 * ``check``: dense, every point against every Gaussian (``collides`` for one point, vmapped over
   points, scanning the Gaussians in chunks so memory stays bounded);
 * ``CollisionIndex``: a uniform grid built once per map update; a query looks at the 27 cells
-  around a point (cells as large as the largest influence radius of ordinary Gaussians) plus a
-  short dense list of the few Gaussians whose influence is larger than a cell.
+  around a point (cells as large as the influence radius of ordinary Gaussians, so they hold
+  every Gaussian that can reach it) plus a short dense list of the few Gaussians whose
+  influence is larger than a cell.
 """
 
 from __future__ import annotations
@@ -154,14 +155,15 @@ def _query(points, origin, cell, dims, order, start, capacity, centres, reach_sq
     dims_a = jnp.array(dims, jnp.int32)
 
     def one(p):
+        # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell.
         ijk = jnp.floor((p - origin) / cell).astype(jnp.int32)
         nb = ijk[None, :] + offsets  # (27, 3)
         inside = jnp.all((nb >= 0) & (nb < dims_a), axis=-1)
         cid = (nb[:, 0] * dims[1] + nb[:, 1]) * dims[2] + nb[:, 2]
         cid = jnp.where(inside, cid, 0)
         s, e = start[cid], start[cid + 1]
-        idx = s[:, None] + k[None, :]  # (27, K)
-        ok = inside[:, None] & (idx < e[:, None])
+        idx = s[:, None] + k[None, :]
+        ok = inside[:, None] & (idx < e[:, None])  # (27, K)
         slot = jnp.where(ok, order[jnp.clip(idx, 0, n - 1)], 0)
         d2 = jnp.sum((centres[slot] - p) ** 2, -1)
         grid_hits = jnp.sum((ok & (d2 < reach_sq[slot])).astype(jnp.int32))

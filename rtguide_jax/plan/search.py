@@ -41,6 +41,11 @@ class PlannerConfig:
     radius_scale: float = 3.0  # lambda_g
     check_heights: tuple = (0.3,)
     resolution: tuple | None = (0.1, 2 * math.pi / 32)  # closed-set cells (x/y metres, yaw); None: no closed set
+    # "min_time": the paper's lambda_t |p_goal - p| / v_max.  "min_cost": |p_goal - p| times the
+    # least cost per metre of any control, min_v (lambda_t + v^2) / v; also admissible (same optimum),
+    # tighter, so A* expands fewer nodes.
+    heuristic: str = "min_cost"
+    batch: int = 16  # nodes expanded per batched collision call
 
 
 class Trajectory(NamedTuple):
@@ -60,15 +65,26 @@ class PlanResult(NamedTuple):
 
 
 @jax.jit
-def _expand(state, controls, duration, like):
-    return primitives.expand(state, controls, duration, like.shape[0])
+def _expand(states, controls, duration, like):
+    return jax.vmap(lambda s: primitives.expand(s, controls, duration, like.shape[0]))(states)
 
 
-def _children(state, controls, cfg: PlannerConfig):
-    """End states (K, 3) and sampled states (K, S, 3) of all children, one compiled call."""
+def _children(states, controls, cfg: PlannerConfig):
+    """End states (B, K, 3) and samples (B, K, S, 3) of the children of B states, one compiled call."""
     like = jnp.zeros((cfg.samples_per_primitive,))
-    ends, samples = _expand(jnp.asarray(state, jnp.float32), jnp.asarray(controls), jnp.float32(cfg.dt), like)
-    return np.asarray(ends), np.asarray(samples)
+    padded = np.zeros((cfg.batch, 3), np.float32)
+    padded[: len(states)] = states
+    padded[len(states):] = states[-1]
+    ends, samples = _expand(jnp.asarray(padded), jnp.asarray(controls), jnp.float32(cfg.dt), like)
+    return np.asarray(ends)[: len(states)], np.asarray(samples)[: len(states)]
+
+
+def cost_per_metre(cfg: PlannerConfig) -> float:
+    """Least cost of one metre of travel under the controls' bounds (for the min-cost heuristic)."""
+    if cfg.heuristic == "min_time":
+        return cfg.time_weight / cfg.v_max
+    v = min(cfg.v_max, math.sqrt(cfg.time_weight))  # argmin of (lambda_t + v^2) / v on (0, v_max]
+    return (cfg.time_weight + v * v) / v
 
 
 def sample_points(samples, heights):
@@ -89,7 +105,9 @@ def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig
     costs = np.asarray(primitives.control_cost(controls, cfg.dt, cfg.time_weight))
     goal = np.asarray(goal_xy, np.float64)[:2]
     start = np.asarray(start, np.float64)
-    h_scale = cfg.time_weight / cfg.v_max
+    if cfg.heuristic not in ("min_time", "min_cost"):
+        raise ValueError(f"unknown heuristic {cfg.heuristic!r}")
+    h_scale = cost_per_metre(cfg)
 
     def h(s):
         return h_scale * max(0.0, float(np.linalg.norm(s[:2] - goal)) - cfg.goal_radius)
@@ -117,40 +135,59 @@ def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig
         if expansions >= cfg.max_expansions or time.perf_counter() - t0 > cfg.time_limit:
             status = "timeout"
             break
-        _, _, idx = heapq.heappop(heap)
-        state, g_cost, _, _ = nodes[idx]
-        if np.linalg.norm(state[:2] - goal) <= cfg.goal_radius:
-            found.append(idx)
+        # Pop up to `batch` nodes in f order.  A goal node is accepted only when it is the first
+        # of its batch (nothing popped before it could lead to a cheaper goal); otherwise it goes
+        # back and the batch ends, so batching never changes the optimum.
+        batch = []
+        accepted = False
+        while heap and len(batch) < cfg.batch:
+            item = heapq.heappop(heap)
+            idx = item[2]
+            state = nodes[idx][0]
+            if np.linalg.norm(state[:2] - goal) <= cfg.goal_radius:
+                if batch:
+                    heapq.heappush(heap, item)
+                    break
+                found.append(idx)
+                accepted = True
+                break
+            k = key(state)
+            if k is not None:
+                if k in closed:
+                    continue
+                closed.add(k)
+            batch.append(idx)
+        if accepted:
             if len(found) >= cfg.n_traj:
                 status = "ok"
                 break
             continue
-        k = key(state)
-        if k is not None:
-            if k in closed:
-                continue
-            closed.add(k)
-        expansions += 1
-        ends, samples = _children(state, controls, cfg)
-        points = sample_points(samples, cfg.check_heights)
+        if not batch:
+            continue
+        expansions += len(batch)
+        ends, samples = _children(np.stack([nodes[i][0] for i in batch]).astype(np.float32), controls, cfg)
+        points = sample_points(samples.reshape((-1,) + samples.shape[2:]), cfg.check_heights)
         checked += len(points)
-        hit = np.asarray(collides(points)).reshape(len(controls), -1).any(axis=1)
-        for c in range(len(controls)):
-            if hit[c]:
-                continue
-            child = ends[c].astype(np.float64)
-            if controls[c, 0] == 0.0 and controls[c, 1] == 0.0:
-                continue  # standing still never helps a shortest path
-            ck = key(child)
-            if ck is not None and ck in closed:
-                continue
-            g_child = g_cost + float(costs[c])
-            nodes.append((child, g_child, idx, c))
-            hc = h(child)
-            heapq.heappush(heap, (g_child + hc, tie, len(nodes) - 1))
-            tie += 1
-            if hc < best_h:
-                best_partial, best_h = len(nodes) - 1, hc
+        # One shape per planner configuration: a partial batch is padded (no recompilation).
+        full = cfg.batch * len(controls) * cfg.samples_per_primitive * len(cfg.check_heights)
+        padded = np.concatenate([points, np.repeat(points[:1], full - len(points), 0)])
+        hit = np.asarray(collides(padded))[: len(points)].reshape(len(batch), len(controls), -1).any(axis=-1)
+        for b, idx in enumerate(batch):
+            g_cost = nodes[idx][1]
+            for c in range(len(controls)):
+                if hit[b, c] or (controls[c, 0] == 0.0 and controls[c, 1] == 0.0):
+                    continue  # in collision, or standing still (never helps a shortest path)
+                child = ends[b, c].astype(np.float64)
+                ck = key(child)
+                if ck is not None and ck in closed:
+                    continue
+                g_child = g_cost + float(costs[c])
+                nodes.append((child, g_child, idx, c))
+                hc = h(child)
+                heapq.heappush(heap, (g_child + hc, tie, len(nodes) - 1))
+                tie += 1
+                if hc < best_h:
+                    best_partial, best_h = len(nodes) - 1, hc
     if found and status != "ok":
         status = "ok" if status == "no_path" else status
 
