@@ -1,0 +1,368 @@
+"""Closed-loop active mapping (paper Fig. 2), in simulation: the receding-horizon loop.
+
+observe -> map (10 iterations) -> uncertainty -> regions -> guidance path -> primitive A*
+-> execute the chosen trajectory on the simulated unicycle (one RGB-D frame per 1 s segment,
+each mapped) -> repeat until the simulated-time budget is spent.
+
+The stateful shell :class:`Explorer` owns the robot, the mapper, the bookkeeping and the
+guidance graph; it prints nothing (the CLI draws the progress bar through ``callback``).
+Policies: ``rtguide`` (the paper), ``gt`` (a uniform survey of the free space, the paper's GT),
+``frontier`` (frontier-based exploration on a 5 cm voxel map) and ``fisherrf`` (frontier paths
+scored by FisherRF's information).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rtguide_jax import info, mapping, metrics, sim
+from rtguide_jax.plan import collision, graph, primitives, regions, search
+from rtguide_jax.types import Intrinsics, Pose, camera_pose
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreConfig:
+    policy: str = "rtguide"
+    width: int = 160
+    height: int = 120
+    hfov: float = 90.0
+    camera_height: float = 0.5
+    robot_radius: float = 0.2  # footprint radius for the ground-truth collision check
+    iterations: int = 10
+    densify_stride: int = 2
+    region_size: float = 2.5
+    viewpoints_per_region: int = 8
+    top_regions: int = 4
+    distance_scale: float = 4.0  # metres: cost-benefit Omega / e^(d / scale)
+    segments_per_step: int = 3  # receding horizon: segments executed before replanning
+    lambda_xi: float = 1.0
+    ground_band: float = 0.1
+    uncertainty: str = "l2"
+    planner: search.PlannerConfig = search.PlannerConfig(robot_radius=0.15, radius_scale=3.0, time_limit=1.0,
+                                                         max_expansions=1200)
+    test_views: int = 20
+    coverage_samples: int = 20000
+
+
+def _rng_state(rng):
+    return json.loads(json.dumps(rng.bit_generator.state))
+
+
+class Explorer:
+    def __init__(self, scene, cfg: ExploreConfig = ExploreConfig(), *, seed: int = 0, start=None):
+        if cfg.policy not in ("rtguide", "gt", "frontier", "fisherrf"):
+            raise ValueError(f"unknown policy {cfg.policy!r}")
+        self.scene = scene
+        self.cfg = cfg
+        self.seed = seed
+        self.intr = Intrinsics.from_fov(cfg.width, cfg.height, cfg.hfov)
+        self.mapper = mapping.OnlineMapper(
+            self.intr, mapping.MapperConfig(iterations=cfg.iterations, densify_stride=cfg.densify_stride), seed=seed)
+        self.uncertainty = info.init_uncertainty(self.mapper.gaussians.capacity)
+        self.graph = graph.GuidanceGraph(spacing=0.5)
+        self.rng = np.random.default_rng(seed)
+        if start is None:
+            xy = scene.sample_free(1, np.random.default_rng(seed), cfg.robot_radius + 0.3)[0]
+            start = (float(xy[0]), float(xy[1]), float(np.random.default_rng(seed + 7).uniform(-math.pi, math.pi)))
+        self.state = np.asarray(start, np.float64)
+        self.sim_time = 0.0
+        self.step_count = 0
+        self.collisions = 0
+        self.stuck = 0
+        self.log: list[dict] = []  # one row per executed segment / observation
+        self.history: list[dict] = []  # one row per step (for plots)
+        self.last_plan = None
+        self.last_regions = None
+        self._survey = None
+        self._frontier = None
+        self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
+                                               cfg.planner.omega_max)
+        self._coverage_pts = None
+
+    # ------------------------------------------------------------ sensing
+    def pose(self, state=None):
+        s = self.state if state is None else state
+        return camera_pose(float(s[0]), float(s[1]), float(s[2]), self.cfg.camera_height)
+
+    def observe(self, event: str = "observe"):
+        pose = self.pose()
+        rgb, depth = self.scene.render(self.intr, pose, key=jax.random.PRNGKey(self.seed * 100003 + len(self.log)))
+        upd = self.mapper.add_frame(rgb, depth, pose)
+        self.uncertainty = info.update_uncertainty(self.uncertainty, upd.means_before, upd.means_after, upd.active,
+                                                   kind=self.cfg.uncertainty)
+        if self._frontier is not None:
+            self._frontier.integrate(np.asarray(depth), pose, self.intr)
+        self.log.append({"t": self.sim_time, "x": float(self.state[0]), "y": float(self.state[1]),
+                         "theta": float(self.state[2]), "step": self.step_count, "event": event})
+        return upd
+
+    # ----------------------------------------------------------- planning
+    def _index(self):
+        p = self.cfg.planner
+        return collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius, p.radius_scale,
+                                              ground_band=self.cfg.ground_band)
+
+    def _segment_free(self, idx):
+        heights = self.cfg.planner.check_heights
+
+        def free(a, b):
+            a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+            n = max(2, int(np.linalg.norm(b - a) / 0.1) + 1)
+            ts = np.linspace(0, 1, n)[:, None]
+            states = np.c_[a + ts * (b - a), np.zeros(n)][None]  # (1, n, 3) along the segment
+            pts = search.sample_points(states, heights)
+            return not bool(np.any(np.asarray(idx.check(_pad(pts)))[: len(pts)]))
+
+        return free
+
+    def _utility(self, states):
+        states = np.asarray(states, np.float64)
+        n = len(states)
+        padded = np.concatenate([states, np.repeat(states[-1:], (-n) % 32, 0)])
+        poses = camera_pose(padded[:, 0], padded[:, 1], padded[:, 2], self.cfg.camera_height)
+        mode = "count"
+        xi = info.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses,
+                               lambda_xi=self.cfg.lambda_xi, mode=mode, ground_band=self.cfg.ground_band)
+        return np.asarray(xi)[:n]
+
+    def _guidance_goal(self, idx):
+        """High level: regions' Omega, viewpoints around the best, Dijkstra, cost-benefit."""
+        g = self.mapper.gaussians
+        mask = info.planning_mask(g, ground_band=self.cfg.ground_band)
+        reg = regions.region_utilities(g.means, self.uncertainty.value, mask, self.scene.bounds, size=self.cfg.region_size)
+        self.last_regions = reg
+        vps, om = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, self.intr, size=self.cfg.region_size,
+                                          n_per_region=self.cfg.viewpoints_per_region, top_regions=self.cfg.top_regions,
+                                          rng=self.rng)
+        if len(vps) == 0:
+            return None, []
+        lo, hi = self.scene.bounds
+        inside = np.all((vps[:, :2] >= lo[:2]) & (vps[:, :2] <= hi[:2]), 1)
+        pts = np.c_[vps[:, :2], np.full(len(vps), self.cfg.planner.check_heights[0])].astype(np.float32)
+        free = ~np.asarray(idx.check(_pad(pts)))[: len(pts)] & inside
+        vps, om = vps[free], om[free]
+        if len(vps) == 0:
+            return None, []
+        best, path, _ = self.graph.plan(self.state[:2], vps, om, self._segment_free(idx), scale=self.cfg.distance_scale)
+        if best < 0:
+            return None, []
+        goal = search.goal_on_path(np.asarray(path), self.state[:2], self.cfg.planner.horizon)
+        return goal, path
+
+    def plan(self):
+        idx = self._index()
+        self.graph.add_odometry(self.state[:2], self._segment_free(idx))
+        if self.cfg.policy == "gt":
+            goal, path = self._survey_goal(), []
+        elif self.cfg.policy in ("frontier", "fisherrf"):
+            goal, path = self._frontier_goal(idx), []
+        else:
+            goal, path = self._guidance_goal(idx)
+        if goal is None:
+            self.last_plan = None
+            return None, goal, path
+        res = search.plan(self.state, goal, idx.check, self._utility if self.cfg.policy == "rtguide" else None,
+                          self.cfg.planner)
+        self.last_plan = res
+        return res, goal, path
+
+    # ------------------------------------------------------------ baselines
+    def _survey_goal(self):
+        if self._survey is None:
+            lo, hi = self.scene.bounds
+            xs = np.arange(lo[0] + 0.75, hi[0], 1.25)
+            ys = np.arange(lo[1] + 0.75, hi[1], 1.25)
+            pts = [(x, y) for i, x in enumerate(xs) for y in (ys if i % 2 == 0 else ys[::-1])]
+            pts = np.asarray(pts)
+            self._survey = list(pts[self.scene.is_free(pts, self.cfg.robot_radius + 0.1)])
+        while self._survey and np.linalg.norm(np.asarray(self._survey[0]) - self.state[:2]) < 0.5:
+            self._survey.pop(0)
+        return np.asarray(self._survey[0]) if self._survey else None
+
+    def _frontier_goal(self, idx):
+        from rtguide_jax.baselines import FrontierMap
+
+        if self._frontier is None:
+            self._frontier = FrontierMap(self.scene.bounds, resolution=0.05, max_range=5.0)
+            return None
+        clusters = self._frontier.clusters(self.state[:2])
+        if not clusters:
+            return None
+        if self.cfg.policy == "frontier":
+            # Nearest-first by travel distance on the voxel grid (classic frontier exploration).
+            dist = [c["distance"] for c in clusters]
+            return np.asarray(clusters[int(np.argmin(dist))]["centroid"])
+        # FisherRF closed loop: frontier targets scored by Fisher information at a view facing them.
+        h_train = getattr(self, "_h_train", None)
+        scores = []
+        for c in clusters[:6]:
+            tgt = np.asarray(c["centroid"])
+            yaw = math.atan2(tgt[1] - self.state[1], tgt[0] - self.state[0])
+            pose = self.pose(np.array([tgt[0], tgt[1], yaw]))
+            if h_train is None:
+                scores.append(float(c["size"]))
+            else:
+                scores.append(float(info.fisher_score(self.mapper.gaussians, h_train, self.intr, pose)) / math.exp(c["distance"] / self.cfg.distance_scale))
+        return np.asarray(clusters[int(np.argmax(scores))]["centroid"])
+
+    # ------------------------------------------------------------ execution
+    def _execute(self, control) -> bool:
+        """Runs one primitive on the simulated robot; stops at a ground-truth collision."""
+        dt = self.cfg.planner.dt
+        samples = np.asarray(primitives.sample_states(jnp.asarray(self.state, jnp.float32), jnp.asarray(control), dt, 8),
+                         np.float64)
+        free = self.scene.is_free(samples[:, :2], self.cfg.robot_radius)
+        if not free.all():
+            self.collisions += 1
+            k = int(np.argmin(free))  # first colliding sample: stop just before it (a bumper)
+            if k > 0:
+                self.state = samples[k - 1]
+            self.sim_time += dt * k / 8
+            return False
+        self.state = samples[-1]
+        self.state[2] = math.atan2(math.sin(self.state[2]), math.cos(self.state[2]))
+        self.sim_time += dt
+        return True
+
+    def _recover(self):
+        """Stuck: turn in place (a different way each time, half turns after repeated failures)."""
+        self.stuck += 1
+        w = self.cfg.planner.omega_max * (1 if (self.stuck // 4) % 2 == 0 else -1)
+        self._execute(np.array([0.0, w], np.float32))
+        self.observe("recover")
+
+    def step(self):
+        """One receding-horizon iteration; returns a summary dict."""
+        t0 = time.perf_counter()
+        if self.step_count == 0 and not self.log:
+            self.observe("start")
+        res, goal, path = self.plan()
+        executed = 0
+        if res is None or res.chosen is None or len(res.chosen.controls) == 0:
+            self._recover()
+        else:
+            self.stuck = 0
+            for u in res.chosen.controls[: self.cfg.segments_per_step]:
+                ok = self._execute(u)
+                self.observe("segment")
+                executed += 1
+                if not ok:
+                    break
+        if self.cfg.policy == "fisherrf":
+            self._h_train = info.add_views(getattr(self, "_h_train", None), self.mapper.gaussians, self.intr, self.pose())
+        self.step_count += 1
+        row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
+               "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "segments": executed,
+               "status": None if res is None else res.status, "collisions": self.collisions}
+        self.history.append(row)
+        return row
+
+    def run(self, budget: float, callback: Callable | None = None, checkpoint: Callable | None = None):
+        while self.sim_time < budget:
+            row = self.step()
+            if callback:
+                callback(row)
+            if checkpoint:
+                checkpoint(self)
+        return self
+
+    # ------------------------------------------------------------ evaluation
+    def coverage_points(self):
+        if self._coverage_pts is None:
+            self._coverage_pts = sim.observable_samples(self.scene, self.cfg.coverage_samples, seed=0, intr=self.intr)
+        return self._coverage_pts
+
+    def coverage(self, n: int | None = None):
+        pts = self.coverage_points()
+        if n is not None and n < len(pts):
+            pts = pts[np.random.default_rng(0).choice(len(pts), n, replace=False)]
+        g = self.mapper.gaussians
+        active = np.asarray(g.active) > 0.5
+        return metrics.coverage(np.asarray(g.means)[active], pts)
+
+    def evaluate(self, n_views: int | None = None):
+        n_views = n_views or self.cfg.test_views
+        poses = self.scene.test_poses(n_views, seed=10_000 + self.seed)
+        rows, shots = [], []
+        for i in range(n_views):
+            pose = Pose(poses.R[i], poses.t[i])
+            rgb, depth = self.scene.render(self.intr, pose)
+            out = self.mapper.render(pose)
+            rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
+            if i < 4:
+                shots.append((np.asarray(rgb), np.asarray(out.color), np.asarray(depth), np.asarray(out.depth)))
+        result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+        result.update(self.coverage())
+        result.update(collisions=self.collisions, sim_time_s=self.sim_time, steps=self.step_count,
+                      n_gaussians=int(np.asarray(self.mapper.gaussians.num_active())))
+        return result, shots
+
+    # ------------------------------------------------------------ checkpoints
+    def state_dict(self):
+        g = self.mapper.gaussians
+        leaves = jax.tree_util.tree_leaves(self.mapper.opt_state)
+        arrays = {"g_" + f.name: np.asarray(getattr(g, f.name)) for f in dataclasses.fields(g)}
+        arrays.update({f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+        arrays["u_value"], arrays["u_seen"] = np.asarray(self.uncertainty.value), np.asarray(self.uncertainty.seen)
+        for i, kf in enumerate(self.mapper.keyframes):
+            arrays[f"kf_rgb_{i}"], arrays[f"kf_depth_{i}"] = np.asarray(kf.rgb), np.asarray(kf.depth)
+            arrays[f"kf_R_{i}"], arrays[f"kf_t_{i}"] = np.asarray(kf.pose.R), np.asarray(kf.pose.t)
+        if self._frontier is not None:
+            arrays["frontier_grid"] = self._frontier.grid
+        meta = {
+            "step": self.step_count, "sim_time": self.sim_time, "state": self.state.tolist(),
+            "collisions": self.collisions, "stuck": self.stuck, "log": self.log, "history": self.history,
+            "graph": {"odom": self.graph.odom, "edges": {str(k): v for k, v in self.graph.odom_edges.items()}},
+            "rng": _rng_state(self.rng), "mapper_rng": _rng_state(self.mapper.rng),
+            "mapper": {"frames_seen": self.mapper.frames_seen, "max_pairs": self.mapper.max_pairs,
+                       "n_keyframes": len(self.mapper.keyframes), "n_opt": len(leaves)},
+            "survey": None if self._survey is None else [list(map(float, p)) for p in self._survey],
+            "config": {"seed": self.seed},
+        }
+        return arrays, meta
+
+    def load_state_dict(self, arrays, meta):
+        from rtguide_jax.types import Gaussians
+
+        g = Gaussians(**{f.name: jnp.asarray(arrays["g_" + f.name]) for f in dataclasses.fields(Gaussians)})
+        self.mapper.gaussians = g
+        template = self.mapper.optimizer.init(g)
+        treedef = jax.tree_util.tree_structure(template)
+        leaves = [jnp.asarray(arrays[f"opt_{i}"]) for i in range(meta["mapper"]["n_opt"])]
+        self.mapper.opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
+        self.uncertainty = info.Uncertainty(jnp.asarray(arrays["u_value"]), jnp.asarray(arrays["u_seen"]))
+        self.mapper.keyframes = [
+            mapping.Frame(jnp.asarray(arrays[f"kf_rgb_{i}"]), jnp.asarray(arrays[f"kf_depth_{i}"]),
+                          Pose(jnp.asarray(arrays[f"kf_R_{i}"]), jnp.asarray(arrays[f"kf_t_{i}"])))
+            for i in range(meta["mapper"]["n_keyframes"])]
+        self.mapper.frames_seen = meta["mapper"]["frames_seen"]
+        self.mapper.max_pairs = meta["mapper"]["max_pairs"]
+        self.step_count, self.sim_time = meta["step"], meta["sim_time"]
+        self.state = np.asarray(meta["state"], np.float64)
+        self.collisions, self.stuck = meta["collisions"], meta["stuck"]
+        self.log, self.history = meta["log"], meta["history"]
+        self.graph.odom = [tuple(p) for p in meta["graph"]["odom"]]
+        self.graph.odom_edges = {int(k): [tuple(e) for e in v] for k, v in meta["graph"]["edges"].items()}
+        self.rng.bit_generator.state = meta["rng"]
+        self.mapper.rng.bit_generator.state = meta["mapper_rng"]
+        self._survey = None if meta["survey"] is None else [np.asarray(p) for p in meta["survey"]]
+        if "frontier_grid" in arrays:
+            from rtguide_jax.baselines import FrontierMap
+
+            self._frontier = FrontierMap(self.scene.bounds, resolution=0.05, max_range=5.0)
+            self._frontier.grid = arrays["frontier_grid"]
+
+
+def _pad(points, multiple: int = 64):
+    """Pads a point batch to a multiple of ``multiple`` rows (fewer compiled shapes)."""
+    points = np.asarray(points, np.float32)
+    extra = (-len(points)) % multiple
+    return np.concatenate([points, np.repeat(points[:1], extra, 0)]) if extra else points
