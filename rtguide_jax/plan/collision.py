@@ -83,8 +83,8 @@ class CollisionIndex:
     """
 
     origin: jax.Array  # (3,)
-    cell: float
-    dims: tuple  # (nx, ny, nz)
+    cell: jax.Array  # () edge of a cell (traced: a new map does not recompile the query)
+    dims: jax.Array  # (3,) int32 (nx, ny, nz)
     order: jax.Array  # (N,) Gaussian slots sorted by cell
     cell_start: jax.Array  # (C + 1,) offsets into order
     capacity: int  # most Gaussians in one cell (power of two)
@@ -94,6 +94,7 @@ class CollisionIndex:
     big: jax.Array  # (B,) slots of Gaussians with reach > cell (N = padding)
     valid: jax.Array  # (N,) bool
     tolerance: int = 0
+    _budget: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)  # pair buffer per query size
 
     @classmethod
     def build(cls, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
@@ -110,17 +111,28 @@ class CollisionIndex:
         dims = tuple(int(x) for x in np.maximum(np.ceil((hi - lo) / cell), 1))
         in_grid = valid & (jnp.sqrt(reach_sq) <= cell)
         order, start, cap = _build(centres, in_grid, jnp.asarray(lo, jnp.float32), cell, dims)
+        # Grid Gaussians must all be in the grid's cells (cap is kept for reference only).
         big = np.flatnonzero(v & ~np.asarray(in_grid))
         nbig = max(1, 1 << int(max(len(big) - 1, 0)).bit_length())
         big = np.concatenate([big, np.full(nbig - len(big), g.capacity)]).astype(np.int32)
-        return cls(jnp.asarray(lo, jnp.float32), cell, dims, order, start, cap, centres, reach_sq, in_grid,
-                   jnp.asarray(big), valid, int(tolerance))
+        return cls(jnp.asarray(lo, jnp.float32), jnp.float32(cell), jnp.asarray(dims, jnp.int32), order, start, cap,
+                   centres, reach_sq, in_grid, jnp.asarray(big), valid, int(tolerance))
 
     def hit_counts(self, points) -> jax.Array:
+        """(M,) hits per point.  Work follows the candidates actually near the points: their
+        (point, Gaussian) pairs fill a buffer whose size doubles (eagerly) until all fit."""
         points = jnp.asarray(points, jnp.float32)
         chex.assert_rank(points, 2)
-        return _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.capacity,
-                      self.centres, self.reach_sq, self.in_grid, self.big, self.valid)
+        m = points.shape[0]
+        key = m
+        budget = self._budget.get(key, 1 << int(max(64 * m, 1024) - 1).bit_length())
+        while True:
+            counts, total = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start,
+                                   self.centres, self.reach_sq, self.big, self.valid, budget)
+            if isinstance(total, jax.core.Tracer) or int(total) <= budget:
+                self._budget[key] = budget
+                return counts
+            budget = 1 << (int(total) - 1).bit_length()
 
     def check(self, points) -> jax.Array:
         """(M,) bool: the same answers as :func:`check` on the map the index was built from."""
@@ -140,36 +152,42 @@ def _build(centres, in_grid, origin, cell, dims):
     from rtguide_jax.render._binning import radix_argsort
 
     order = radix_argsort(ids, int(n_cells).bit_length())
-    counts = jnp.zeros((n_cells + 1,), jnp.int32).at[ids].add(1)[:n_cells]
+    # Offsets padded to a power-of-two number of cells: one query shape per bucket.
+    bucket = 1 << int(n_cells).bit_length()
+    counts = jnp.zeros((bucket,), jnp.int32).at[ids].add(1)
+    counts = jnp.where(jnp.arange(bucket) < n_cells, counts, 0)
     start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts)])
     cap = int(np.asarray(counts.max())) if n_cells else 1
     cap = 1 << int(max(cap - 1, 0)).bit_length()
     return order, start, cap
 
 
-@functools.partial(jax.jit, static_argnames=("cell", "dims", "capacity"))
-def _query(points, origin, cell, dims, order, start, capacity, centres, reach_sq, in_grid, big, valid):
+@functools.partial(jax.jit, static_argnames=("budget",))
+def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, budget):
+    """Hits per point from the 27 cells around it plus the big list; returns (counts, pairs needed)."""
     n = centres.shape[0]
+    m = points.shape[0]
     offsets = jnp.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], jnp.int32)
-    k = jnp.arange(capacity, dtype=jnp.int32)
-    dims_a = jnp.array(dims, jnp.int32)
-
-    def one(p):
-        # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell.
-        ijk = jnp.floor((p - origin) / cell).astype(jnp.int32)
-        nb = ijk[None, :] + offsets  # (27, 3)
-        inside = jnp.all((nb >= 0) & (nb < dims_a), axis=-1)
-        cid = (nb[:, 0] * dims[1] + nb[:, 1]) * dims[2] + nb[:, 2]
-        cid = jnp.where(inside, cid, 0)
-        s, e = start[cid], start[cid + 1]
-        idx = s[:, None] + k[None, :]
-        ok = inside[:, None] & (idx < e[:, None])  # (27, K)
-        slot = jnp.where(ok, order[jnp.clip(idx, 0, n - 1)], 0)
-        d2 = jnp.sum((centres[slot] - p) ** 2, -1)
-        grid_hits = jnp.sum((ok & (d2 < reach_sq[slot])).astype(jnp.int32))
-        bslot = jnp.clip(big, 0, n - 1)
-        bd2 = jnp.sum((centres[bslot] - p) ** 2, -1)
-        big_hits = jnp.sum(((big < n) & valid[bslot] & (bd2 < reach_sq[bslot])).astype(jnp.int32))
-        return grid_hits + big_hits
-
-    return jax.vmap(one)(points)
+    # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell.
+    ijk = jnp.floor((points - origin) / cell).astype(jnp.int32)
+    nb = ijk[:, None, :] + offsets[None]  # (M, 27, 3)
+    inside = jnp.all((nb >= 0) & (nb < dims), axis=-1)
+    cid = jnp.where(inside, (nb[..., 0] * dims[1] + nb[..., 1]) * dims[2] + nb[..., 2], 0).reshape(-1)
+    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * 27,)
+    ends = jnp.cumsum(cnt)
+    first = ends - cnt
+    total = ends[-1]
+    # Expand (point, cell) pairs into (point, Gaussian) candidates: slot q belongs to the last
+    # pair whose first slot is <= q (pairs with no Gaussians share their successor's start).
+    slot = jnp.arange(budget, dtype=jnp.int32)
+    marks = jnp.zeros((budget,), jnp.int32).at[first].add(1, mode="drop")
+    pair = jnp.clip(jnp.cumsum(marks) - 1, 0, m * 27 - 1)
+    gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, n - 1)]
+    owner = pair // 27
+    d2 = jnp.sum((centres[gauss] - points[owner]) ** 2, -1)
+    hit = (slot < total) & (d2 < reach_sq[gauss])
+    grid_hits = jax.ops.segment_sum(hit.astype(jnp.int32), owner, m)
+    bslot = jnp.clip(big, 0, n - 1)
+    bd2 = jnp.sum((centres[bslot][None] - points[:, None]) ** 2, -1)
+    big_hits = jnp.sum(((big < n) & valid[bslot])[None] & (bd2 < reach_sq[bslot][None]), axis=1)
+    return grid_hits + big_hits.astype(jnp.int32), total
