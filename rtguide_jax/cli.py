@@ -46,14 +46,9 @@ def cmd_render(args) -> int:
         return _fail("--gaussians must be positive")
     if args.width <= 0 or args.height <= 0:
         return _fail("--width and --height must be positive")
-    try:
-        os.makedirs(args.out, exist_ok=True)
-        probe = os.path.join(args.out, ".rtguide_write_test")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError as e:
-        return _fail(f"cannot write to {args.out!r}: {e.strerror or e}")
+    err = _writable(args.out)
+    if err:
+        return _fail(err)
 
     import jax
     import numpy as np
@@ -86,6 +81,119 @@ def cmd_render(args) -> int:
     return 0
 
 
+def _writable(folder: str):
+    try:
+        os.makedirs(folder, exist_ok=True)
+        probe = os.path.join(folder, ".rtguide_write_test")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        return f"cannot write to {folder!r}: {e.strerror or e}"
+    return None
+
+
+def _load_scene(args):
+    from rtguide_jax import sim
+
+    if args.scene_file:
+        if not os.path.isfile(args.scene_file):
+            raise ValueError(f"scene file not found: {args.scene_file}")
+        try:
+            return sim.load_scene_file(args.scene_file)
+        except ImportError as e:
+            raise ValueError(str(e)) from e
+        except Exception as e:  # noqa: BLE001 - Panda3D's loader raises several kinds
+            raise ValueError(f"cannot read scene file {args.scene_file}: {e}") from e
+    try:
+        return sim.make_scene(args.scene)
+    except KeyError as e:
+        raise ValueError(e.args[0]) from e
+    except ImportError as e:
+        raise ValueError(str(e)) from e
+
+
+def cmd_explore(args) -> int:
+    if args.budget is not None and not args.budget > 0:
+        return _fail("--budget must be a positive number of simulated seconds")
+    out = args.resume or args.out
+    err = _writable(out)
+    if err:
+        return _fail(err)
+    if args.resume and not os.path.exists(os.path.join(args.resume, "checkpoint", "state.json")):
+        return _fail(f"no checkpoint to resume in {args.resume!r}")
+    try:
+        scene = _load_scene(args)
+    except ValueError as e:
+        return _fail(str(e))
+    from tqdm import tqdm
+
+    from rtguide_jax import explore as ex_mod
+    from rtguide_jax import io as rio
+    from rtguide_jax import report
+
+    cfg = ex_mod.ExploreConfig(policy=args.policy)
+    explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
+    budget = args.budget if args.budget is not None else DEFAULT_BUDGET
+    ckpt_dir = os.path.join(out, "checkpoint")
+    if args.resume:
+        arrays, meta = rio.load_checkpoint(ckpt_dir)
+        if meta.get("config", {}).get("seed") != args.seed:
+            return _fail(f"checkpoint was made with --seed {meta.get('config', {}).get('seed')}, not {args.seed}")
+        explorer.load_state_dict(arrays, meta)
+        budget = meta.get("budget", budget) if args.budget is None else budget
+    t0 = time.perf_counter()
+    bar = tqdm(total=round(budget, 1), unit="sim s", desc="explore", disable=args.quiet)
+    bar.update(round(min(explorer.sim_time, budget), 1))
+
+    def progress(row):
+        bar.update(round(min(row["sim_time_s"], budget) - bar.n, 1))
+        cov = explorer.coverage(n=2000)["coverage"] if row["step"] % 5 == 0 else None
+        if cov is not None:
+            row["coverage"] = cov
+        bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], collisions=row["collisions"],
+                        **({"coverage": f"{cov:.2f}"} if cov is not None else {}))
+
+    def checkpoint(explorer):
+        arrays, meta = explorer.state_dict()
+        meta["budget"] = budget
+        rio.save_checkpoint(ckpt_dir, arrays, meta)
+
+    explorer.run(budget, callback=progress, checkpoint=checkpoint)
+    bar.close()
+    result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0)
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    path = os.path.join(args.dir, "map.ply")
+    if not os.path.isfile(path):
+        return _fail(f"no map.ply in {args.dir!r}")
+    try:
+        with open(os.path.join(args.dir, "metrics.json")) as f:
+            saved = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        return _fail(f"cannot read {args.dir}/metrics.json: {e}")
+    from rtguide_jax import io as rio
+    from rtguide_jax import report
+
+    args.scene, args.scene_file = saved.get("scene", "apartment0"), saved.get("scene_file")
+    try:
+        scene = _load_scene(args)
+        g = rio.read_ply(path)
+    except ValueError as e:
+        return _fail(str(e))
+    result = report.evaluate_map(g, scene, seed=saved.get("seed", 0))
+    with open(os.path.join(args.dir, "evaluation.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
+    return 0
+
+
+DEFAULT_BUDGET = 150.0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rtguide", description="RT-GuIDE in JAX")
     sub = p.add_subparsers(dest="command", required=True)
@@ -96,12 +204,34 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", default="out")
     r.set_defaults(func=cmd_render)
+    e = sub.add_parser("explore", help="explore a scene with RT-GuIDE and write the map and its metrics")
+    src = e.add_mutually_exclusive_group()
+    src.add_argument("--scene", default="apartment0", help="built-in scene (box_room, apartment0..4, apartment)")
+    src.add_argument("--scene-file", default=None, help="a mesh file Panda3D loads (extra 'mesh')")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--budget", type=float, default=None, help=f"simulated seconds (default {DEFAULT_BUDGET:g})")
+    e.add_argument("--policy", default="rtguide", choices=["rtguide", "frontier", "fisherrf", "gt"])
+    e.add_argument("--out", default="out")
+    e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=cmd_explore)
+    v = sub.add_parser("evaluate", help="recompute the metrics of a saved map (DIR/map.ply)")
+    v.add_argument("dir")
+    v.set_defaults(func=cmd_evaluate)
     return p
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: usage errors exit 2 with its one-line message
+        return int(e.code or 0)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("rtguide: interrupted (resume with --resume)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

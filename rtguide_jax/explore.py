@@ -47,7 +47,7 @@ class ExploreConfig:
     ground_band: float = 0.1
     uncertainty: str = "l2"
     planner: search.PlannerConfig = search.PlannerConfig(robot_radius=0.15, radius_scale=3.0, time_limit=1.0,
-                                                         max_expansions=1200)
+                                                         max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
     test_views: int = 20
     coverage_samples: int = 20000
 

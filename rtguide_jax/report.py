@@ -1,0 +1,115 @@
+"""Run outputs: metrics.json, map.ply, trajectory.csv and plots (drivers only; no library state)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+import numpy as np
+
+from rtguide_jax import io as rio
+
+
+def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
+    result, shots = explorer.evaluate()
+    result.update(wall_time_s=float(wall_time_s), scene=getattr(explorer.scene, "name", None),
+                  scene_file=getattr(explorer.scene, "path", None), seed=explorer.seed, policy=explorer.cfg.policy,
+                  compute_per_step_s=float(np.median([h["wall_s"] for h in explorer.history])) if explorer.history else None)
+    rio.write_ply(os.path.join(out, "map.ply"), explorer.mapper.gaussians)
+    with open(os.path.join(out, "trajectory.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["t", "x", "y", "theta", "step", "event"])
+        w.writeheader()
+        w.writerows(explorer.log)
+    with open(os.path.join(out, "history.json"), "w") as f:
+        json.dump(explorer.history, f)
+    with open(os.path.join(out, "metrics.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    plot_topdown(os.path.join(out, "topdown.png"), explorer)
+    plot_views(os.path.join(out, "views.png"), shots)
+    plot_history(os.path.join(out, "metrics_over_time.png"), explorer.history)
+    return result
+
+
+def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160, height: int = 120) -> dict:
+    """Metrics of a saved map against the scene (same test poses as the run that made it)."""
+    from rtguide_jax import metrics, sim
+    from rtguide_jax import render as rr
+    from rtguide_jax.types import Intrinsics, Pose
+
+    intr = Intrinsics.from_fov(width, height, 90.0)
+    poses = scene.test_poses(n_views, seed=10_000 + seed)
+    rows = []
+    for i in range(n_views):
+        pose = Pose(poses.R[i], poses.t[i])
+        rgb, depth = scene.render(intr, pose)
+        out = rr.render(g, intr, pose)
+        rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
+    result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+    active = np.asarray(g.active) > 0.5
+    result.update(metrics.coverage(np.asarray(g.means)[active], sim.observable_samples(scene, 20000, seed=0, intr=intr)))
+    result["n_gaussians"] = int(active.sum())
+    return result
+
+
+def _mpl():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_topdown(path, explorer):
+    plt = _mpl()
+    g = explorer.mapper.gaussians
+    active = np.asarray(g.active) > 0.5
+    m = np.asarray(g.means)[active]
+    u = np.asarray(explorer.uncertainty.value)[active]
+    fig, ax = plt.subplots(figsize=(7, 6))
+    reg = explorer.last_regions
+    if reg is not None:
+        lo, _ = explorer.scene.bounds
+        size = reg.size
+        om = np.asarray(reg.omega).reshape(reg.dims).max(axis=2)
+        ax.imshow(om.T, origin="lower", extent=(lo[0], lo[0] + size * reg.dims[0], lo[1], lo[1] + size * reg.dims[1]),
+                  cmap="Oranges", alpha=0.35)
+    keep = m[:, 2] > 0.1
+    sc = ax.scatter(m[keep, 0], m[keep, 1], c=np.log10(u[keep] + 1e-6), s=0.3, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="log10 uncertainty")
+    traj = np.array([[r["x"], r["y"]] for r in explorer.log])
+    if len(traj):
+        ax.plot(traj[:, 0], traj[:, 1], "r-", lw=1.2, label="trajectory")
+        ax.plot(*traj[0], "go", label="start")
+        ax.plot(*traj[-1], "r^", label="end")
+    lo, hi = explorer.scene.bounds
+    ax.set_xlim(lo[0] - 0.3, hi[0] + 0.3); ax.set_ylim(lo[1] - 0.3, hi[1] + 0.3)
+    ax.set_aspect("equal"); ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("map (Gaussians above the floor), region utility, trajectory")
+    fig.tight_layout(); fig.savefig(path, dpi=120); plt.close(fig)
+
+
+def plot_views(path, shots):
+    if not shots:
+        return
+    rows = [np.concatenate([rio.to_uint8(rgb), rio.to_uint8(col), rio.depth_to_rgb(d, 5.0),
+                            rio.depth_to_rgb(np.where(d > 0, dh, 0), 5.0)], 1) for rgb, col, d, dh in shots]
+    rio.save_png(path, np.concatenate(rows, 0))
+
+
+def plot_history(path, history):
+    if not history:
+        return
+    plt = _mpl()
+    t = [h["sim_time_s"] for h in history]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    axes[0].plot(t, [h["n_gaussians"] for h in history]); axes[0].set_title("Gaussians")
+    cov = [(h["sim_time_s"], h["coverage"]) for h in history if h.get("coverage") is not None]
+    if cov:
+        axes[1].plot(*zip(*cov), "o-")
+    axes[1].set_title("coverage (2k samples)"); axes[1].set_ylim(0, 1)
+    axes[2].plot(t, [h["wall_s"] for h in history]); axes[2].set_title("compute per step [s]")
+    for ax in axes:
+        ax.set_xlabel("simulated time [s]"); ax.grid(alpha=0.3)
+    fig.tight_layout(); fig.savefig(path, dpi=110); plt.close(fig)

@@ -1,0 +1,137 @@
+"""The closed loop end to end, resume, the CLI's errors, and the PLY round trip."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rtguide_jax as rg
+from rtguide_jax import cli, explore, io as rio, sim
+
+# Expansions, not wall time, bound the planner here, so runs are deterministic.
+SMALL = explore.ExploreConfig(width=48, height=36, test_views=3, coverage_samples=2000,
+                              planner=dataclasses.replace(explore.ExploreConfig().planner, time_limit=1e9, max_expansions=300))
+
+
+def test_short_run_explores_without_collisions(tmp_path):
+    scene = sim.make_scene("apartment3")
+    ex = explore.Explorer(scene, SMALL, seed=1)
+    ex.run(6.0)
+    assert ex.sim_time >= 6.0 and ex.collisions == 0 and ex.step_count >= 2
+    assert int(np.asarray(ex.mapper.gaussians.num_active())) > 500
+    xy = np.array([[r["x"], r["y"]] for r in ex.log])
+    assert np.all(scene.is_free(xy, SMALL.robot_radius))
+    result, _ = ex.evaluate()
+    for key in ("psnr", "ssim", "lpips", "depth_rmse", "coverage", "collisions", "sim_time_s", "steps", "n_gaussians"):
+        assert key in result
+
+
+def test_resume_equals_running_through(tmp_path):
+    scene = sim.make_scene("apartment3")
+    straight = explore.Explorer(scene, SMALL, seed=2).run(5.0)
+    first = explore.Explorer(scene, SMALL, seed=2).run(2.0)
+    arrays, meta = first.state_dict()
+    rio.save_checkpoint(str(tmp_path / "ck"), arrays, meta)
+    arrays, meta = rio.load_checkpoint(str(tmp_path / "ck"))
+    resumed = explore.Explorer(scene, SMALL, seed=2)
+    resumed.load_state_dict(arrays, meta)
+    resumed.run(5.0)
+    a = np.array([[r["x"], r["y"], r["theta"]] for r in straight.log])
+    b = np.array([[r["x"], r["y"], r["theta"]] for r in resumed.log])
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(straight.mapper.gaussians.means), np.asarray(resumed.mapper.gaussians.means), atol=1e-5)
+
+
+def test_checkpoint_loads_no_pickle_and_survives_a_partial_write(tmp_path):
+    folder = str(tmp_path / "ck")
+    rio.save_checkpoint(folder, {"a": np.arange(3)}, {"step": 1})
+    # A crash while writing the next checkpoint leaves a temp file and the old state intact.
+    with open(os.path.join(folder, ".tmp-partial"), "wb") as f:
+        f.write(b"\x00garbage")
+    arrays, meta = rio.load_checkpoint(folder)
+    assert meta["step"] == 1 and np.array_equal(arrays["a"], np.arange(3))
+
+
+def test_ply_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    g = rg.Gaussians.create(rng.normal(size=(50, 3)), rng.uniform(0.01, 0.2, 50), rng.uniform(0, 1, (50, 3)), rng.uniform(0.1, 0.9, 50))
+    g = dataclasses.replace(g, active=g.active.at[3].set(0.0)).with_capacity(64)
+    path = str(tmp_path / "map.ply")
+    assert rio.write_ply(path, g) == 49
+    back = rio.read_ply(path)
+    keep = np.asarray(g.active) > 0.5
+    for f in ("means", "log_radii", "logit_opacities"):
+        np.testing.assert_array_equal(np.asarray(getattr(back, f)), np.asarray(getattr(g, f))[keep])
+    np.testing.assert_allclose(np.asarray(back.colors), np.asarray(g.colors)[keep], atol=1e-6)
+    head = open(path, "rb").read(2000).split(b"end_header")[0].decode()
+    for prop in rio.PLY_PROPERTIES:
+        assert f"property float {prop}\n" in head
+
+
+def test_bad_ply_files_fail_before_allocating(tmp_path):
+    good = str(tmp_path / "g.ply")
+    g = rg.Gaussians.create(np.zeros((4, 3)), np.full(4, 0.1), np.zeros((4, 3)), np.full(4, 0.5))
+    rio.write_ply(good, g)
+    data = open(good, "rb").read()
+    lying = data.replace(b"element vertex 4", b"element vertex 400000000")
+    (tmp_path / "lying.ply").write_bytes(lying)
+    with pytest.raises(ValueError, match="vertices"):
+        rio.read_ply(str(tmp_path / "lying.ply"))
+    (tmp_path / "missing.ply").write_bytes(data.replace(b"property float opacity\n", b"property float opacitx\n"))
+    with pytest.raises(ValueError, match="missing properties"):
+        rio.read_ply(str(tmp_path / "missing.ply"))
+    nan = bytearray(data)
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    nan[end:end + 4] = np.float32(np.nan).tobytes()
+    (tmp_path / "nan.ply").write_bytes(bytes(nan))
+    with pytest.raises(ValueError, match="NaN"):
+        rio.read_ply(str(tmp_path / "nan.ply"))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["explore", "--scene", "nope"], "unknown scene"),
+    (["explore", "--scene-file", "/does/not/exist.bam"], "scene file not found"),
+    (["explore", "--budget", "0"], "--budget"),
+    (["explore", "--budget", "-3"], "--budget"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
+    out = tmp_path / "o"
+    code = cli.main(argv + ["--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0]
+    assert not out.exists() or not any(p.name != ".rtguide_write_test" for p in out.iterdir())
+
+
+def test_cli_unwritable_output_and_unreadable_scene(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert cli.main(["explore", "--out", str(blocker / "sub")]) == 2
+    assert "cannot write" in capsys.readouterr().err
+    bad = tmp_path / "bad.egg"
+    bad.write_text("not a model {{{")
+    assert cli.main(["explore", "--scene-file", str(bad), "--out", str(tmp_path / "o2")]) == 2
+    assert "scene file" in capsys.readouterr().err
+
+
+def test_cli_explore_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    code = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "explore", "--scene", "box_room", "--budget", "3",
+                           "--out", str(out), "--quiet"], env=env, capture_output=True, text=True, timeout=900)
+    assert code.returncode == 0, code.stderr[-2000:]
+    m = json.load(open(out / "metrics.json"))
+    for key in ("psnr", "ssim", "lpips", "depth_rmse", "coverage", "collisions", "sim_time_s", "wall_time_s", "steps", "n_gaussians"):
+        assert key in m
+    for name in ("map.ply", "trajectory.csv", "topdown.png", "views.png", "metrics_over_time.png"):
+        assert (out / name).exists()
+    g = rio.read_ply(str(out / "map.ply"))
+    assert g.capacity == m["n_gaussians"]
+    ev = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "evaluate", str(out)], env=env, capture_output=True,
+                        text=True, timeout=900)
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    assert json.load(open(out / "evaluation.json"))["n_gaussians"] == m["n_gaussians"]
