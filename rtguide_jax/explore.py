@@ -169,8 +169,15 @@ class Explorer:
         if goal is None:
             self.last_plan = None
             return None, goal, path
-        res = search.plan(self.state, goal, idx.check, self._utility if self.cfg.policy == "rtguide" else None,
-                          self.cfg.planner)
+        utility = self._utility if self.cfg.policy == "rtguide" else None
+        res = search.plan(self.state, goal, idx.check, utility, self.cfg.planner)
+        if res.status == "start_in_collision":
+            # The robot sits inside the inflated map (an obstacle seen late): escape with the
+            # bare footprint (no radius inflation) for this step, then the full margin again.
+            escape = dataclasses.replace(self.cfg.planner, radius_scale=1.0)
+            tight = collision.CollisionIndex.build(self.mapper.gaussians, escape.robot_radius, 1.0,
+                                                   ground_band=self.cfg.ground_band)
+            res = search.plan(self.state, goal, tight.check, utility, escape)
         self.last_plan = res
         return res, goal, path
 
@@ -183,8 +190,9 @@ class Explorer:
             pts = [(x, y) for i, x in enumerate(xs) for y in (ys if i % 2 == 0 else ys[::-1])]
             pts = np.asarray(pts)
             self._survey = list(pts[self.scene.is_free(pts, self.cfg.robot_radius + 0.1)])
-        while self._survey and np.linalg.norm(np.asarray(self._survey[0]) - self.state[:2]) < 0.5:
-            self._survey.pop(0)
+        while self._survey and (np.linalg.norm(np.asarray(self._survey[0]) - self.state[:2]) < 0.5 or self.stuck >= 3):
+            self._survey.pop(0)  # reached, or unreachable after three failed plans
+            self.stuck = 0
         return np.asarray(self._survey[0]) if self._survey else None
 
     def _frontier_goal(self, idx):

@@ -1,0 +1,100 @@
+"""The paper's closed-loop table (Table III) on our scenes: RT-GuIDE against the baselines.
+
+Methods: rtguide (the paper), frontier (frontier-based exploration on a 5 cm grid),
+fisherrf (frontier targets scored by FisherRF's information), gt (a uniform survey path).
+Each runs for the same simulated-time budget from the same start; metrics on held-out test
+views (PSNR, SSIM, LPIPS, depth RMSE), coverage of observable surfaces, collisions and compute
+per step.
+
+Usage:  python experiments/closed_loop.py [--scenes ...] [--methods ...] [--budget 150]
+Writes experiments/results/closed_loop.json, closed_loop.md (a Table III) and closed_loop.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import numpy as np
+
+from rtguide_jax import explore, report, sim
+
+COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
+           ("coverage", "coverage"), ("collisions", "collisions"), ("compute_per_step_s", "s/step")]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", nargs="+", default=["apartment0", "apartment1", "apartment2"])
+    ap.add_argument("--methods", nargs="+", default=["rtguide", "frontier", "fisherrf", "gt"])
+    ap.add_argument("--budget", type=float, default=150.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    rows = []
+    for scene_name in args.scenes:
+        try:
+            scene = sim.make_scene(scene_name)
+        except ImportError as e:
+            print(f"skipping {scene_name}: {e}")
+            continue
+        for method in args.methods:
+            t0 = time.perf_counter()
+            ex = explore.Explorer(scene, explore.ExploreConfig(policy=method), seed=args.seed)
+            ex.run(args.budget)
+            res, _ = ex.evaluate()
+            res.update(scene=scene_name, method=method, wall_time_s=time.perf_counter() - t0,
+                       compute_per_step_s=float(np.median([h["wall_s"] for h in ex.history])))
+            rows.append(res)
+            run_dir = os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
+            os.makedirs(run_dir, exist_ok=True)
+            report.plot_topdown(os.path.join(run_dir, "topdown.png"), ex)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()}), flush=True)
+            with open(os.path.join(args.out, "closed_loop.json"), "w") as f:
+                json.dump({"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                                       "jax": jax.__version__}, "settings": vars(args), "rows": rows}, f, indent=2)
+            write_table(rows, args)
+    write_table(rows, args)
+    plot(rows, args)
+
+
+def write_table(rows, args):
+    """Table III: per scene and the mean over scenes (rewritten after every run)."""
+    lines = ["| scene | method | " + " | ".join(c[1] for c in COLUMNS) + " |",
+             "|---|---|" + "---|" * len(COLUMNS)]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['method']} | " + " | ".join(f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k, _ in COLUMNS) + " |")
+    for m in args.methods:
+        rs = [r for r in rows if r["method"] == m]
+        if rs:
+            lines.append(f"| **mean** | **{m}** | " + " | ".join(f"{np.mean([r[k] for r in rs]):.3f}" for k, _ in COLUMNS) + " |")
+    with open(os.path.join(args.out, "closed_loop.md"), "w") as f:
+        f.write(f"Closed loop, budget {args.budget:g} simulated s, seed {args.seed}\n\n" + "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def plot(rows, args):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
+    for ax, (key, label) in zip(axes, [("psnr", "PSNR [dB]"), ("coverage", "coverage"), ("depth_rmse", "depth RMSE [m]")]):
+        for i, m in enumerate(args.methods):
+            vals = [r[key] for r in rows if r["method"] == m]
+            ax.bar(np.arange(len(vals)) + i * 0.2, vals, width=0.2, label=m)
+        ax.set_xticks(np.arange(len(args.scenes)) + 0.3, args.scenes, fontsize=8)
+        ax.set_title(label)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, "closed_loop.png"), dpi=120)
+
+
+if __name__ == "__main__":
+    main()
