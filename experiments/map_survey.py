@@ -104,6 +104,7 @@ def main():
     ap.add_argument("--densify-stride", type=int, default=2, help="1: a Gaussian per pixel (SplaTAM)")
     ap.add_argument("--max-frames", type=int, default=0, help="cut each survey (0: whole)")
     ap.add_argument("--quick", action="store_true", help="one scene, 10 iterations, 12 frames")
+    ap.add_argument("--tag", default="", help="suffix for the result files")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     if args.quick:
@@ -135,7 +136,7 @@ def main():
     if proc:
         out["targets"]["psnr_db>=25 (procedural)"] = all(r["psnr"] >= 25 for r in proc)
         out["targets"]["coverage>=0.95 (procedural)"] = all(r["coverage"] >= 0.95 for r in proc)
-    suffix = "_quick" if args.quick else ""
+    suffix = ("_quick" if args.quick else "") + args.tag
     with open(os.path.join(args.out, f"map_survey{suffix}.json"), "w") as f:
         json.dump(out, f, indent=2)
     # Gallery: per run, three test views: true | rendered colour, true | rendered depth.
