@@ -128,9 +128,8 @@ class Explorer:
         n = len(states)
         padded = np.concatenate([states, np.repeat(states[-1:], (-n) % 32, 0)])
         poses = camera_pose(padded[:, 0], padded[:, 1], padded[:, 2], self.cfg.camera_height)
-        mode = "count"
         xi = info.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses,
-                               lambda_xi=self.cfg.lambda_xi, mode=mode, ground_band=self.cfg.ground_band)
+                               lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band)
         return np.asarray(xi)[:n]
 
     def _guidance_goal(self, idx):

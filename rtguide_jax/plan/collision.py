@@ -79,7 +79,8 @@ class CollisionIndex:
 
     Cells have the edge ``cell`` >= the influence radius of every Gaussian in the grid, so the
     27 cells around a point hold every Gaussian that can hit it; Gaussians with a larger reach
-    sit in a dense list ``big``.  Shapes are static per build (cell capacity is a power of two).
+    sit in a dense list ``big``.  Queries expand (point, Gaussian) candidates into a buffer that
+    grows in powers of two, so their work follows the Gaussians near the points.
     """
 
     origin: jax.Array  # (3,)
@@ -87,7 +88,7 @@ class CollisionIndex:
     dims: jax.Array  # (3,) int32 (nx, ny, nz)
     order: jax.Array  # (N,) Gaussian slots sorted by cell
     cell_start: jax.Array  # (C + 1,) offsets into order
-    capacity: int  # most Gaussians in one cell (power of two)
+    capacity: int  # most Gaussians in one cell, rounded up to a power of two (reported, not a bound)
     centres: jax.Array  # (N, 3)
     reach_sq: jax.Array  # (N,)
     in_grid: jax.Array  # (N,) bool
@@ -111,7 +112,6 @@ class CollisionIndex:
         dims = tuple(int(x) for x in np.maximum(np.ceil((hi - lo) / cell), 1))
         in_grid = valid & (jnp.sqrt(reach_sq) <= cell)
         order, start, cap = _build(centres, in_grid, jnp.asarray(lo, jnp.float32), cell, dims)
-        # Grid Gaussians must all be in the grid's cells (cap is kept for reference only).
         big = np.flatnonzero(v & ~np.asarray(in_grid))
         nbig = max(1, 1 << int(max(len(big) - 1, 0)).bit_length())
         big = np.concatenate([big, np.full(nbig - len(big), g.capacity)]).astype(np.int32)
