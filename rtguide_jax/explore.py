@@ -50,6 +50,9 @@ class ExploreConfig:
                                                          max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
     test_views: int = 20
     coverage_samples: int = 20000
+    # Spread collision checks and view utilities over every local device (rtguide_jax.parallel);
+    # the answers are those of the single-device path.
+    shard: bool = False
 
 
 def _rng_state(rng):
@@ -86,6 +89,12 @@ class Explorer:
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
                                                cfg.planner.omega_max)
         self._coverage_pts = None
+        self._budgets: dict = {}  # collision-query pair buffers, kept across map updates (no regrowth)
+        self._mesh = None
+        if cfg.shard:
+            from rtguide_jax import parallel
+
+            self._mesh = parallel.make_mesh()
 
     # ------------------------------------------------------------ sensing
     def pose(self, state=None):
@@ -105,13 +114,27 @@ class Explorer:
         return upd
 
     # ----------------------------------------------------------- planning
-    def _index(self):
-        p = self.cfg.planner
-        return collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius, p.radius_scale,
-                                              ground_band=self.cfg.ground_band)
+    def _index(self, planner=None, radius_scale=None):
+        p = self.cfg.planner if planner is None else planner
+        idx = collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius,
+                                             p.radius_scale if radius_scale is None else radius_scale,
+                                             ground_band=self.cfg.ground_band)
+        # The query's candidate buffer is sized per query shape: sharing one dict across the
+        # indices of successive map updates keeps its size (no regrowth, no recompilation).
+        object.__setattr__(idx, "_budget", self._budgets)
+        return idx
+
+    def _collides(self, idx):
+        """points (M, 3) -> (M,) bool against ``idx``, on one device or spread over the mesh."""
+        if self._mesh is None:
+            return idx.check
+        from rtguide_jax import parallel
+
+        return lambda pts: parallel.index_check(idx, pts, mesh=self._mesh)
 
     def _segment_free(self, idx):
         heights = self.cfg.planner.check_heights
+        collides = self._collides(idx)
 
         def free(a, b):
             a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -119,7 +142,7 @@ class Explorer:
             ts = np.linspace(0, 1, n)[:, None]
             states = np.c_[a + ts * (b - a), np.zeros(n)][None]  # (1, n, 3) along the segment
             pts = search.sample_points(states, heights)
-            return not bool(np.any(np.asarray(idx.check(_pad(pts)))[: len(pts)]))
+            return not bool(np.any(np.asarray(collides(_pad(pts)))[: len(pts)]))
 
         return free
 
@@ -128,8 +151,14 @@ class Explorer:
         n = len(states)
         padded = np.concatenate([states, np.repeat(states[-1:], (-n) % 32, 0)])
         poses = camera_pose(padded[:, 0], padded[:, 1], padded[:, 2], self.cfg.camera_height)
-        xi = info.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses,
-                               lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band)
+        if self._mesh is not None:
+            from rtguide_jax import parallel
+
+            xi = parallel.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses, mesh=self._mesh,
+                                       lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band)
+        else:
+            xi = info.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses,
+                                   lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band)
         return np.asarray(xi)[:n]
 
     def _guidance_goal(self, idx):
@@ -146,7 +175,7 @@ class Explorer:
         lo, hi = self.scene.bounds
         inside = np.all((vps[:, :2] >= lo[:2]) & (vps[:, :2] <= hi[:2]), 1)
         pts = np.c_[vps[:, :2], np.full(len(vps), self.cfg.planner.check_heights[0])].astype(np.float32)
-        free = ~np.asarray(idx.check(_pad(pts)))[: len(pts)] & inside
+        free = ~np.asarray(self._collides(idx)(_pad(pts)))[: len(pts)] & inside
         vps, om = vps[free], om[free]
         if len(vps) == 0:
             return None, []
@@ -169,14 +198,13 @@ class Explorer:
             self.last_plan = None
             return None, goal, path
         utility = self._utility if self.cfg.policy == "rtguide" else None
-        res = search.plan(self.state, goal, idx.check, utility, self.cfg.planner)
+        res = search.plan(self.state, goal, self._collides(idx), utility, self.cfg.planner)
         if res.status == "start_in_collision":
             # The robot sits inside the inflated map (an obstacle seen late): escape with the
             # bare footprint (no radius inflation) for this step, then the full margin again.
             escape = dataclasses.replace(self.cfg.planner, radius_scale=1.0)
-            tight = collision.CollisionIndex.build(self.mapper.gaussians, escape.robot_radius, 1.0,
-                                                   ground_band=self.cfg.ground_band)
-            res = search.plan(self.state, goal, tight.check, utility, escape)
+            tight = self._index(escape)
+            res = search.plan(self.state, goal, self._collides(tight), utility, escape)
         self.last_plan = res
         return res, goal, path
 

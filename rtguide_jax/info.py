@@ -258,9 +258,11 @@ def jacobian_sq_norms(g: Gaussians, intr: Intrinsics, pose: Pose, *, tile_size: 
         budget = 1 << (budget + int(missing) - 1).bit_length()
 
 
+_FIELDS = ("means", "colors", "log_radii", "logit_opacities")
+
+
 def _tree_dot(a: Gaussians, b: Gaussians):
-    fields = ("means", "colors", "log_radii", "logit_opacities")
-    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in fields)
+    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in _FIELDS)
 
 
 def exact_trace(g: Gaussians, var: Gaussians, intr: Intrinsics, pose: Pose, **kwargs) -> jax.Array:
@@ -278,11 +280,13 @@ def variance_from_uncertainty(g: Gaussians, u) -> Gaussians:
 
 def fisher_score(g: Gaussians, h_train: Gaussians, intr: Intrinsics, pose: Pose, *, lam: float = 1e-6, **kwargs):
     """FisherRF's acquisition: sum(diag(J^T J) at the candidate / (H_train + lambda))."""
-    h = jacobian_sq_norms(g, intr, pose, **kwargs)
-    fields = ("means", "colors", "log_radii", "logit_opacities")
+    return _fisher_sum(g, jacobian_sq_norms(g, intr, pose, **kwargs), h_train, lam)
+
+
+def _fisher_sum(g: Gaussians, h: Gaussians, h_train: Gaussians, lam):
     mask = g.valid_mask()
     total = 0.0
-    for f in fields:
+    for f in _FIELDS:
         ratio = getattr(h, f) / (getattr(h_train, f) + lam)
         m = mask.reshape((-1,) + (1,) * (ratio.ndim - 1))
         total = total + jnp.sum(jnp.where(m, ratio, 0.0))

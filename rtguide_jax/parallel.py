@@ -1,0 +1,268 @@
+"""The heavy kernels spread over every local device with ``jax.sharding`` (DESIGN.md, "Scaling out").
+
+A :func:`make_mesh` has two axes: ``"cand"`` (candidates: collision-check points of the
+primitives, candidate viewpoints) and ``"gauss"`` (the map's Gaussian axis).  Each kernel here
+gives the same answers as its single-device twin:
+
+===============================  =====================================  ==========================
+kernel                           single device                          sharded axes
+===============================  =====================================  ==========================
+:func:`hit_counts`, :func:`check`  ``plan.collision.hit_counts/check``    points on cand, Gaussians
+                                                                        on gauss, hits psum-ed
+:func:`index_hit_counts`         ``CollisionIndex.hit_counts``          points on every device
+                                                                        (the grid is replicated)
+:func:`view_utility`             ``info.view_utility``                  poses on cand, Gaussians
+                                                                        on gauss, xi psum-ed
+:func:`information_scores`       ``info.exact_trace`` / ``fisher_score``  poses on every device
+:func:`tree_dot`                 the information sums over Gaussians    Gaussians on every device
+===============================  =====================================  ==========================
+
+One view's Jacobian needs every Gaussian in front of each pixel (the blend is sequential in
+depth), so the exact metrics split the candidate axis, not the Gaussians; their sums over the
+Gaussian axis (``tree_dot``, FisherRF's ``H_train`` accumulation) are sharded.
+
+Shard counts need not divide the data: points, poses and Gaussians are padded (padding points
+and poses are dropped from the answers; padding Gaussians are inactive and count for nothing).
+On one device the mesh is 1 x 1 and everything still runs through ``shard_map``.  Several hosts
+join the same mesh through ``jax.distributed.initialize`` before :func:`make_mesh`.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from rtguide_jax import info
+from rtguide_jax.plan import collision
+from rtguide_jax.render._api import _check_inputs, default_max_pairs
+from rtguide_jax.types import Gaussians, Intrinsics, Pose
+
+CAND, GAUSS = "cand", "gauss"
+ALL = (CAND, GAUSS)
+
+
+def make_mesh(candidates: int | None = None, devices=None) -> Mesh:
+    """A (candidates, gaussians) mesh over ``devices`` (default: all devices, all on the Gaussian axis).
+
+    ``candidates`` devices split the candidate axis; the remaining factor splits the Gaussians.
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    n = len(devices)
+    c = 1 if candidates is None else int(candidates)
+    if c < 1 or n % c:
+        raise ValueError(f"candidates={candidates} must divide the {n} devices")
+    return Mesh(np.asarray(devices, dtype=object).reshape(c, n // c), ALL)
+
+
+def _size(mesh: Mesh, axes) -> int:
+    axes = (axes,) if isinstance(axes, str) else axes
+    return int(np.prod([mesh.shape[a] for a in axes]))
+
+
+def _pad(x, multiple: int, value=0):
+    x = jnp.asarray(x)
+    extra = (-x.shape[0]) % multiple
+    if not extra:
+        return x
+    return jnp.concatenate([x, jnp.full((extra,) + x.shape[1:], value, x.dtype)])
+
+
+def _pad_gaussians(g: Gaussians, multiple: int) -> Gaussians:
+    """Pads with inactive slots (no effect on any output) so the capacity divides ``multiple``."""
+    extra = (-g.capacity) % multiple
+    return g if not extra else g.with_capacity(g.capacity + extra)
+
+
+def shard(x, mesh: Mesh, spec: P):
+    """Places ``x`` (any pytree) on ``mesh`` with the partition ``spec`` of its leading axis."""
+    return jax.device_put(x, NamedSharding(mesh, spec))
+
+
+# ------------------------------------------------------------------ collision (dense)
+
+@functools.partial(jax.jit, static_argnames=("mesh", "chunk"))
+def _sharded_dense(points, centres, reach_sq, valid, *, mesh, chunk):
+    def local(pts, c, r, v):
+        counts = collision._dense_counts(pts, c, r, v, min(chunk, c.shape[0]))
+        return jax.lax.psum(counts, GAUSS)
+
+    return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(CAND), P(GAUSS), P(GAUSS), P(GAUSS)),
+                         out_specs=P(CAND))(points, centres, reach_sq, valid)
+
+
+def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, mesh: Mesh,
+               ground_band: float = 0.1, chunk: int = 65536) -> jax.Array:
+    """(M,) hits per point, as :func:`rtguide_jax.plan.collision.hit_counts`, spread over ``mesh``."""
+    points = jnp.asarray(points, jnp.float32)
+    chex.assert_rank(points, 2)
+    chex.assert_axis_dimension(points, 1, 3)
+    m = points.shape[0]
+    centres, reach_sq, valid = collision._obstacles(g, robot_radius, radius_scale, ground_band)
+    ng = _size(mesh, GAUSS)
+    centres, reach_sq, valid = _pad(centres, ng), _pad(reach_sq, ng), _pad(valid, ng, False)
+    counts = _sharded_dense(_pad(points, _size(mesh, CAND)), centres, reach_sq, valid, mesh=mesh,
+                            chunk=int(min(chunk, max(centres.shape[0] // ng, 1))))
+    return counts[:m]
+
+
+def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, mesh: Mesh,
+          ground_band: float = 0.1, tolerance: int = 0) -> jax.Array:
+    """(M,) bool, True = collides: :func:`rtguide_jax.plan.collision.check` spread over ``mesh``."""
+    return hit_counts(points, g, robot_radius, radius_scale, mesh=mesh, ground_band=ground_band) > tolerance
+
+
+# ------------------------------------------------------------------ collision (culled index)
+
+@functools.partial(jax.jit, static_argnames=("mesh", "budget"))
+def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, budget):
+    def local(pts, *rest):
+        counts, total = collision._query(pts, *rest, budget)
+        return counts, jax.lax.pmax(total, ALL)
+
+    rep = P()
+    return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(ALL),) + (rep,) * 9, out_specs=(P(ALL), rep))(
+        points, origin, cell, dims, order, start, centres, reach_sq, big, valid)
+
+
+def index_hit_counts(index: collision.CollisionIndex, points, *, mesh: Mesh) -> jax.Array:
+    """(M,) hits per point from a :class:`CollisionIndex`, the points split over every device.
+
+    The index (its grid over the map) is replicated; each device expands the candidate pairs of
+    its own points into a buffer that grows, as the single-device query's, until all fit.
+    """
+    points = jnp.asarray(points, jnp.float32)
+    chex.assert_rank(points, 2)
+    m = points.shape[0]
+    n = _size(mesh, ALL)
+    padded = _pad(points, n)
+    per = padded.shape[0] // n
+    key = ("sharded", per, n)
+    budget = index._budget.get(key, 1 << int(max(64 * per, 1024) - 1).bit_length())
+    while True:
+        counts, total = _sharded_query(padded, index.origin, index.cell, index.dims, index.order, index.cell_start,
+                                       index.centres, index.reach_sq, index.big, index.valid, mesh=mesh,
+                                       budget=budget)
+        if int(total) <= budget:
+            index._budget[key] = budget
+            return counts[:m]
+        budget = 1 << (int(total) - 1).bit_length()
+
+
+def index_check(index: collision.CollisionIndex, points, *, mesh: Mesh) -> jax.Array:
+    """(M,) bool: :meth:`CollisionIndex.check` with the points split over every device."""
+    return index_hit_counts(index, points, mesh=mesh) > index.tolerance
+
+
+# ------------------------------------------------------------------ view utility
+
+@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "ground_band", "mesh"))
+def _sharded_utility(g, uncertainty, intr, R, t, lambda_xi, *, mode, max_range, ground_band, mesh):
+    # Classes need the mean and std over all planning Gaussians: computed on the whole
+    # (sharded) arrays, XLA reduces across devices; the per-pose counts are then local sums.
+    cls = info.classify(uncertainty, info.planning_mask(g, ground_band=ground_band))
+
+    def local(g_l, cls_l, u_l, R_l, t_l):
+        fn = lambda R1, t1: info._utility_one(Pose(R1, t1), g_l, cls_l, u_l, intr, lambda_xi, mode, max_range)  # noqa: E731
+        return jax.lax.psum(jax.vmap(fn)(R_l, t_l), GAUSS)
+
+    return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(GAUSS), P(GAUSS), P(GAUSS), P(CAND), P(CAND)),
+                         out_specs=P(CAND))(g, cls, uncertainty, R, t)
+
+
+def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, mesh: Mesh, lambda_xi: float = 1.0,
+                 mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1) -> jax.Array:
+    """(P,) xi of P candidate poses: :func:`rtguide_jax.info.view_utility` spread over ``mesh``."""
+    if mode not in ("count", "sum"):
+        raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
+    uncertainty = jnp.asarray(uncertainty, jnp.float32)
+    chex.assert_shape(uncertainty, (g.capacity,))
+    if poses.R.ndim == 2:
+        poses = Pose(poses.R[None], poses.t[None])
+    chex.assert_rank(poses.R, 3)
+    p = poses.R.shape[0]
+    ng, nc = _size(mesh, GAUSS), _size(mesh, CAND)
+    gp = _pad_gaussians(g, ng)
+    up = _pad(uncertainty, ng)
+    R = _pad(jnp.asarray(poses.R, jnp.float32), nc, 0.0)
+    R = R.at[p:].set(jnp.eye(3)) if R.shape[0] > p else R
+    t = _pad(jnp.asarray(poses.t, jnp.float32), nc, 0.0)
+    xi = _sharded_utility(gp, up, intr, R, t, jnp.float32(lambda_xi), mode=mode, max_range=float(max_range),
+                          ground_band=float(ground_band), mesh=mesh)
+    return xi[:p]
+
+
+# ------------------------------------------------------------------ information metrics
+
+def _tree_dot_local(a: Gaussians, b: Gaussians):
+    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in info._FIELDS)
+
+
+@functools.partial(jax.jit, static_argnames=("mesh",))
+def _sharded_tree_dot(a, b, *, mesh):
+    local = lambda x, y: jax.lax.psum(_tree_dot_local(x, y), ALL)  # noqa: E731
+    return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(ALL), P(ALL)), out_specs=P())(a, b)
+
+
+def tree_dot(a: Gaussians, b: Gaussians, *, mesh: Mesh) -> jax.Array:
+    """sum over Gaussians and parameters of a * b (e.g. Tr(Var diag(J^T J))), Gaussians split over ``mesh``."""
+    n = _size(mesh, ALL)
+    zero_pad = lambda x: _pad(x, n, 0)  # noqa: E731  (per-parameter values, not a map: pad with zeros)
+    return _sharded_tree_dot(jax.tree_util.tree_map(zero_pad, a), jax.tree_util.tree_map(zero_pad, b), mesh=mesh)
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "metric", "tile_size", "tile_capacity", "max_pairs", "chunk",
+                                             "near", "mesh"))
+def _sharded_scores(g, weights, intr, R, t, lam, *, metric, tile_size, tile_capacity, max_pairs, chunk, near, mesh):
+    def local(g_l, w_l, R_l, t_l):
+        def one(pose):
+            h, missing = info._sq_norms(g_l, intr, Pose(*pose), tile_size=tile_size, tile_capacity=tile_capacity,
+                                        max_pairs=max_pairs, chunk=chunk, near=near)
+            if metric == "trace":
+                return _tree_dot_local(w_l, h), missing
+            return info._fisher_sum(g_l, h, w_l, lam), missing
+
+        scores, missing = jax.lax.map(one, (R_l, t_l))
+        return scores, jax.lax.pmax(jnp.max(missing), ALL)
+
+    return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(), P(), P(ALL), P(ALL)), out_specs=(P(ALL), P()))(
+        g, weights, R, t)
+
+
+def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses: Pose, *, mesh: Mesh,
+                       metric: str = "trace", lam: float = 1e-6, tile_size: int = 8, tile_capacity: int = 1024,
+                       max_pairs: int | None = None, chunk: int = 16, near: float = 0.01) -> jax.Array:
+    """(P,) exact information of P candidate poses, the poses split over every device of ``mesh``.
+
+    ``metric="trace"``: Tr(J Var J^T) with ``weights`` = Var (:func:`rtguide_jax.info.exact_trace`);
+    ``metric="fisher"``: FisherRF's score with ``weights`` = H_train (:func:`info.fisher_score`).
+    """
+    if metric not in ("trace", "fisher"):
+        raise ValueError(f"unknown metric {metric!r}; use 'trace' or 'fisher'")
+    if poses.R.ndim == 2:
+        poses = Pose(poses.R[None], poses.t[None])
+    _check_inputs(g, intr, Pose(poses.R[0], poses.t[0]))
+    p = poses.R.shape[0]
+    n = _size(mesh, ALL)
+    R = _pad(jnp.asarray(poses.R, jnp.float32), n, 0.0)
+    R = R.at[p:].set(jnp.eye(3)) if R.shape[0] > p else R
+    t = _pad(jnp.asarray(poses.t, jnp.float32), n, 0.0)
+    tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
+    ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
+    budget = int(max_pairs) if max_pairs is not None else default_max_pairs(g.capacity, ntiles, tile_capacity)
+    while True:
+        scores, missing = _sharded_scores(g, weights, intr, R, t, jnp.float32(lam), metric=metric,
+                                          tile_size=int(tile_size), tile_capacity=tile_capacity, max_pairs=budget,
+                                          chunk=int(chunk), near=float(near), mesh=mesh)
+        if max_pairs is not None or int(missing) == 0:
+            return scores[:p]
+        budget = 1 << (budget + int(missing) - 1).bit_length()
+
+
+__all__ = ["make_mesh", "shard", "hit_counts", "check", "index_hit_counts", "index_check", "view_utility",
+           "tree_dot", "information_scores", "CAND", "GAUSS"]
