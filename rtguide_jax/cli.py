@@ -132,7 +132,11 @@ def cmd_explore(args) -> int:
     from rtguide_jax import io as rio
     from rtguide_jax import report
 
-    cfg = ex_mod.ExploreConfig(policy=args.policy)
+    if args.rerun:
+        err = _writable(os.path.dirname(os.path.abspath(args.rerun)))
+        if err:
+            return _fail(err)
+    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard)
     explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
     budget = args.budget if args.budget is not None else DEFAULT_BUDGET
     ckpt_dir = os.path.join(out, "checkpoint")
@@ -142,6 +146,22 @@ def cmd_explore(args) -> int:
             return _fail(f"checkpoint was made with --seed {meta.get('config', {}).get('seed')}, not {args.seed}")
         explorer.load_state_dict(arrays, meta)
         budget = meta.get("budget", budget) if args.budget is None else budget
+    sinks = []
+    try:
+        if args.viz:
+            from rtguide_jax.viz import ViserView
+
+            view = ViserView(args.viz_host, args.viz_port)
+            sinks.append(view)
+            print(f"rtguide: live view at http://{view.host}:{view.port}", file=sys.stderr)
+        if args.rerun:
+            from rtguide_jax.viz import RerunRecorder
+
+            sinks.append(RerunRecorder(args.rerun))
+    except (ImportError, OSError) as e:
+        for sink in sinks:
+            sink.close()
+        return _fail(str(e))
     t0 = time.perf_counter()
     bar = tqdm(total=round(budget, 1), unit="sim s", desc="explore", disable=args.quiet)
     bar.update(round(min(explorer.sim_time, budget), 1))
@@ -153,14 +173,20 @@ def cmd_explore(args) -> int:
             row["coverage"] = cov
         bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], collisions=row["collisions"],
                         **({"coverage": f"{cov:.2f}"} if cov is not None else {}))
+        for sink in sinks:
+            sink.update(explorer)
 
     def checkpoint(explorer):
         arrays, meta = explorer.state_dict()
         meta["budget"] = budget
         rio.save_checkpoint(ckpt_dir, arrays, meta)
 
-    explorer.run(budget, callback=progress, checkpoint=checkpoint)
-    bar.close()
+    try:
+        explorer.run(budget, callback=progress, checkpoint=checkpoint)
+    finally:
+        bar.close()
+        for sink in sinks:
+            sink.close()
     result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0)
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
     return 0
@@ -191,6 +217,68 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _floats(text: str, n: int, name: str):
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not all(map(_finite, vals)):
+        raise ValueError(f"{name} must be {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _finite(x: float) -> bool:
+    return x == x and abs(x) != float("inf")
+
+
+def cmd_plan(args) -> int:
+    """Plans in a saved map (any 3DGS PLY of the layout in DESIGN.md): primitive A* to a goal."""
+    try:
+        start = _floats(args.start, 3, "--start")
+        goal = _floats(args.goal, 2, "--goal")
+    except ValueError as e:
+        return _fail(str(e))
+    if not args.robot_radius > 0:
+        return _fail("--robot-radius must be positive")
+    if not os.path.isfile(args.map):
+        return _fail(f"map file not found: {args.map}")
+    if args.out:
+        err = _writable(args.out)
+        if err:
+            return _fail(err)
+    import dataclasses
+
+    import numpy as np
+
+    from rtguide_jax import io as rio
+    from rtguide_jax.plan import collision, search
+
+    try:
+        g = rio.read_ply(args.map)
+    except ValueError as e:
+        return _fail(str(e))
+    cfg = dataclasses.replace(search.PlannerConfig(), robot_radius=args.robot_radius, time_limit=args.time_limit,
+                              max_expansions=args.max_expansions, goal_radius=args.goal_radius)
+    t0 = time.perf_counter()
+    idx = collision.CollisionIndex.build(g, cfg.robot_radius, cfg.radius_scale, ground_band=args.ground_band)
+    build_s = time.perf_counter() - t0
+    res = search.plan(np.asarray(start), np.asarray(goal), idx.check, None, cfg)
+    reached = res.chosen is not None and float(np.linalg.norm(res.chosen.states[-1][:2] - goal)) <= cfg.goal_radius
+    out = {"status": res.status, "reached_goal": bool(reached), "gaussians": int(np.asarray(g.num_active())),
+           "index_build_s": build_s, "plan_s": res.time_s, "expansions": res.expansions,
+           "cost": None if res.chosen is None else res.chosen.cost,
+           "controls": [] if res.chosen is None else np.asarray(res.chosen.controls).round(4).tolist(),
+           "states": [] if res.chosen is None else np.asarray(res.chosen.states).round(4).tolist()}
+    if args.out:
+        with open(os.path.join(args.out, "plan.json"), "w") as f:
+            json.dump(out, f, indent=2)
+        from rtguide_jax import report
+
+        report.plot_plan(os.path.join(args.out, "plan.png"), g, res, start, goal, ground_band=args.ground_band)
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items() if k != "states"}))
+    return 0 if reached else 1
+
+
 DEFAULT_BUDGET = 150.0
 
 
@@ -214,7 +302,23 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="out")
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.add_argument("--shard", action="store_true", help="spread collision checks and utilities over all devices")
+    e.add_argument("--viz", action="store_true", help="serve a live viser view of the run (extra 'viz')")
+    e.add_argument("--viz-host", default="127.0.0.1", help="address the live view binds to (default 127.0.0.1)")
+    e.add_argument("--viz-port", type=int, default=8080)
+    e.add_argument("--rerun", default=None, metavar="FILE", help="record the run to a rerun .rrd file (extra 'viz')")
     e.set_defaults(func=cmd_explore)
+    pl = sub.add_parser("plan", help="plan a collision-free primitive path in a saved 3DGS map (PLY)")
+    pl.add_argument("--map", required=True, help="a 3DGS PLY (e.g. DIR/map.ply of rtguide explore)")
+    pl.add_argument("--start", required=True, help="x,y,theta (metres, radians)")
+    pl.add_argument("--goal", required=True, help="x,y (metres)")
+    pl.add_argument("--robot-radius", type=float, default=0.15)
+    pl.add_argument("--goal-radius", type=float, default=0.4)
+    pl.add_argument("--ground-band", type=float, default=0.1, help="Gaussians below this height are floor")
+    pl.add_argument("--max-expansions", type=int, default=20000)
+    pl.add_argument("--time-limit", type=float, default=30.0, help="seconds of search")
+    pl.add_argument("--out", default=None, help="folder for plan.json and plan.png")
+    pl.set_defaults(func=cmd_plan)
     v = sub.add_parser("evaluate", help="recompute the metrics of a saved map (DIR/map.ply)")
     v.add_argument("dir")
     v.set_defaults(func=cmd_evaluate)

@@ -84,6 +84,7 @@ class Explorer:
         self.history: list[dict] = []  # one row per step (for plots)
         self.last_plan = None
         self.last_regions = None
+        self.last_index = None
         self._survey = None
         self._frontier = None
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
@@ -187,6 +188,7 @@ class Explorer:
 
     def plan(self):
         idx = self._index()
+        self.last_index = idx
         self.graph.add_odometry(self.state[:2], self._segment_free(idx))
         if self.cfg.policy == "gt":
             goal, path = self._survey_goal(), []

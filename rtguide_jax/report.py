@@ -90,6 +90,25 @@ def plot_topdown(path, explorer):
     fig.tight_layout(); fig.savefig(path, dpi=120); plt.close(fig)
 
 
+def plot_plan(path, g, res, start, goal, *, ground_band: float = 0.1):
+    """Top-down view of a planned path in a map: obstacles, A* candidates, the chosen path."""
+    plt = _mpl()
+    active = np.asarray(g.active) > 0.5
+    m = np.asarray(g.means)[active]
+    keep = m[:, 2] > ground_band
+    fig, ax = plt.subplots(figsize=(7, 6))
+    ax.scatter(m[keep, 0], m[keep, 1], s=0.3, c="0.4", label="obstacle Gaussians")
+    for i, c in enumerate(res.candidates):
+        ax.plot(c.states[:, 0], c.states[:, 1], "-", color="C0", lw=0.8, alpha=0.6, label="candidates" if i == 0 else None)
+    if res.chosen is not None:
+        ax.plot(res.chosen.states[:, 0], res.chosen.states[:, 1], "-", color="C1", lw=2.0, label="chosen")
+    ax.plot(start[0], start[1], "go", label="start")
+    ax.plot(goal[0], goal[1], "r*", ms=12, label="goal")
+    ax.set_aspect("equal"); ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(f"plan: {res.status}, {res.expansions} expansions, {res.time_s:.2f} s")
+    fig.tight_layout(); fig.savefig(path, dpi=120); plt.close(fig)
+
+
 def plot_views(path, shots):
     if not shots:
         return

@@ -122,12 +122,12 @@ def test_cli_explore_end_to_end(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     code = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "explore", "--scene", "box_room", "--budget", "3",
-                           "--out", str(out), "--quiet"], env=env, capture_output=True, text=True, timeout=900)
+                           "--out", str(out), "--quiet", "--rerun", str(out / "run.rrd")], env=env, capture_output=True, text=True, timeout=900)
     assert code.returncode == 0, code.stderr[-2000:]
     m = json.load(open(out / "metrics.json"))
     for key in ("psnr", "ssim", "lpips", "depth_rmse", "coverage", "collisions", "sim_time_s", "wall_time_s", "steps", "n_gaussians"):
         assert key in m
-    for name in ("map.ply", "trajectory.csv", "topdown.png", "views.png", "metrics_over_time.png"):
+    for name in ("map.ply", "trajectory.csv", "topdown.png", "views.png", "metrics_over_time.png", "run.rrd"):
         assert (out / name).exists()
     g = rio.read_ply(str(out / "map.ply"))
     assert g.capacity == m["n_gaussians"]
@@ -135,3 +135,63 @@ def test_cli_explore_end_to_end(tmp_path):
                         text=True, timeout=900)
     assert ev.returncode == 0, ev.stderr[-2000:]
     assert json.load(open(out / "evaluation.json"))["n_gaussians"] == m["n_gaussians"]
+
+
+def wall_map(path):
+    """Two walls of Gaussians with a gap at y = 0.9, saved as a 3DGS PLY."""
+    ys = np.arange(-2.0, 2.0, 0.05)
+    wall = np.stack([np.full_like(ys, 1.5), ys, np.full_like(ys, 0.3)], 1)
+    wall = wall[np.abs(wall[:, 1] - 0.9) > 0.45]
+    g = rg.Gaussians.create(wall, np.full(len(wall), 0.02), np.zeros((len(wall), 3)), np.full(len(wall), 0.5))
+    rio.write_ply(str(path), g)
+    return g
+
+
+def test_cli_plan_in_a_saved_map(tmp_path, capsys):
+    from rtguide_jax.plan import collision, primitives, search
+
+    g = wall_map(tmp_path / "map.ply")
+    out = tmp_path / "plan"
+    code = cli.main(["plan", "--map", str(tmp_path / "map.ply"), "--start", "0.3,0,0", "--goal", "2.6,0.9",
+                     "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    res = json.load(open(out / "plan.json"))
+    assert (out / "plan.png").exists() and res["status"] == "ok" and res["reached_goal"]
+    assert res["gaussians"] == g.capacity
+    # The path is the planner's own, and no dense check finds a collision along it.
+    cfg = search.PlannerConfig(robot_radius=0.15, time_limit=30.0, max_expansions=20000)
+    idx = collision.CollisionIndex.build(g, cfg.robot_radius)
+    ref = search.plan(np.array([0.3, 0.0, 0.0]), np.array([2.6, 0.9]), idx.check, None, cfg)
+    np.testing.assert_allclose(np.asarray(res["controls"]), np.asarray(ref.chosen.controls), atol=1e-4)
+    s = jnp.asarray([0.3, 0.0, 0.0], jnp.float32)
+    for u in res["controls"]:
+        _, samples = primitives.expand(s, jnp.asarray([u], jnp.float32), 1.0, 32)
+        pts = search.sample_points(np.asarray(samples), cfg.check_heights)
+        assert not bool(np.any(np.asarray(collision.check(pts, g, cfg.robot_radius))))
+        s = primitives.integrate(s, jnp.asarray(u, jnp.float32), 1.0)
+    # Behind a closed wall: no path, exit 1 with the status printed.
+    ys = np.arange(-6, 6, 0.05)
+    closed = np.stack([np.full_like(ys, 1.0), ys, np.full_like(ys, 0.3)], 1)
+    rio.write_ply(str(tmp_path / "closed.ply"), rg.Gaussians.create(closed, np.full(len(ys), 0.02),
+                                                                   np.zeros((len(ys), 3)), np.full(len(ys), 0.5)))
+    capsys.readouterr()
+    assert cli.main(["plan", "--map", str(tmp_path / "closed.ply"), "--start", "0,0,0", "--goal", "2,0",
+                     "--max-expansions", "300"]) == 1
+    assert json.loads(capsys.readouterr().out)["reached_goal"] is False
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--start", "1,2", "--goal", "2,0"], "--start"),
+    (["--start", "0,0,nan", "--goal", "2,0"], "--start"),
+    (["--start", "0,0,0", "--goal", "a,b"], "--goal"),
+    (["--start", "0,0,0", "--goal", "2,0", "--robot-radius", "0"], "--robot-radius"),
+])
+def test_cli_plan_bad_input(extra, message, tmp_path, capsys):
+    wall_map(tmp_path / "map.ply")
+    assert cli.main(["plan", "--map", str(tmp_path / "map.ply")] + extra) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert cli.main(["plan", "--map", str(tmp_path / "none.ply"), "--start", "0,0,0", "--goal", "1,1"]) == 2
+    assert "not found" in capsys.readouterr().err
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
+    assert cli.main(["plan", "--map", str(tmp_path / "bad.ply"), "--start", "0,0,0", "--goal", "1,1"]) == 2
