@@ -147,19 +147,28 @@ def _cell_ids(points, origin, cell, dims):
 
 def _build(centres, in_grid, origin, cell, dims):
     n_cells = dims[0] * dims[1] * dims[2]
-    ids, _ = _cell_ids(centres, origin, cell, dims)
-    ids = jnp.where(in_grid, ids, n_cells)
+    # Offsets padded to a power-of-two number of cells: one query shape (and one compiled
+    # build) per bucket, however the map's extent changes between updates.
+    bucket = 1 << int(n_cells).bit_length()
+    order, start, most = _build_jit(centres, in_grid, origin, jnp.float32(cell), jnp.asarray(dims, jnp.int32),
+                                    bucket=bucket)
+    cap = int(most) if n_cells else 1
+    cap = 1 << int(max(cap - 1, 0)).bit_length()
+    return order, start, cap
+
+
+@functools.partial(jax.jit, static_argnames=("bucket",))
+def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
     from rtguide_jax.render._binning import radix_argsort
 
-    order = radix_argsort(ids, int(n_cells).bit_length())
-    # Offsets padded to a power-of-two number of cells: one query shape per bucket.
-    bucket = 1 << int(n_cells).bit_length()
+    n_cells = dims[0] * dims[1] * dims[2]
+    ids, _ = _cell_ids(centres, origin, cell, dims)
+    ids = jnp.where(in_grid, ids, n_cells)
+    order = radix_argsort(ids, int(bucket).bit_length())
     counts = jnp.zeros((bucket,), jnp.int32).at[ids].add(1)
     counts = jnp.where(jnp.arange(bucket) < n_cells, counts, 0)
     start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts)])
-    cap = int(np.asarray(counts.max())) if n_cells else 1
-    cap = 1 << int(max(cap - 1, 0)).bit_length()
-    return order, start, cap
+    return order, start, jnp.max(counts)
 
 
 @functools.partial(jax.jit, static_argnames=("budget",))
