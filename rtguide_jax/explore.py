@@ -125,6 +125,16 @@ class Explorer:
         object.__setattr__(idx, "_budget", self._budgets)
         return idx
 
+    @property
+    def _info_intr(self):
+        """The camera at 64 x 48 (same field of view): the exact metrics' image (issue 4)."""
+        return Intrinsics.from_fov(64, 48, self.cfg.hfov)
+
+    def _info_mesh(self):
+        from rtguide_jax import parallel
+
+        return self._mesh if self._mesh is not None else parallel.make_mesh(devices=jax.devices()[:1])
+
     def _collides(self, idx):
         """points (M, 3) -> (M,) bool against ``idx``, on one device or spread over the mesh."""
         if self._mesh is None:
@@ -237,17 +247,23 @@ class Explorer:
             # Nearest-first by travel distance on the voxel grid (classic frontier exploration).
             dist = [c["distance"] for c in clusters]
             return np.asarray(clusters[int(np.argmin(dist))]["centroid"])
-        # FisherRF closed loop: frontier targets scored by Fisher information at a view facing them.
+        # FisherRF closed loop: frontier targets scored by Fisher information at a view facing them
+        # (the information images at the exact metrics' 64 x 48; all targets in one batched call).
         h_train = getattr(self, "_h_train", None)
-        scores = []
-        for c in clusters[:6]:
-            tgt = np.asarray(c["centroid"])
-            yaw = math.atan2(tgt[1] - self.state[1], tgt[0] - self.state[0])
-            pose = self.pose(np.array([tgt[0], tgt[1], yaw]))
-            if h_train is None:
-                scores.append(float(c["size"]))
-            else:
-                scores.append(float(info.fisher_score(self.mapper.gaussians, h_train, self.intr, pose)) / math.exp(c["distance"] / self.cfg.distance_scale))
+        top = clusters[:6]
+        if h_train is None:
+            scores = [float(c["size"]) for c in top]
+        else:
+            from rtguide_jax import parallel
+
+            states = np.array([[c["centroid"][0], c["centroid"][1],
+                                math.atan2(c["centroid"][1] - self.state[1], c["centroid"][0] - self.state[0])]
+                               for c in top])
+            poses = camera_pose(states[:, 0], states[:, 1], states[:, 2], self.cfg.camera_height)
+            g = self.mapper.gaussians
+            fisher = np.asarray(parallel.information_scores(g, info.conform(h_train, g), self._info_intr, poses,
+                                                            mesh=self._info_mesh(), metric="fisher"))
+            scores = [float(f) / math.exp(c["distance"] / self.cfg.distance_scale) for f, c in zip(fisher, top)]
         return np.asarray(clusters[int(np.argmax(scores))]["centroid"])
 
     # ------------------------------------------------------------ execution
@@ -294,7 +310,8 @@ class Explorer:
                 if not ok:
                     break
         if self.cfg.policy == "fisherrf":
-            self._h_train = info.add_views(getattr(self, "_h_train", None), self.mapper.gaussians, self.intr, self.pose())
+            self._h_train = info.add_views(getattr(self, "_h_train", None), self.mapper.gaussians, self._info_intr,
+                                           self.pose())
         self.step_count += 1
         row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
                "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "segments": executed,
@@ -354,6 +371,9 @@ class Explorer:
             arrays[f"kf_R_{i}"], arrays[f"kf_t_{i}"] = np.asarray(kf.pose.R), np.asarray(kf.pose.t)
         if self._frontier is not None:
             arrays["frontier_grid"] = self._frontier.grid
+        h_train = getattr(self, "_h_train", None)
+        if h_train is not None:  # FisherRF's accumulated Hessian
+            arrays.update({"h_train_" + f: np.asarray(getattr(h_train, f)) for f in info._FIELDS + ("active",)})
         meta = {
             "step": self.step_count, "sim_time": self.sim_time, "state": self.state.tolist(),
             "collisions": self.collisions, "stuck": self.stuck, "log": self.log, "history": self.history,
@@ -396,6 +416,10 @@ class Explorer:
 
             self._frontier = FrontierMap(self.scene.bounds, resolution=0.05, max_range=5.0)
             self._frontier.grid = arrays["frontier_grid"]
+        if "h_train_means" in arrays:
+            from rtguide_jax.types import Gaussians
+
+            self._h_train = Gaussians(**{f: jnp.asarray(arrays["h_train_" + f]) for f in info._FIELDS + ("active",)})
 
 
 def _pad(points, multiple: int = 64):

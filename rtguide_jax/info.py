@@ -294,12 +294,34 @@ def _fisher_sum(g: Gaussians, h: Gaussians, h_train: Gaussians, lam):
 
 
 def add_views(h_train: Gaussians | None, g: Gaussians, intr: Intrinsics, poses, **kwargs) -> Gaussians:
-    """Accumulates diag(J^T J) of training views into H_train (FisherRF's Hessian)."""
+    """Accumulates diag(J^T J) of training views into H_train (FisherRF's Hessian).
+
+    The map may have grown or pruned since ``h_train`` was made: it is padded with zeros to the
+    map's capacity and its entries are zeroed wherever the slot is free now (a Gaussian later
+    born in a pruned slot starts with no information).
+    """
+    if h_train is not None:
+        h_train = conform(h_train, g)
     for i in range(poses.R.shape[0] if poses.R.ndim == 3 else 1):
         pose = Pose(poses.R[i], poses.t[i]) if poses.R.ndim == 3 else poses
         h = jacobian_sq_norms(g, intr, pose, **kwargs)
         h_train = h if h_train is None else jax.tree_util.tree_map(jnp.add, h_train, h)
     return h_train
+
+
+def conform(h: Gaussians, g: Gaussians) -> Gaussians:
+    """Per-parameter values ``h`` (a Gaussians-shaped pytree) fitted to the map ``g``: padded with
+    zeros to its capacity, zero in its free slots."""
+    n = g.capacity
+    if h.capacity > n:
+        raise ValueError(f"per-parameter values of capacity {h.capacity} do not fit a map of capacity {n}")
+    live = g.valid_mask()
+
+    def fit(x):
+        x = jnp.concatenate([x, jnp.zeros((n - x.shape[0],) + x.shape[1:], x.dtype)]) if x.shape[0] < n else x
+        return jnp.where(live.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0)
+
+    return jax.tree_util.tree_map(fit, h)
 
 
 def hutchinson_trace(key, g: Gaussians, var: Gaussians, intr: Intrinsics, pose: Pose, *, samples: int = 16,
@@ -328,5 +350,5 @@ def hutchinson_trace(key, g: Gaussians, var: Gaussians, intr: Intrinsics, pose: 
 __all__ = [
     "Uncertainty", "init_uncertainty", "update_uncertainty", "planning_mask", "classify", "visible",
     "view_utility", "jacobian_sq_norms", "exact_trace", "variance_from_uncertainty", "fisher_score",
-    "add_views", "hutchinson_trace", "HIGH", "OTHER", "LOW", "EXCLUDED",
+    "add_views", "conform", "hutchinson_trace", "HIGH", "OTHER", "LOW", "EXCLUDED",
 ]

@@ -216,6 +216,11 @@ def tree_dot(a: Gaussians, b: Gaussians, *, mesh: Mesh) -> jax.Array:
     return _sharded_tree_dot(jax.tree_util.tree_map(zero_pad, a), jax.tree_util.tree_map(zero_pad, b), mesh=mesh)
 
 
+# Candidate-pair buffers that sufficed, per (capacity, intrinsics, tiling): later calls start
+# there instead of regrowing (and recompiling) from the default every time.
+_SCORE_BUDGET: dict = {}
+
+
 @functools.partial(jax.jit, static_argnames=("intr", "metric", "tile_size", "tile_capacity", "max_pairs", "chunk",
                                              "near", "mesh"))
 def _sharded_scores(g, weights, intr, R, t, lam, *, metric, tile_size, tile_capacity, max_pairs, chunk, near, mesh):
@@ -254,8 +259,12 @@ def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses
     t = _pad(jnp.asarray(poses.t, jnp.float32), n, 0.0)
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
     ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
-    budget = int(max_pairs) if max_pairs is not None else default_max_pairs(g.capacity, ntiles, tile_capacity)
+    key = (g.capacity, intr, int(tile_size), tile_capacity)
+    budget = int(max_pairs) if max_pairs is not None else _SCORE_BUDGET.get(
+        key, default_max_pairs(g.capacity, ntiles, tile_capacity))
     while True:
+        if max_pairs is None:
+            _SCORE_BUDGET[key] = budget
         scores, missing = _sharded_scores(g, weights, intr, R, t, jnp.float32(lam), metric=metric,
                                           tile_size=int(tile_size), tile_capacity=tile_capacity, max_pairs=budget,
                                           chunk=int(chunk), near=float(near), mesh=mesh)
