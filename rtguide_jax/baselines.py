@@ -3,21 +3,23 @@
 ``FrontierMap``: a 5 cm occupancy grid of the floor (the obstacle band of a voxel map projected
 to 2-D, as ground robots use), built by casting a subsample of each depth image's rays;
 frontier cells are known-free cells next to unknown ones, clustered by connectivity, with their
-travel distance on the grid (breadth-first search over free cells).
+travel distance on the grid (8-connected shortest paths over free cells, occupied cells
+inflated by the robot's radius) and the grid path there, which the motion primitives follow.
 """
 
 from __future__ import annotations
 
-from collections import deque
+import math
 
 import numpy as np
 
 UNKNOWN, FREE, OCCUPIED = 0, 1, 2
+_STEPS = ((1, 0), (0, 1), (1, 1), (1, -1), (-1, 0), (0, -1), (-1, -1), (-1, 1))  # 8-neighbourhood
 
 
 class FrontierMap:
     def __init__(self, bounds, *, resolution: float = 0.05, max_range: float = 5.0, band=(0.1, 2.0),
-                 ray_stride: int = 4, min_cluster: int = 8):
+                 ray_stride: int = 4, min_cluster: int = 8, robot_radius: float = 0.0, column_stride: int = 1):
         lo, hi = bounds
         self.origin = np.asarray(lo[:2], np.float64)
         self.res = float(resolution)
@@ -25,8 +27,11 @@ class FrontierMap:
         self.grid = np.zeros(self.shape, np.uint8)
         self.max_range = max_range
         self.band = band
-        self.stride = ray_stride
+        self.stride = ray_stride  # image rows between cast rays
+        self.column_stride = column_stride  # image columns between cast rays (1: every column, so
+        # neighbouring rays stay within a cell of each other out to ~5 m at 160 px and 90 degrees)
         self.min_cluster = min_cluster
+        self.robot_radius = float(robot_radius)  # occupied cells are inflated by it for travel
 
     def cell(self, xy):
         ij = np.floor((np.asarray(xy, np.float64) - self.origin) / self.res).astype(int)
@@ -34,8 +39,8 @@ class FrontierMap:
 
     def integrate(self, depth, pose, intr):
         """Marks cells along each (subsampled) ray free, and its end occupied if in the obstacle band."""
-        s = self.stride
-        ii, jj = np.mgrid[s // 2 : intr.height : s, s // 2 : intr.width : s]
+        s, c = self.stride, self.column_stride
+        ii, jj = np.mgrid[s // 2 : intr.height : s, c // 2 : intr.width : c]
         d = depth[ii, jj]
         valid = d > 0
         d = np.where(valid, d, self.max_range)  # no return: free up to the range
@@ -64,42 +69,94 @@ class FrontierMap:
         nb[1:] |= unknown[:-1]; nb[:-1] |= unknown[1:]; nb[:, 1:] |= unknown[:, :-1]; nb[:, :-1] |= unknown[:, 1:]
         return free & nb
 
-    def distances(self, xy):
-        """Breadth-first travel distance (metres) over free cells from ``xy``; inf where unreachable."""
-        start = tuple(self.cell(xy))
-        dist = np.full(self.shape, np.inf)
-        passable = self.grid == FREE
-        passable[start] = True
-        dist[start] = 0.0
-        q = deque([start])
-        while q:
-            i, j = q.popleft()
-            for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-                a, b = i + di, j + dj
-                if 0 <= a < self.shape[0] and 0 <= b < self.shape[1] and passable[a, b] and dist[a, b] == np.inf:
-                    dist[a, b] = dist[i, j] + self.res
-                    q.append((a, b))
-        return dist
+    def passable(self):
+        """Known-free cells farther than ``robot_radius`` from every occupied cell."""
+        free = self.grid == FREE
+        r = int(np.ceil(self.robot_radius / self.res))
+        if r <= 0:
+            return free
+        from scipy import ndimage
 
-    def clusters(self, robot_xy):
-        """Frontier clusters: [{centroid (x, y), size, distance}], reachable ones, nearest first."""
+        occ = self.grid == OCCUPIED
+        if not occ.any():
+            return free
+        clearance = ndimage.distance_transform_edt(~occ) * self.res  # metres to the nearest occupied cell
+        return free & (clearance > self.robot_radius)
+
+    def distances(self, xy):
+        """Shortest travel distance (metres, 8-connected: steps of res and res * sqrt 2) over
+        passable cells from ``xy``; inf where unreachable (Dijkstra of SciPy's csgraph)."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        start = tuple(self.cell(xy))
+        passable = self.passable()
+        passable[start] = True
+        ids = np.arange(passable.size).reshape(self.shape)
+        rows, cols, w = [], [], []
+        for di, dj in _STEPS[:4]:  # each undirected edge once
+            a = passable[max(di, 0):self.shape[0] + min(di, 0), max(dj, 0):self.shape[1] + min(dj, 0)]
+            b = passable[max(-di, 0):self.shape[0] + min(-di, 0), max(-dj, 0):self.shape[1] + min(-dj, 0)]
+            ia = ids[max(di, 0):self.shape[0] + min(di, 0), max(dj, 0):self.shape[1] + min(dj, 0)]
+            ib = ids[max(-di, 0):self.shape[0] + min(-di, 0), max(-dj, 0):self.shape[1] + min(-dj, 0)]
+            both = a & b
+            rows.append(ia[both]); cols.append(ib[both])
+            w.append(np.full(int(both.sum()), self.res * math.hypot(di, dj)))
+        graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(passable.size, passable.size)).tocsr()
+        return dijkstra(graph, directed=False, indices=ids[start]).reshape(self.shape)
+
+    def path(self, dist, target_xy):
+        """(K, 2) shortest grid path from the distance field's source to ``target_xy`` (cell
+        centres), found by descending ``dist``; empty if unreachable."""
+        ij = tuple(self.cell(target_xy))
+        if not np.isfinite(dist[ij]):
+            return np.zeros((0, 2))
+        cells = [ij]
+        while dist[ij] > 0:
+            i, j = ij
+            best, best_d = None, np.inf
+            for di, dj in _STEPS:
+                a, b = i + di, j + dj
+                if 0 <= a < self.shape[0] and 0 <= b < self.shape[1]:
+                    step = self.res * math.hypot(di, dj)
+                    if abs(dist[a, b] + step - dist[ij]) < 1e-6 and dist[a, b] < best_d:
+                        best, best_d = (a, b), dist[a, b]
+            if best is None:  # pragma: no cover - a shortest-path field always has a predecessor
+                raise RuntimeError("broken distance field")
+            ij = best
+            cells.append(ij)
+        return self.origin + (np.asarray(cells[::-1], np.float64) + 0.5) * self.res
+
+    def clusters(self, robot_xy, dist=None):
+        """Frontier clusters: [{centroid (x, y), size, distance}], reachable ones, nearest first.
+
+        ``centroid`` is the cluster's reachable cell nearest its mean; ``distance`` the travel
+        distance to its nearest reachable cell.
+        """
         from scipy import ndimage
 
         mask = self.frontier_mask()
         labels, n = ndimage.label(mask, structure=np.ones((3, 3)))
         if n == 0:
             return []
-        dist = self.distances(robot_xy)
+        dist = self.distances(robot_xy) if dist is None else dist
+        cells = np.argwhere(labels > 0)
+        lab = labels[cells[:, 0], cells[:, 1]]
+        order = np.argsort(lab, kind="stable")
+        cells, lab = cells[order], lab[order]
+        bounds = np.searchsorted(lab, np.arange(1, n + 2))
         out = []
-        for k in range(1, n + 1):
-            cells = np.argwhere(labels == k)
-            if len(cells) < self.min_cluster:
+        for k in range(n):
+            c = cells[bounds[k] : bounds[k + 1]]
+            if len(c) < self.min_cluster:
                 continue
-            dd = dist[cells[:, 0], cells[:, 1]]
-            if not np.isfinite(dd).any():
+            dd = dist[c[:, 0], c[:, 1]]
+            ok = np.isfinite(dd)
+            if not ok.any():
                 continue
-            mean = cells.mean(0)
-            pick = cells[np.argmin(np.where(np.isfinite(dd), np.linalg.norm(cells - mean, axis=1), np.inf))]
-            out.append({"centroid": tuple(self.origin + (pick + 0.5) * self.res), "size": int(len(cells)),
-                        "distance": float(np.nanmin(np.where(np.isfinite(dd), dd, np.nan)))})
+            mean = c.mean(0)
+            pick = c[np.argmin(np.where(ok, np.linalg.norm(c - mean, axis=1), np.inf))]
+            out.append({"centroid": tuple(self.origin + (pick + 0.5) * self.res), "size": int(len(c)),
+                        "distance": float(dd[ok].min())})
         return sorted(out, key=lambda c: c["distance"])

@@ -50,6 +50,7 @@ class ExploreConfig:
                                                          max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
     test_views: int = 20
     coverage_samples: int = 20000
+    frontier_horizon: float = 2.5  # metres of the grid path the frontier baselines' primitives aim along
     # Spread collision checks and view utilities over every local device (rtguide_jax.parallel);
     # the answers are those of the single-device path.
     shard: bool = False
@@ -87,6 +88,8 @@ class Explorer:
         self.last_index = None
         self._survey = None
         self._frontier = None
+        if cfg.policy in ("frontier", "fisherrf"):
+            self._frontier = self._new_frontier_map()
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
                                                cfg.planner.omega_max)
         self._coverage_pts = None
@@ -234,19 +237,30 @@ class Explorer:
             self.stuck = 0
         return np.asarray(self._survey[0]) if self._survey else None
 
-    def _frontier_goal(self, idx):
+    def _new_frontier_map(self):
         from rtguide_jax.baselines import FrontierMap
 
-        if self._frontier is None:
-            self._frontier = FrontierMap(self.scene.bounds, resolution=0.05, max_range=5.0)
-            return None
-        clusters = self._frontier.clusters(self.state[:2])
+        return FrontierMap(self.scene.bounds, resolution=0.05, max_range=5.0, robot_radius=self.cfg.planner.robot_radius)
+
+    def _frontier_goal(self, idx):
+        fm = self._frontier
+        dist = fm.distances(self.state[:2])
+        clusters = fm.clusters(self.state[:2], dist)
         if not clusters:
             return None
+
+        def follow(target):
+            # The primitives follow the grid path: their goal is its furthest point within R_H.
+            path = fm.path(dist, target)
+            if len(path) == 0:
+                return np.asarray(target)
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+            return path[int(np.flatnonzero(arc <= self.cfg.frontier_horizon).max())]
+
         if self.cfg.policy == "frontier":
-            # Nearest-first by travel distance on the voxel grid (classic frontier exploration).
-            dist = [c["distance"] for c in clusters]
-            return np.asarray(clusters[int(np.argmin(dist))]["centroid"])
+            # Nearest-first by travel distance on the grid (classic frontier exploration).
+            d = [c["distance"] for c in clusters]
+            return follow(clusters[int(np.argmin(d))]["centroid"])
         # FisherRF closed loop: frontier targets scored by Fisher information at a view facing them
         # (the information images at the exact metrics' 64 x 48; all targets in one batched call).
         h_train = getattr(self, "_h_train", None)
@@ -264,7 +278,7 @@ class Explorer:
             fisher = np.asarray(parallel.information_scores(g, info.conform(h_train, g), self._info_intr, poses,
                                                             mesh=self._info_mesh(), metric="fisher"))
             scores = [float(f) / math.exp(c["distance"] / self.cfg.distance_scale) for f, c in zip(fisher, top)]
-        return np.asarray(clusters[int(np.argmax(scores))]["centroid"])
+        return follow(clusters[int(np.argmax(scores))]["centroid"])
 
     # ------------------------------------------------------------ execution
     def _execute(self, control) -> bool:
@@ -412,9 +426,7 @@ class Explorer:
         self.mapper.rng.bit_generator.state = meta["mapper_rng"]
         self._survey = None if meta["survey"] is None else [np.asarray(p) for p in meta["survey"]]
         if "frontier_grid" in arrays:
-            from rtguide_jax.baselines import FrontierMap
-
-            self._frontier = FrontierMap(self.scene.bounds, resolution=0.05, max_range=5.0)
+            self._frontier = self._new_frontier_map()
             self._frontier.grid = arrays["frontier_grid"]
         if "h_train_means" in arrays:
             from rtguide_jax.types import Gaussians

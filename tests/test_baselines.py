@@ -1,0 +1,117 @@
+"""The frontier baseline's grid against brute force: BFS, inflation, paths, clusters, ray casting."""
+
+import heapq
+import math
+
+import numpy as np
+import pytest
+
+import rtguide_jax as rg
+from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN, FrontierMap
+
+
+def random_map(seed, radius):
+    fm = FrontierMap((np.zeros(3), np.array([3.0, 2.0, 2.0])), robot_radius=radius)
+    rng = np.random.default_rng(seed)
+    fm.grid[:] = FREE
+    fm.grid[rng.uniform(size=fm.grid.shape) < 0.03] = OCCUPIED
+    fm.grid[:, 20] = OCCUPIED
+    fm.grid[10:18, 20] = FREE  # a door
+    fm.grid[45:, :] = UNKNOWN
+    return fm
+
+
+def brute_passable(fm):
+    occ = np.argwhere(fm.grid == OCCUPIED)
+    out = np.zeros(fm.shape, bool)
+    for i, j in np.argwhere(fm.grid == FREE):
+        d = np.min(np.hypot(occ[:, 0] - i, occ[:, 1] - j)) * fm.res if len(occ) else np.inf
+        out[i, j] = d > fm.robot_radius
+    return out
+
+
+def brute_dijkstra(passable, start, res):
+    """Textbook Dijkstra on the 8-connected grid (steps res and res * sqrt 2)."""
+    dist = np.full(passable.shape, np.inf)
+    passable = passable.copy()
+    passable[start] = True
+    dist[start] = 0.0
+    heap = [(0.0, start)]
+    while heap:
+        d, (i, j) = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di or dj) and 0 <= a < passable.shape[0] and 0 <= b < passable.shape[1] and passable[a, b]:
+                    nd = d + res * math.hypot(di, dj)
+                    if nd < dist[a, b] - 1e-12:
+                        dist[a, b] = nd
+                        heapq.heappush(heap, (nd, (a, b)))
+    return dist
+
+
+@pytest.mark.parametrize("seed, radius", [(0, 0.0), (1, 0.1), (2, 0.15)])
+def test_distances_and_paths_equal_brute_force(seed, radius):
+    fm = random_map(seed, radius)
+    np.testing.assert_array_equal(fm.passable(), brute_passable(fm))
+    start = (0.52, 0.33)
+    dist = fm.distances(start)
+    ref = brute_dijkstra(fm.passable(), tuple(fm.cell(start)), fm.res)
+    np.testing.assert_allclose(dist, ref)
+    assert np.isfinite(dist).sum() > 50
+    passable = fm.passable()
+    for target in np.argwhere(np.isfinite(dist))[::97]:
+        xy = fm.origin + (target + 0.5) * fm.res
+        path = fm.path(dist, xy)
+        cells = fm.cell(path)
+        assert tuple(cells[0]) == tuple(fm.cell(start)) and tuple(cells[-1]) == tuple(target)
+        steps = np.diff(cells, axis=0)
+        assert np.all(np.abs(steps).max(1) == 1)  # 8-connected steps
+        assert fm.res * np.hypot(steps[:, 0], steps[:, 1]).sum() == pytest.approx(dist[tuple(target)])  # shortest
+        assert all(passable[tuple(c)] for c in cells[1:])
+    far = np.argwhere(~np.isfinite(dist))[0]
+    assert len(fm.path(dist, fm.origin + (far + 0.5) * fm.res)) == 0
+
+
+def test_clusters_follow_their_definition():
+    fm = FrontierMap((np.zeros(3), np.array([2.0, 2.0, 2.0])), min_cluster=3)
+    fm.grid[:] = FREE
+    fm.grid[:, 30:] = UNKNOWN  # a long frontier along column 29
+    fm.grid[5, 5] = UNKNOWN  # a one-cell hole: 4 frontier cells, kept (>= 3)
+    fm.grid[20:23, 29] = OCCUPIED  # splits the long frontier in two
+    c = fm.clusters((0.1, 0.1))
+    sizes = sorted(x["size"] for x in c)
+    assert sizes == sorted([4, 20, len(range(23, fm.shape[0]))])
+    assert [x["distance"] for x in c] == sorted(x["distance"] for x in c)  # nearest first
+    hole = c[0]
+    # Start cell (2, 2); the nearest frontier cell around the hole at (5, 5) is (4, 5) (or (5, 4)):
+    # two diagonal steps and one straight.
+    assert hole["size"] == 4 and hole["distance"] == pytest.approx(fm.res * (1 + 2 * math.sqrt(2)), abs=1e-9)
+    fm.min_cluster = 5
+    assert sorted(x["size"] for x in fm.clusters((0.1, 0.1))) == sizes[1:]
+
+
+def test_integrate_marks_free_space_and_the_wall():
+    fm = FrontierMap((np.array([-1.0, -1.0, 0]), np.array([4.0, 2.0, 2.0])), ray_stride=2)
+    intr = rg.Intrinsics.from_fov(32, 24, 90.0)
+    pose = rg.camera_pose(0.0, 0.5, 0.0, 0.5)  # looking along +x
+    depth = np.full((24, 32), 2.0, np.float32)  # a wall 2 m ahead
+    fm.integrate(depth, pose, intr)
+    occ = fm.origin + (np.argwhere(fm.grid == OCCUPIED) + 0.5) * fm.res
+    assert len(occ) >= 8 and np.all(np.abs(occ[:, 0] - 2.0) <= fm.res)  # ray ends: on the wall only
+    assert np.all(np.abs(occ[:, 1] - 0.5) <= 2.0 + fm.res)  # within the 90 degree footprint
+    # Pixels of the stride-2 ray grid: every point of their rays lies within one cell of a free
+    # cell (the ray is rasterised between cell centres).
+    for jj in (11, 17, 21):  # rays that end inside the grid
+        ray = np.array([(jj + 0.5 - intr.cx) / intr.fx * 2.0, (13 + 0.5 - intr.cy) / intr.fy * 2.0, 2.0])
+        end = np.asarray(pose.R) @ ray + np.asarray(pose.t)
+        for f in np.linspace(0.05, 0.85, 12):
+            i, j = fm.cell(np.asarray(pose.t)[:2] + f * (end[:2] - np.asarray(pose.t)[:2]))
+            assert np.any(fm.grid[i - 1 : i + 2, j - 1 : j + 2] == FREE)
+    assert fm.grid[tuple(fm.cell((3.0, 0.5)))] == UNKNOWN  # behind the wall
+    # The footprint of a 90 degree camera: cells far off to the side stay unknown.
+    assert fm.grid[fm.cell((0.5, 1.9))[0], fm.cell((0.5, 1.9))[1]] == UNKNOWN
+    # The fan of free rays is connected through the camera's cell: most of it is reachable.
+    assert np.isfinite(fm.distances((0.0, 0.5))[fm.grid == FREE]).mean() > 0.5
