@@ -24,7 +24,8 @@ import numpy as np
 from rtguide_jax import explore, report, sim
 
 COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
-           ("coverage", "coverage"), ("collisions", "collisions"), ("compute_per_step_s", "s/step")]
+           ("coverage", "coverage"), ("collisions", "collisions"), ("compute_per_step_s", "s/step"),
+           ("plan_per_step_s", "plan s/step"), ("map_per_frame_s", "map s/frame"), ("frames_per_step", "frames/step")]
 
 
 def main():
@@ -33,10 +34,18 @@ def main():
     ap.add_argument("--methods", nargs="+", default=["rtguide", "frontier", "fisherrf", "gt"])
     ap.add_argument("--budget", type=float, default=150.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tag", default="", help="suffix of the result files")
+    ap.add_argument("--fresh", action="store_true", help="ignore finished runs in the JSON")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     rows = []
+    path = os.path.join(args.out, f"closed_loop{args.tag}.json")
+    if os.path.exists(path) and not args.fresh:
+        with open(path) as f:
+            old = json.load(f)
+        if old["settings"].get("budget") == args.budget and old["settings"].get("seed") == args.seed:
+            rows = [r for r in old["rows"] if "plan_per_step_s" in r]  # finished runs are kept
     for scene_name in args.scenes:
         try:
             scene = sim.make_scene(scene_name)
@@ -44,18 +53,24 @@ def main():
             print(f"skipping {scene_name}: {e}")
             continue
         for method in args.methods:
+            if any(r["scene"] == scene_name and r["method"] == method for r in rows):
+                continue
             t0 = time.perf_counter()
             ex = explore.Explorer(scene, explore.ExploreConfig(policy=method), seed=args.seed)
             ex.run(args.budget)
             res, _ = ex.evaluate()
             res.update(scene=scene_name, method=method, wall_time_s=time.perf_counter() - t0,
-                       compute_per_step_s=float(np.median([h["wall_s"] for h in ex.history])))
+                       compute_per_step_s=float(np.median([h["wall_s"] for h in ex.history])),
+                       plan_per_step_s=float(np.median([h["plan_s"] for h in ex.history])),
+                       map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
+                                             max(1, np.sum([h["frames"] for h in ex.history]))),
+                       frames_per_step=float(np.mean([h["frames"] for h in ex.history])))
             rows.append(res)
             run_dir = os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
             os.makedirs(run_dir, exist_ok=True)
             report.plot_topdown(os.path.join(run_dir, "topdown.png"), ex)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()}), flush=True)
-            with open(os.path.join(args.out, "closed_loop.json"), "w") as f:
+            with open(path, "w") as f:
                 json.dump({"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                                        "jax": jax.__version__}, "settings": vars(args), "rows": rows}, f, indent=2)
             write_table(rows, args)
@@ -73,8 +88,10 @@ def write_table(rows, args):
         rs = [r for r in rows if r["method"] == m]
         if rs:
             lines.append(f"| **mean** | **{m}** | " + " | ".join(f"{np.mean([r[k] for r in rs]):.3f}" for k, _ in COLUMNS) + " |")
-    with open(os.path.join(args.out, "closed_loop.md"), "w") as f:
-        f.write(f"Closed loop, budget {args.budget:g} simulated s, seed {args.seed}\n\n" + "\n".join(lines) + "\n")
+    with open(os.path.join(args.out, f"closed_loop{args.tag}.md"), "w") as f:
+        f.write(f"Closed loop, budget {args.budget:g} simulated s, seed {args.seed}; s/step is the median wall time "
+                f"of a step (plan + mapping of its frames), plan s/step the planner's part, map s/frame the "
+                f"mapper's time per frame\n\n" + "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
@@ -86,14 +103,15 @@ def plot(rows, args):
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
     for ax, (key, label) in zip(axes, [("psnr", "PSNR [dB]"), ("coverage", "coverage"), ("depth_rmse", "depth RMSE [m]")]):
+        scenes = sorted({r["scene"] for r in rows})
         for i, m in enumerate(args.methods):
-            vals = [r[key] for r in rows if r["method"] == m]
+            vals = [next((r[key] for r in rows if r["method"] == m and r["scene"] == sc), np.nan) for sc in scenes]
             ax.bar(np.arange(len(vals)) + i * 0.2, vals, width=0.2, label=m)
-        ax.set_xticks(np.arange(len(args.scenes)) + 0.3, args.scenes, fontsize=8)
+        ax.set_xticks(np.arange(len(scenes)) + 0.3, scenes, fontsize=8)
         ax.set_title(label)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(os.path.join(args.out, "closed_loop.png"), dpi=120)
+    fig.savefig(os.path.join(args.out, f"closed_loop{args.tag}.png"), dpi=120)
 
 
 if __name__ == "__main__":

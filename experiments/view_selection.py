@@ -1,9 +1,10 @@
 """Viewpoint selection (the paper's Sec. V-A, Tables I and II) on our scenes.
 
 The agent stands on a 0.5 m grid in x and y with 8 yaws.  Each step it scores every reachable
-neighbouring viewpoint (the 8 grid neighbours and its own cell, every yaw, less the view it
-holds) by the method's metric, moves to the best, observes one RGB-D frame, and maps it with
-50 iterations.  After the last step the map is evaluated on uniformly sampled test poses of
+neighbouring viewpoint (the 8 grid neighbours and its own cell, every yaw) that it has not
+taken before (FisherRF's protocol selects among views not yet taken; without it the greedy
+agent of every method can shuttle between two views) by the method's metric, moves to the
+best, observes one RGB-D frame, and maps it with 50 iterations.  After the last step the map is evaluated on uniformly sampled test poses of
 the noise-free scene: PSNR, SSIM, LPIPS, depth RMSE.
 
 Methods (Table I: the heuristic against the exact metrics; Table II: the heuristic's ablation):
@@ -143,10 +144,14 @@ def run(scene_name, method, args, intr, info_intr, mesh):
 
     observe(view)
     times, rhos, path = [], [], [view]
+    visited = {view}
     for _ in tqdm(range(args.steps), desc=f"{scene_name} {method}", leave=False):
-        cands = grid.neighbours(view)
-        if not cands:
+        near = grid.neighbours(view)
+        if not near:
             break
+        # Views taken before are no candidates (as FisherRF selects from the views not yet
+        # taken); only when every neighbour was taken may the agent pass through one again.
+        cands = [c for c in near if c not in visited] or near
         poses = pad_poses(grid.poses(cands))
         g = mapper.gaussians
         t0 = time.perf_counter()
@@ -168,6 +173,7 @@ def run(scene_name, method, args, intr, info_intr, mesh):
                 rhos.append(float(stats.spearmanr(xi, scores).statistic))
         best = np.flatnonzero(scores >= scores.max() - 1e-12 * max(abs(scores.max()), 1.0))
         view = cands[int(rng.choice(best))]  # ties broken at random
+        visited.add(view)
         path.append(view)
         observe(view)
     # Evaluation on uniformly sampled test poses of the noise-free scene.
@@ -295,8 +301,9 @@ def plot(path, rows):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--scenes", nargs="+", default=["apartment0", "apartment1", "apartment2", "apartment3",
-                                                     "apartment4", "apartment"])
+    # Single rooms, as the paper's iTHOR scenes; the multi-room apartments and the mesh apartment
+    # can be named too (100 steps of 0.5 m cover only part of an apartment).
+    ap.add_argument("--scenes", nargs="+", default=["room0", "room1", "room2", "room3", "room4", "apartment"])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--iterations", type=int, default=50)
@@ -312,7 +319,7 @@ def main():
     args = ap.parse_args()
     if args.quick:
         args.scenes, args.steps, args.iterations, args.width, args.height, args.test_views = (
-            ["apartment3"], 4, 10, 48, 36, 4)
+            ["room0"], 4, 10, 48, 36, 4)
         args.tag = args.tag or "_quick"
     intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
     info_intr = rg.Intrinsics.from_fov(64, 48, 90.0)

@@ -88,11 +88,13 @@ class Explorer:
         self.last_index = None
         self._survey = None
         self._frontier = None
+        self._frontier_done: list = []  # frontier targets reached (no longer goals)
         if cfg.policy in ("frontier", "fisherrf"):
             self._frontier = self._new_frontier_map()
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
                                                cfg.planner.omega_max)
         self._coverage_pts = None
+        self._map_s, self._frames = 0.0, 0  # mapping time and frames of the step in flight
         self._budgets: dict = {}  # collision-query pair buffers, kept across map updates (no regrowth)
         self._mesh = None
         if cfg.shard:
@@ -108,7 +110,10 @@ class Explorer:
     def observe(self, event: str = "observe"):
         pose = self.pose()
         rgb, depth = self.scene.render(self.intr, pose, key=jax.random.PRNGKey(self.seed * 100003 + len(self.log)))
+        t_map = time.perf_counter()
         upd = self.mapper.add_frame(rgb, depth, pose)
+        self._map_s += time.perf_counter() - t_map
+        self._frames += 1
         self.uncertainty = info.update_uncertainty(self.uncertainty, upd.means_before, upd.means_after, upd.active,
                                                    kind=self.cfg.uncertainty)
         if self._frontier is not None:
@@ -246,6 +251,11 @@ class Explorer:
         fm = self._frontier
         dist = fm.distances(self.state[:2])
         clusters = fm.clusters(self.state[:2], dist)
+        # Frontiers reached but not cleared (unknown cells the camera cannot see from there) are
+        # left out, as frontier explorers blacklist them; otherwise the robot would stay forever.
+        done = np.asarray(self._frontier_done, np.float64).reshape(-1, 2)
+        clusters = [c for c in clusters
+                    if not len(done) or np.min(np.linalg.norm(done - np.asarray(c["centroid"]), axis=1)) > 0.5]
         if not clusters:
             return None
 
@@ -309,11 +319,17 @@ class Explorer:
     def step(self):
         """One receding-horizon iteration; returns a summary dict."""
         t0 = time.perf_counter()
+        self._map_s, self._frames = 0.0, 0
         if self.step_count == 0 and not self.log:
             self.observe("start")
+        t_plan = time.perf_counter()
         res, goal, path = self.plan()
+        plan_s = time.perf_counter() - t_plan
         executed = 0
         if res is None or res.chosen is None or len(res.chosen.controls) == 0:
+            if self._frontier is not None and goal is not None and (
+                    np.linalg.norm(np.asarray(goal)[:2] - self.state[:2]) <= self.cfg.planner.goal_radius + 0.1):
+                self._frontier_done.append([float(goal[0]), float(goal[1])])
             self._recover()
         else:
             self.stuck = 0
@@ -328,6 +344,7 @@ class Explorer:
                                            self.pose())
         self.step_count += 1
         row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
+               "plan_s": plan_s, "map_s": self._map_s, "frames": self._frames,
                "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "segments": executed,
                "status": None if res is None else res.status, "collisions": self.collisions}
         self.history.append(row)
@@ -396,6 +413,7 @@ class Explorer:
             "mapper": {"frames_seen": self.mapper.frames_seen, "max_pairs": self.mapper.max_pairs,
                        "n_keyframes": len(self.mapper.keyframes), "n_opt": len(leaves)},
             "survey": None if self._survey is None else [list(map(float, p)) for p in self._survey],
+            "frontier_done": self._frontier_done,
             "config": {"seed": self.seed},
         }
         return arrays, meta
@@ -425,6 +443,7 @@ class Explorer:
         self.rng.bit_generator.state = meta["rng"]
         self.mapper.rng.bit_generator.state = meta["mapper_rng"]
         self._survey = None if meta["survey"] is None else [np.asarray(p) for p in meta["survey"]]
+        self._frontier_done = [list(p) for p in meta.get("frontier_done", [])]
         if "frontier_grid" in arrays:
             self._frontier = self._new_frontier_map()
             self._frontier.grid = arrays["frontier_grid"]

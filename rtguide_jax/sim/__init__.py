@@ -15,6 +15,13 @@ SCENES = {
     "apartment2": dict(seed=2, rooms=(3, 2)),
     "apartment3": dict(seed=3, rooms=(2, 1)),
     "apartment4": dict(seed=4, rooms=(3, 1)),
+    # Single furnished rooms (about 4-6 m across), the size of the iTHOR scenes of the paper's
+    # viewpoint-selection experiment (Sec. V-A: kitchens, bedrooms, bathrooms, living rooms).
+    "room0": dict(seed=10, rooms=(1, 1), room_size=(4.0, 6.0), furniture_per_room=(3, 5)),
+    "room1": dict(seed=11, rooms=(1, 1), room_size=(4.0, 6.0), furniture_per_room=(3, 5)),
+    "room2": dict(seed=12, rooms=(1, 1), room_size=(4.0, 6.0), furniture_per_room=(3, 5)),
+    "room3": dict(seed=13, rooms=(1, 1), room_size=(4.0, 6.0), furniture_per_room=(3, 5)),
+    "room4": dict(seed=14, rooms=(1, 1), room_size=(4.0, 6.0), furniture_per_room=(3, 5)),
 }
 DEFAULT_SCENE = "apartment0"
 
