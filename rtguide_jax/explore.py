@@ -46,6 +46,7 @@ class ExploreConfig:
     lambda_xi: float = 1.0
     ground_band: float = 0.1
     uncertainty: str = "l2"
+    occlusion: info.Occlusion | None = None  # occlusion-aware v(x, g) (a z-buffer test); None: the paper's
     planner: search.PlannerConfig = search.PlannerConfig(robot_radius=0.15, radius_scale=3.0, time_limit=1.0,
                                                          max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
     test_views: int = 20
@@ -174,10 +175,12 @@ class Explorer:
             from rtguide_jax import parallel
 
             xi = parallel.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses, mesh=self._mesh,
-                                       lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band)
+                                       lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band,
+                                       occlusion=self.cfg.occlusion)
         else:
             xi = info.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses,
-                                   lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band)
+                                   lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band,
+                                   occlusion=self.cfg.occlusion)
         return np.asarray(xi)[:n]
 
     def _guidance_goal(self, idx):

@@ -126,8 +126,42 @@ def visible(g: Gaussians, intr: Intrinsics, pose: Pose, *, max_range: float = 5.
     return vis
 
 
-def _utility_one(pose: Pose, g, cls, u, intr, lambda_xi, mode, max_range):
+class Occlusion(NamedTuple):
+    """Occlusion-aware visibility: a coarse z-buffer of the Gaussians' centres at the pose.
+
+    The image is cut into ``cell`` x ``cell`` pixel blocks; a block's depth is the nearest centre
+    of a visible Gaussian projecting into it.  A Gaussian whose centre projects into the image is
+    visible only when it lies no farther than that depth + ``tolerance`` (metres): Gaussians
+    behind a wall of nearer Gaussians do not count.  (Cheaper than rendering each candidate's
+    depth; the renderer's depth could stand in via ``visible(depth_image=...)``.)
+    """
+
+    cell: int = 8
+    tolerance: float = 0.2
+
+
+def _zbuffer_parts(g, intr, pose, max_range, occ: Occlusion):
+    """(block ids (N,), centre depths (N,), on-image (N,), visible (N,), n_blocks) for one pose."""
+    proj = project(g, intr, pose, near=0.01)
     vis = visible(g, intr, pose, max_range=max_range)
+    u, v = proj.means2d[:, 0], proj.means2d[:, 1]
+    on = vis & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    bw = -(-intr.width // occ.cell)
+    bh = -(-intr.height // occ.cell)
+    bi = jnp.clip(jnp.floor(v / occ.cell).astype(jnp.int32), 0, bh - 1)
+    bj = jnp.clip(jnp.floor(u / occ.cell).astype(jnp.int32), 0, bw - 1)
+    return bi * bw + bj, proj.depths, on, vis, bw * bh
+
+
+def _zbuffer(block, depth, on, n_blocks):
+    return jnp.full((n_blocks,), jnp.inf).at[jnp.where(on, block, n_blocks)].min(depth, mode="drop")
+
+
+def _occluded_visible(block, depth, on, vis, zbuf, occ: Occlusion):
+    return vis & (~on | (depth <= zbuf[block] + occ.tolerance))
+
+
+def _count(vis, cls, u, lambda_xi, mode):
     if mode == "sum":
         return jnp.sum(jnp.where(vis & (cls != EXCLUDED), u, 0.0))
     high = jnp.sum((vis & (cls == HIGH)).astype(jnp.float32))
@@ -135,22 +169,34 @@ def _utility_one(pose: Pose, g, cls, u, intr, lambda_xi, mode, max_range):
     return high - lambda_xi * low
 
 
-@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "ground_band"))
-def _view_utility(g, uncertainty, intr, poses, lambda_xi, mode, max_range, ground_band):
+def _utility_one(pose: Pose, g, cls, u, intr, lambda_xi, mode, max_range, occlusion=None):
+    if occlusion is None:
+        return _count(visible(g, intr, pose, max_range=max_range), cls, u, lambda_xi, mode)
+    block, depth, on, vis, nb = _zbuffer_parts(g, intr, pose, max_range, occlusion)
+    zbuf = _zbuffer(block, depth, on & (cls != EXCLUDED), nb)  # the floor hides nothing
+    return _count(_occluded_visible(block, depth, on, vis, zbuf, occlusion), cls, u, lambda_xi, mode)
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "ground_band", "occlusion"))
+def _view_utility(g, uncertainty, intr, poses, lambda_xi, mode, max_range, ground_band, occlusion):
     mask = planning_mask(g, ground_band=ground_band)
     cls = classify(uncertainty, mask)
-    fn = lambda R, t: _utility_one(Pose(R, t), g, cls, uncertainty, intr, lambda_xi, mode, max_range)  # noqa: E731
+    fn = lambda R, t: _utility_one(Pose(R, t), g, cls, uncertainty, intr, lambda_xi, mode, max_range,  # noqa: E731
+                                   occlusion)
     return jax.vmap(fn)(poses.R, poses.t)
 
 
 def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, lambda_xi: float = 1.0,
-                 mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1) -> jax.Array:
+                 mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1,
+                 occlusion: Occlusion | None = None) -> jax.Array:
     """(P,) heuristic utility xi of P candidate poses (paper eq. 10), one vmapped call.
 
     Args:
       g: the map.  uncertainty: (N,) u per slot (``Uncertainty.value``).
       poses: R (P, 3, 3), t (P, 3) (a single pose is promoted to P = 1).
       mode: "count" (eq. 10) or "sum" (RT-GuIDE-sum: sum of u over visible Gaussians).
+      occlusion: None (v(x, g) as the paper: in front, in range, in the image) or an
+        :class:`Occlusion` (also not hidden behind nearer Gaussians).
     """
     if mode not in ("count", "sum"):
         raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
@@ -159,7 +205,8 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, la
     if poses.R.ndim == 2:
         poses = Pose(poses.R[None], poses.t[None])
     chex.assert_rank(poses.R, 3)
-    return _view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range), float(ground_band))
+    return _view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range),
+                         float(ground_band), occlusion)
 
 
 # ---------------------------------------------------------- exact metrics
@@ -348,7 +395,7 @@ def hutchinson_trace(key, g: Gaussians, var: Gaussians, intr: Intrinsics, pose: 
 
 
 __all__ = [
-    "Uncertainty", "init_uncertainty", "update_uncertainty", "planning_mask", "classify", "visible",
+    "Uncertainty", "Occlusion", "init_uncertainty", "update_uncertainty", "planning_mask", "classify", "visible",
     "view_utility", "jacobian_sq_norms", "exact_trace", "variance_from_uncertainty", "fisher_score",
     "add_views", "conform", "hutchinson_trace", "HIGH", "OTHER", "LOW", "EXCLUDED",
 ]

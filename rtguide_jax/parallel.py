@@ -161,14 +161,23 @@ def index_check(index: collision.CollisionIndex, points, *, mesh: Mesh) -> jax.A
 
 # ------------------------------------------------------------------ view utility
 
-@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "ground_band", "mesh"))
-def _sharded_utility(g, uncertainty, intr, R, t, lambda_xi, *, mode, max_range, ground_band, mesh):
+@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "ground_band", "occlusion", "mesh"))
+def _sharded_utility(g, uncertainty, intr, R, t, lambda_xi, *, mode, max_range, ground_band, occlusion, mesh):
     # Classes need the mean and std over all planning Gaussians: computed on the whole
     # (sharded) arrays, XLA reduces across devices; the per-pose counts are then local sums.
     cls = info.classify(uncertainty, info.planning_mask(g, ground_band=ground_band))
 
+    def one(pose, g_l, cls_l, u_l):
+        if occlusion is None:
+            return info._utility_one(pose, g_l, cls_l, u_l, intr, lambda_xi, mode, max_range)
+        # The z-buffer needs every Gaussian: each device's nearest depths, then the minimum
+        # over the Gaussian axis.
+        block, depth, on, vis, nb = info._zbuffer_parts(g_l, intr, pose, max_range, occlusion)
+        zbuf = jax.lax.pmin(info._zbuffer(block, depth, on & (cls_l != info.EXCLUDED), nb), GAUSS)
+        return info._count(info._occluded_visible(block, depth, on, vis, zbuf, occlusion), cls_l, u_l, lambda_xi, mode)
+
     def local(g_l, cls_l, u_l, R_l, t_l):
-        fn = lambda R1, t1: info._utility_one(Pose(R1, t1), g_l, cls_l, u_l, intr, lambda_xi, mode, max_range)  # noqa: E731
+        fn = lambda R1, t1: one(Pose(R1, t1), g_l, cls_l, u_l)  # noqa: E731
         return jax.lax.psum(jax.vmap(fn)(R_l, t_l), GAUSS)
 
     return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(GAUSS), P(GAUSS), P(GAUSS), P(CAND), P(CAND)),
@@ -176,7 +185,8 @@ def _sharded_utility(g, uncertainty, intr, R, t, lambda_xi, *, mode, max_range, 
 
 
 def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, mesh: Mesh, lambda_xi: float = 1.0,
-                 mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1) -> jax.Array:
+                 mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1,
+                 occlusion: info.Occlusion | None = None) -> jax.Array:
     """(P,) xi of P candidate poses: :func:`rtguide_jax.info.view_utility` spread over ``mesh``."""
     if mode not in ("count", "sum"):
         raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
@@ -193,7 +203,7 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, me
     R = R.at[p:].set(jnp.eye(3)) if R.shape[0] > p else R
     t = _pad(jnp.asarray(poses.t, jnp.float32), nc, 0.0)
     xi = _sharded_utility(gp, up, intr, R, t, jnp.float32(lambda_xi), mode=mode, max_range=float(max_range),
-                          ground_band=float(ground_band), mesh=mesh)
+                          ground_band=float(ground_band), occlusion=occlusion, mesh=mesh)
     return xi[:p]
 
 

@@ -142,3 +142,58 @@ def test_uncertainty_bookkeeping():
     assert float(sq.value[0]) == pytest.approx(0.09)
     with pytest.raises(ValueError):
         info.update_uncertainty(st, before, after, active, kind="cube")
+
+
+def numpy_occluded_utility(means, radii, un, keep, intr, R, t, cell, tol, lam=1.0):
+    """A loop over Gaussians: footprint visibility, then the centres' z-buffer test."""
+    m, s = un[keep].mean(), un[keep].std()
+    rows = []
+    for k in range(len(means)):
+        pc = R.T @ (means[k] - t)
+        if pc[2] <= 0.01 or pc[2] > 5.0:
+            continue
+        uu, vv = intr.fx * pc[0] / pc[2] + intr.cx, intr.fy * pc[1] / pc[2] + intr.cy
+        e = np.sqrt(2 * np.log(255 * 0.5)) * radii[k] / pc[2]
+        if not (uu + e * intr.fx >= 0.5 and uu - e * intr.fx <= intr.width - 0.5 and vv + e * intr.fy >= 0.5
+                and vv - e * intr.fy <= intr.height - 0.5):
+            continue
+        on = 0 <= uu < intr.width and 0 <= vv < intr.height
+        rows.append((k, pc[2], on, (int(vv // cell), int(uu // cell)) if on else None))
+    zbuf = {}
+    for k, d, on, b in rows:
+        if on and keep[k]:
+            zbuf[b] = min(zbuf.get(b, np.inf), d)
+    xi = 0.0
+    for k, d, on, b in rows:
+        if not keep[k] or (on and d > zbuf.get(b, np.inf) + tol):
+            continue
+        xi += (un[k] > m + 0.5 * s) - lam * (un[k] < m - 0.5 * s)
+    return xi
+
+
+def test_occlusion_aware_utility_equals_numpy_loop_and_hides_what_is_behind():
+    rng = np.random.default_rng(3)
+    n = 500
+    means = rng.uniform([-4, -4, 0], [4, 4, 2.5], (n, 3))
+    radii = rng.uniform(0.02, 0.1, n)
+    g = rg.Gaussians.create(means, radii, np.zeros((n, 3)), np.full(n, 0.5))
+    u = rng.exponential(1.0, n).astype(np.float32)
+    intr = rg.Intrinsics.from_fov(40, 30, 90)
+    poses = rg.camera_pose(rng.uniform(-2, 2, 12), rng.uniform(-2, 2, 12), rng.uniform(-np.pi, np.pi, 12), 0.5)
+    occ = info.Occlusion(cell=8, tolerance=0.2)
+    got = np.asarray(info.view_utility(g, u, intr, poses, occlusion=occ))
+    keep = means[:, 2] > 0.1
+    for p in range(12):
+        ref = numpy_occluded_utility(means, radii, u, keep, intr, np.asarray(poses.R[p]), np.asarray(poses.t[p]), 8, 0.2)
+        assert got[p] == pytest.approx(ref, abs=1e-3)
+    # A wall of low-uncertainty Gaussians 1 m ahead hides a cluster of high ones 3 m ahead.
+    ys, zs = np.meshgrid(np.linspace(-1.5, 1.5, 40), np.linspace(-0.5, 1.5, 30))
+    wall = np.stack([np.full(ys.size, 1.0), ys.ravel(), 0.5 + zs.ravel()], 1)
+    behind = np.stack([np.full(50, 3.0), rng.uniform(-0.5, 0.5, 50), rng.uniform(0.3, 0.7, 50)], 1)
+    pts = np.concatenate([wall, behind])
+    g2 = rg.Gaussians.create(pts, np.full(len(pts), 0.03), np.zeros((len(pts), 3)), np.full(len(pts), 0.5))
+    u2 = np.concatenate([np.full(len(wall), 0.1), np.full(50, 5.0)]).astype(np.float32)
+    pose = rg.camera_pose(0.0, 0.0, 0.0, 0.5)
+    plain = float(info.view_utility(g2, u2, intr, pose)[0])
+    hidden = float(info.view_utility(g2, u2, intr, pose, occlusion=occ)[0])
+    assert plain >= 40 and hidden <= 0  # the high ones count only when occlusion is ignored

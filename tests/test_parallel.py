@@ -107,3 +107,16 @@ def test_mesh_and_metric_errors():
         parallel.information_scores(g, g, intr, poses_around(1), mesh=parallel.make_mesh(), metric="nope")
     with pytest.raises(ValueError, match="mode"):
         parallel.view_utility(g, np.zeros(g.capacity), intr, poses_around(1), mesh=parallel.make_mesh(), mode="x")
+
+
+@pytest.mark.parametrize("cand", [1, 4])
+def test_sharded_occlusion_aware_utility_equals_single_device(cand):
+    g = random_map(9, 600)
+    u = np.random.default_rng(10).exponential(1.0, g.capacity).astype(np.float32)
+    intr = rg.Intrinsics.from_fov(48, 36, 90.0)
+    poses = poses_around(7, seed=4)
+    occ = info.Occlusion(cell=8, tolerance=0.1)
+    ref = np.asarray(info.view_utility(g, u, intr, poses, occlusion=occ))
+    got = np.asarray(parallel.view_utility(g, u, intr, poses, mesh=parallel.make_mesh(cand), occlusion=occ))
+    assert np.any(ref != np.asarray(info.view_utility(g, u, intr, poses)))  # occlusion changed something
+    np.testing.assert_allclose(got, ref, atol=1e-4)
