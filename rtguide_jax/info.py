@@ -177,6 +177,18 @@ def _utility_one(pose: Pose, g, cls, u, intr, lambda_xi, mode, max_range, occlus
     return _count(_occluded_visible(block, depth, on, vis, zbuf, occlusion), cls, u, lambda_xi, mode)
 
 
+def _utility_inputs(g, uncertainty, poses, mode):
+    """Checks the view-utility arguments; returns u as float32 and poses batched (P, ...)."""
+    if mode not in ("count", "sum"):
+        raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
+    uncertainty = jnp.asarray(uncertainty, jnp.float32)
+    chex.assert_shape(uncertainty, (g.capacity,))
+    if poses.R.ndim == 2:
+        poses = Pose(poses.R[None], poses.t[None])
+    chex.assert_rank(poses.R, 3)
+    return uncertainty, poses
+
+
 @functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "ground_band", "occlusion"))
 def _view_utility(g, uncertainty, intr, poses, lambda_xi, mode, max_range, ground_band, occlusion):
     mask = planning_mask(g, ground_band=ground_band)
@@ -198,13 +210,7 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, la
       occlusion: None (v(x, g) as the paper: in front, in range, in the image) or an
         :class:`Occlusion` (also not hidden behind nearer Gaussians).
     """
-    if mode not in ("count", "sum"):
-        raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
-    uncertainty = jnp.asarray(uncertainty, jnp.float32)
-    chex.assert_shape(uncertainty, (g.capacity,))
-    if poses.R.ndim == 2:
-        poses = Pose(poses.R[None], poses.t[None])
-    chex.assert_rank(poses.R, 3)
+    uncertainty, poses = _utility_inputs(g, uncertainty, poses, mode)
     return _view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range),
                          float(ground_band), occlusion)
 

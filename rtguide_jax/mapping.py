@@ -50,6 +50,11 @@ class MapperConfig:
     densify_stride: int = 1  # 1: a Gaussian per pixel (SplaTAM); 2: every other pixel, twice the radius
     keyframe_every: int = 1
     tile_capacity: int = 1024
+    # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
+    # for what moves during the round) touches the view, gathered into a power-of-two buffer:
+    # the same image and gradients (the others contribute nothing), less sorting and projecting.
+    cull: bool = True
+    cull_margin: float = 8.0
 
 
 class Frame(NamedTuple):
@@ -217,9 +222,11 @@ class OnlineMapper:
         window = self._window(frame)
         before = np.asarray(self.gaussians.means)
         losses = []
+        slots = [self._view_slots(f.pose) for f in window]
         for _ in range(self.cfg.iterations):
-            kf = window[self.rng.integers(len(window))]
-            self.gaussians, self.opt_state, loss = self._step(self.gaussians, self.opt_state, kf, max_pairs=self.max_pairs)
+            k = self.rng.integers(len(window))
+            self.gaussians, self.opt_state, loss = self._step(self.gaussians, self.opt_state, window[k], slots[k],
+                                                              max_pairs=self.max_pairs)
             losses.append(loss)
         pruned = self._prune()
         if self.frames_seen % self.cfg.keyframe_every == 0:
@@ -228,6 +235,17 @@ class OnlineMapper:
         losses = [float(x) for x in losses] or [float("nan")]
         return MapUpdate(before, np.asarray(self.gaussians.means), np.asarray(self.gaussians.active) > 0.5,
                          added, pruned, losses[0], losses[-1])
+
+    def _view_slots(self, pose: Pose):
+        """Slot indices rendered by an iteration at ``pose``: those :func:`view_mask` keeps (in
+        index order, so depth ties break as in the full map), padded with an out-of-range index
+        to a power of two >= 1024; every slot when culling is off."""
+        n = self.gaussians.capacity
+        if not self.cfg.cull:
+            return jnp.arange(n, dtype=jnp.int32)
+        keep = np.flatnonzero(np.asarray(view_mask(self.gaussians, self.intr, pose, margin=float(self.cfg.cull_margin))))
+        size = min(n, max(1024, 1 << int(max(len(keep) - 1, 0)).bit_length()))
+        return jnp.asarray(np.concatenate([keep, np.full(size - len(keep), n)]).astype(np.int32))
 
     def render(self, pose: Pose):
         """Renders the map, growing the candidate-pair buffer until nothing is left unexamined."""
@@ -303,8 +321,27 @@ class OnlineMapper:
         return [frame] + [self.keyframes[i] for i in order if scores[i] > 0]
 
 
-def _train_step(g, opt_state, frame, *, intr, cfg, optimizer, max_pairs):
-    loss, grads = jax.value_and_grad(mapping_loss)(g, intr, frame, cfg, max_pairs)
+def _take(g: Gaussians, idx) -> Gaussians:
+    """The slots ``idx`` of ``g``; out-of-range indices give inactive (all-zero) slots."""
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=0, mode="fill", fill_value=0), g)
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "margin"))
+def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0):
+    """(N,) bool: active Gaussians whose footprint, grown by ``margin`` pixels, touches the image
+    in front of the camera (a superset of every slot the renderer draws at ``pose``)."""
+    from rtguide_jax.render._project import project
+
+    proj = project(g, intr, pose, near=0.005)
+    u, v = proj.means2d[:, 0], proj.means2d[:, 1]
+    ex = proj.footprint * proj.radii2d[:, 0] + margin
+    ey = proj.footprint * proj.radii2d[:, 1] + margin
+    return (proj.visible & (u + ex >= 0) & (u - ex <= intr.width) & (v + ey >= 0) & (v - ey <= intr.height))
+
+
+def _train_step(g, opt_state, frame, idx, *, intr, cfg, optimizer, max_pairs):
+    loss_fn = lambda g: mapping_loss(_take(g, idx), intr, frame, cfg, max_pairs)  # noqa: E731
+    loss, grads = jax.value_and_grad(loss_fn)(g)
     updates, opt_state = optimizer.update(grads, opt_state, g)
     g = optax.apply_updates(g, updates)
     return g, opt_state, loss

@@ -188,13 +188,7 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, me
                  mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1,
                  occlusion: info.Occlusion | None = None) -> jax.Array:
     """(P,) xi of P candidate poses: :func:`rtguide_jax.info.view_utility` spread over ``mesh``."""
-    if mode not in ("count", "sum"):
-        raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
-    uncertainty = jnp.asarray(uncertainty, jnp.float32)
-    chex.assert_shape(uncertainty, (g.capacity,))
-    if poses.R.ndim == 2:
-        poses = Pose(poses.R[None], poses.t[None])
-    chex.assert_rank(poses.R, 3)
+    uncertainty, poses = info._utility_inputs(g, uncertainty, poses, mode)
     p = poses.R.shape[0]
     ng, nc = _size(mesh, GAUSS), _size(mesh, CAND)
     gp = _pad_gaussians(g, ng)

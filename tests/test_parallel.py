@@ -120,3 +120,18 @@ def test_sharded_occlusion_aware_utility_equals_single_device(cand):
     got = np.asarray(parallel.view_utility(g, u, intr, poses, mesh=parallel.make_mesh(cand), occlusion=occ))
     assert np.any(ref != np.asarray(info.view_utility(g, u, intr, poses)))  # occlusion changed something
     np.testing.assert_allclose(got, ref, atol=1e-4)
+
+
+def test_sharded_explorer_follows_the_same_trajectory():
+    import dataclasses
+
+    from rtguide_jax import explore, sim
+    from test_explore import SMALL
+
+    scene = sim.make_scene("apartment3")
+    a = explore.Explorer(scene, SMALL, seed=4).run(2.0)
+    b = explore.Explorer(scene, dataclasses.replace(SMALL, shard=True), seed=4).run(2.0)
+    assert b._mesh is not None and b._mesh.devices.size == 4
+    xa = np.array([[r["x"], r["y"], r["theta"]] for r in a.log])
+    xb = np.array([[r["x"], r["y"], r["theta"]] for r in b.log])
+    np.testing.assert_allclose(xa, xb, atol=1e-5)
