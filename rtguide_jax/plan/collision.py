@@ -91,7 +91,6 @@ class CollisionIndex:
     capacity: int  # most Gaussians in one cell, rounded up to a power of two (reported, not a bound)
     centres: jax.Array  # (N, 3)
     reach_sq: jax.Array  # (N,)
-    in_grid: jax.Array  # (N,) bool
     big: jax.Array  # (B,) slots of Gaussians with reach > cell (N = padding)
     valid: jax.Array  # (N,) bool
     tolerance: int = 0
@@ -116,7 +115,7 @@ class CollisionIndex:
         nbig = max(1, 1 << int(max(len(big) - 1, 0)).bit_length())
         big = np.concatenate([big, np.full(nbig - len(big), g.capacity)]).astype(np.int32)
         return cls(jnp.asarray(lo, jnp.float32), jnp.float32(cell), jnp.asarray(dims, jnp.int32), order, start, cap,
-                   centres, reach_sq, in_grid, jnp.asarray(big), valid, int(tolerance))
+                   centres, reach_sq, jnp.asarray(big), valid, int(tolerance))
 
     def hit_counts(self, points) -> jax.Array:
         """(M,) hits per point.  Work follows the candidates actually near the points: their
