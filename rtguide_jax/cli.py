@@ -312,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--map", required=True, help="a 3DGS PLY (e.g. DIR/map.ply of rtguide explore)")
     pl.add_argument("--start", required=True, help="x,y,theta (metres, radians)")
     pl.add_argument("--goal", required=True, help="x,y (metres)")
-    pl.add_argument("--robot-radius", type=float, default=0.15)
+    pl.add_argument("--robot-radius", type=float, default=0.2)
     pl.add_argument("--goal-radius", type=float, default=0.4)
     pl.add_argument("--ground-band", type=float, default=0.1, help="Gaussians below this height are floor")
     pl.add_argument("--max-expansions", type=int, default=20000)

@@ -47,7 +47,9 @@ class ExploreConfig:
     ground_band: float = 0.1
     uncertainty: str = "l2"
     occlusion: info.Occlusion | None = None  # occlusion-aware v(x, g) (a z-buffer test); None: the paper's
-    planner: search.PlannerConfig = search.PlannerConfig(robot_radius=0.15, radius_scale=3.0, time_limit=1.0,
+    # The planner's robot radius equals the body's (robot_radius): its margin, robot radius + 3 r, then
+    # always covers the body however small the Gaussians of a close-up surface are.
+    planner: search.PlannerConfig = search.PlannerConfig(robot_radius=0.2, radius_scale=3.0, time_limit=1.0,
                                                          max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
     test_views: int = 20
     coverage_samples: int = 20000

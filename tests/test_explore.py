@@ -159,7 +159,7 @@ def test_cli_plan_in_a_saved_map(tmp_path, capsys):
     assert (out / "plan.png").exists() and res["status"] == "ok" and res["reached_goal"]
     assert res["gaussians"] == g.capacity
     # The path is the planner's own, and no dense check finds a collision along it.
-    cfg = search.PlannerConfig(robot_radius=0.15, time_limit=30.0, max_expansions=20000)
+    cfg = search.PlannerConfig(robot_radius=0.2, time_limit=30.0, max_expansions=20000)
     idx = collision.CollisionIndex.build(g, cfg.robot_radius)
     ref = search.plan(np.array([0.3, 0.0, 0.0]), np.array([2.6, 0.9]), idx.check, None, cfg)
     np.testing.assert_allclose(np.asarray(res["controls"]), np.asarray(ref.chosen.controls), atol=1e-4)
