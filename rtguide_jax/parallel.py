@@ -4,22 +4,19 @@ A :func:`make_mesh` has two axes: ``"cand"`` (candidates: collision-check points
 primitives, candidate viewpoints) and ``"gauss"`` (the map's Gaussian axis).  Each kernel here
 gives the same answers as its single-device twin:
 
-===============================  =====================================  ==========================
-kernel                           single device                          sharded axes
-===============================  =====================================  ==========================
-:func:`hit_counts`, :func:`check`  ``plan.collision.hit_counts/check``    points on cand, Gaussians
-                                                                        on gauss, hits psum-ed
-:func:`index_hit_counts`         ``CollisionIndex.hit_counts``          points on every device
-                                                                        (the grid is replicated)
-:func:`view_utility`             ``info.view_utility``                  poses on cand, Gaussians
-                                                                        on gauss, xi psum-ed
-:func:`information_scores`       ``info.exact_trace`` / ``fisher_score``  poses on every device
-:func:`tree_dot`                 the information sums over Gaussians    Gaussians on every device
-===============================  =====================================  ==========================
+* :func:`hit_counts`, :func:`check` (``plan.collision.hit_counts`` / ``check``): points on
+  ``cand``, Gaussians on ``gauss``, hits summed over ``gauss``;
+* :func:`index_hit_counts`, :func:`index_check` (``CollisionIndex``): points on every device,
+  the grid replicated;
+* :func:`view_utility` (``info.view_utility``): poses on ``cand``, Gaussians on ``gauss``, xi
+  summed over ``gauss`` (the occlusion z-buffer is a minimum over ``gauss``);
+* :func:`information_scores` (``info.exact_trace`` / ``info.fisher_score`` per pose): poses on
+  every device;
+* :func:`tree_dot` (the information sums over Gaussians): Gaussians on every device.
 
 One view's Jacobian needs every Gaussian in front of each pixel (the blend is sequential in
-depth), so the exact metrics split the candidate axis, not the Gaussians; their sums over the
-Gaussian axis (``tree_dot``, FisherRF's ``H_train`` accumulation) are sharded.
+depth), so the exact metrics split the candidate axis, not the Gaussians; sums of per-parameter
+values over the Gaussian axis (:func:`tree_dot`) are split over the Gaussians.
 
 Shard counts need not divide the data: points, poses and Gaussians are padded (padding points
 and poses are dropped from the answers; padding Gaussians are inactive and count for nothing).
@@ -35,7 +32,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from rtguide_jax import info
@@ -77,11 +74,6 @@ def _pad_gaussians(g: Gaussians, multiple: int) -> Gaussians:
     """Pads with inactive slots (no effect on any output) so the capacity divides ``multiple``."""
     extra = (-g.capacity) % multiple
     return g if not extra else g.with_capacity(g.capacity + extra)
-
-
-def shard(x, mesh: Mesh, spec: P):
-    """Places ``x`` (any pytree) on ``mesh`` with the partition ``spec`` of its leading axis."""
-    return jax.device_put(x, NamedSharding(mesh, spec))
 
 
 # ------------------------------------------------------------------ collision (dense)
@@ -277,5 +269,5 @@ def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses
         budget = 1 << (budget + int(missing) - 1).bit_length()
 
 
-__all__ = ["make_mesh", "shard", "hit_counts", "check", "index_hit_counts", "index_check", "view_utility",
+__all__ = ["make_mesh", "hit_counts", "check", "index_hit_counts", "index_check", "view_utility",
            "tree_dot", "information_scores", "CAND", "GAUSS"]

@@ -1,7 +1,5 @@
 """The procedural simulator against analytic geometry."""
 
-import math
-
 import numpy as np
 import pytest
 

@@ -200,7 +200,6 @@ class ProceduralScene:
     def surface_samples(self, n: int, seed: int = 0) -> np.ndarray:
         """(n, 3) points uniformly (by area) on the surfaces a camera inside can see."""
         rng = np.random.default_rng(seed)
-        g = self.geometry
         pts = []
         total = 0
         while total < n:
