@@ -118,12 +118,22 @@ def test_cli_unwritable_output_and_unreadable_scene(tmp_path, capsys):
     assert "scene file" in capsys.readouterr().err
 
 
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def test_cli_explore_end_to_end(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     code = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "explore", "--scene", "box_room", "--budget", "3",
-                           "--out", str(out), "--quiet", "--rerun", str(out / "run.rrd")], env=env, capture_output=True, text=True, timeout=900)
+                           "--out", str(out), "--quiet", "--rerun", str(out / "run.rrd"),
+                           "--viz", "--viz-port", str(_free_port())], env=env, capture_output=True, text=True, timeout=900)
     assert code.returncode == 0, code.stderr[-2000:]
+    assert "live view at http://127.0.0.1:" in code.stderr
     m = json.load(open(out / "metrics.json"))
     for key in ("psnr", "ssim", "lpips", "depth_rmse", "coverage", "collisions", "sim_time_s", "wall_time_s", "steps", "n_gaussians"):
         assert key in m
