@@ -52,8 +52,9 @@ class MapperConfig:
     tile_capacity: int = 1024
     # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
     # for what moves during the round) touches the view, gathered into a power-of-two buffer:
-    # the same image and gradients (the others contribute nothing), less sorting and projecting.
-    cull: bool = True
+    # the same image and gradients (the others contribute nothing), less sorting and projecting,
+    # but one more compiled train step per buffer size.  Off until its speed is measured alone.
+    cull: bool = False
     cull_margin: float = 8.0
 
 

@@ -86,3 +86,24 @@ def test_fast_ssim_equals_dm_pix():
     ga = jax.grad(lambda x: mapping.ssim(x, b))(a)
     gb = jax.grad(lambda x: dm_pix.ssim(x, b))(a)
     np.testing.assert_allclose(ga, gb, atol=1e-6)
+
+
+def test_culled_iterations_equal_full_ones():
+    """Rendering only the Gaussians in view (MapperConfig.cull) changes no update: the rest draw
+    nothing and get zero gradients.  Three views of a room, the later ones seeing part of the map."""
+    scene = sim.make_scene("box_room")
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    cfg = mapping.MapperConfig(iterations=3, densify_stride=2, keyframe_window=3)
+    full = mapping.OnlineMapper(intr, cfg)
+    culled = mapping.OnlineMapper(intr, dataclasses.replace(cfg, cull=True))
+    lo, hi = scene.bounds
+    cx, cy = (lo[:2] + hi[:2]) / 2
+    for theta in (0.0, 1.6, 3.2):
+        pose = rg.camera_pose(cx, cy, theta, 0.5)
+        rgb, depth = scene.render(intr, pose)
+        a, b = full.add_frame(rgb, depth, pose), culled.add_frame(rgb, depth, pose)
+        assert a.loss_last == pytest.approx(b.loss_last, rel=1e-6)
+    kept = np.asarray(mapping.view_mask(culled.gaussians, intr, pose)).sum()
+    assert 0 < kept < int(np.asarray(culled.gaussians.num_active()))  # the last view really culls
+    np.testing.assert_allclose(np.asarray(full.gaussians.means), np.asarray(culled.gaussians.means), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(full.gaussians.colors), np.asarray(culled.gaussians.colors), atol=1e-6)
