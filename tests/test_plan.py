@@ -120,18 +120,21 @@ def test_astar_returns_the_exhaustive_optimum():
     controls = primitives.control_set()
     costs = np.asarray(primitives.control_cost(controls, 1.0, cfg.time_weight))
     best = np.inf
+    # Exhaustive search over every control sequence of up to 3 primitives: all children of a
+    # state are expanded and collision-checked in one call, and a colliding child ends its branch.
+    frontier = [(jnp.asarray(start, jnp.float32), 0.0)]
     for depth in (1, 2, 3):
-        for seq in itertools.product(range(len(controls)), repeat=depth):
-            s = jnp.asarray(start, jnp.float32)
-            ok = True
-            for c in seq:
-                ends, samples = primitives.expand(s, controls[c:c + 1], 1.0, cfg.samples_per_primitive)
-                if bool(np.any(np.asarray(idx.check(search.sample_points(np.asarray(samples), cfg.check_heights))))):
-                    ok = False
-                    break
-                s = ends[0]
-            if ok and np.linalg.norm(np.asarray(s)[:2] - goal) <= cfg.goal_radius:
-                best = min(best, sum(costs[c] for c in seq))
+        nxt = []
+        for s, cost in frontier:
+            ends, samples = primitives.expand(s, controls, 1.0, cfg.samples_per_primitive)
+            hit = np.asarray(idx.check(search.sample_points(np.asarray(samples), cfg.check_heights)))
+            hit = hit.reshape(len(controls), -1).any(axis=1)
+            for c in np.flatnonzero(~hit):
+                end, total = ends[c], cost + costs[c]
+                if np.linalg.norm(np.asarray(end)[:2] - goal) <= cfg.goal_radius:
+                    best = min(best, total)
+                nxt.append((end, total))
+        frontier = nxt
     assert np.isfinite(best)
     assert found[0].cost == pytest.approx(best, abs=1e-5)
 
