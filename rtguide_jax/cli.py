@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -222,13 +223,9 @@ def _floats(text: str, n: int, name: str):
         vals = [float(x) for x in text.split(",")]
     except ValueError:
         vals = []
-    if len(vals) != n or not all(map(_finite, vals)):
+    if len(vals) != n or not all(map(math.isfinite, vals)):
         raise ValueError(f"{name} must be {n} comma-separated numbers, got {text!r}")
     return vals
-
-
-def _finite(x: float) -> bool:
-    return x == x and abs(x) != float("inf")
 
 
 def cmd_plan(args) -> int:
@@ -246,8 +243,6 @@ def cmd_plan(args) -> int:
         err = _writable(args.out)
         if err:
             return _fail(err)
-    import dataclasses
-
     import numpy as np
 
     from rtguide_jax import io as rio
@@ -257,8 +252,8 @@ def cmd_plan(args) -> int:
         g = rio.read_ply(args.map)
     except ValueError as e:
         return _fail(str(e))
-    cfg = dataclasses.replace(search.PlannerConfig(), robot_radius=args.robot_radius, time_limit=args.time_limit,
-                              max_expansions=args.max_expansions, goal_radius=args.goal_radius)
+    cfg = search.PlannerConfig(robot_radius=args.robot_radius, time_limit=args.time_limit,
+                               max_expansions=args.max_expansions, goal_radius=args.goal_radius)
     t0 = time.perf_counter()
     idx = collision.CollisionIndex.build(g, cfg.robot_radius, cfg.radius_scale, ground_band=args.ground_band)
     build_s = time.perf_counter() - t0

@@ -14,6 +14,7 @@ scored by FisherRF's information).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -126,10 +127,9 @@ class Explorer:
         return upd
 
     # ----------------------------------------------------------- planning
-    def _index(self, planner=None, radius_scale=None):
+    def _index(self, planner=None):
         p = self.cfg.planner if planner is None else planner
-        idx = collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius,
-                                             p.radius_scale if radius_scale is None else radius_scale,
+        idx = collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius, p.radius_scale,
                                              ground_band=self.cfg.ground_band)
         # The query's candidate buffer is sized per query shape: sharing one dict across the
         # indices of successive map updates keeps its size (no regrowth, no recompilation).
@@ -173,16 +173,13 @@ class Explorer:
         n = len(states)
         padded = np.concatenate([states, np.repeat(states[-1:], (-n) % 32, 0)])
         poses = camera_pose(padded[:, 0], padded[:, 1], padded[:, 2], self.cfg.camera_height)
+        utility = info.view_utility
         if self._mesh is not None:
             from rtguide_jax import parallel
 
-            xi = parallel.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses, mesh=self._mesh,
-                                       lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band,
-                                       occlusion=self.cfg.occlusion)
-        else:
-            xi = info.view_utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses,
-                                   lambda_xi=self.cfg.lambda_xi, ground_band=self.cfg.ground_band,
-                                   occlusion=self.cfg.occlusion)
+            utility = functools.partial(parallel.view_utility, mesh=self._mesh)
+        xi = utility(self.mapper.gaussians, self.uncertainty.value, self.intr, poses, lambda_xi=self.cfg.lambda_xi,
+                     ground_band=self.cfg.ground_band, occlusion=self.cfg.occlusion)
         return np.asarray(xi)[:n]
 
     def _guidance_goal(self, idx):

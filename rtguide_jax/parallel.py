@@ -70,6 +70,14 @@ def _pad(x, multiple: int, value=0):
     return jnp.concatenate([x, jnp.full((extra,) + x.shape[1:], value, x.dtype)])
 
 
+def _pad_poses(poses: Pose, multiple: int):
+    """(R, t) padded to a multiple of ``multiple`` poses with the identity at the origin."""
+    p = poses.R.shape[0]
+    R = _pad(jnp.asarray(poses.R, jnp.float32), multiple, 0.0)
+    R = R.at[p:].set(jnp.eye(3)) if R.shape[0] > p else R
+    return R, _pad(jnp.asarray(poses.t, jnp.float32), multiple, 0.0)
+
+
 def _pad_gaussians(g: Gaussians, multiple: int) -> Gaussians:
     """Pads with inactive slots (no effect on any output) so the capacity divides ``multiple``."""
     extra = (-g.capacity) % multiple
@@ -185,9 +193,7 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, me
     ng, nc = _size(mesh, GAUSS), _size(mesh, CAND)
     gp = _pad_gaussians(g, ng)
     up = _pad(uncertainty, ng)
-    R = _pad(jnp.asarray(poses.R, jnp.float32), nc, 0.0)
-    R = R.at[p:].set(jnp.eye(3)) if R.shape[0] > p else R
-    t = _pad(jnp.asarray(poses.t, jnp.float32), nc, 0.0)
+    R, t = _pad_poses(poses, nc)
     xi = _sharded_utility(gp, up, intr, R, t, jnp.float32(lambda_xi), mode=mode, max_range=float(max_range),
                           ground_band=float(ground_band), occlusion=occlusion, mesh=mesh)
     return xi[:p]
@@ -250,9 +256,7 @@ def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses
     _check_inputs(g, intr, Pose(poses.R[0], poses.t[0]))
     p = poses.R.shape[0]
     n = _size(mesh, ALL)
-    R = _pad(jnp.asarray(poses.R, jnp.float32), n, 0.0)
-    R = R.at[p:].set(jnp.eye(3)) if R.shape[0] > p else R
-    t = _pad(jnp.asarray(poses.t, jnp.float32), n, 0.0)
+    R, t = _pad_poses(poses, n)
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
     ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
     key = (g.capacity, intr, int(tile_size), tile_capacity)

@@ -1,6 +1,5 @@
 """Planner kernels against brute force, ODEs and their laws."""
 
-import itertools
 import math
 
 import jax.numpy as jnp
