@@ -55,6 +55,11 @@ METHODS = {
     "exact_trace": dict(metric="exact", kind="l2", noise=0.0, label="exact trace"),
     "fisherrf": dict(metric="fisher", kind="l2", noise=0.0, label="FisherRF"),
     "random": dict(metric="random", kind="l2", noise=0.0, label="random"),
+    # Variants of the bookkeeping (not in the paper's tables; see info.update_uncertainty).
+    "rtguide_fresh": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, fresh="mean",
+                          label="RT-GuIDE (birth round not recorded)"),
+    "rtguide_reset": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, reset=True,
+                          label="RT-GuIDE (Adam reset per frame)"),
 }
 TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
@@ -125,7 +130,9 @@ def run(scene_name, method, args, intr, info_intr, mesh):
     grid = Grid(clean)
     view = grid.start(args.seed)
     mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations,
-                                                             densify_stride=args.densify_stride), seed=args.seed)
+                                                             densify_stride=args.densify_stride,
+                                                             reset_optimizer=spec.get("reset", False)),
+                                    seed=args.seed)
     unc = info.init_uncertainty(mapper.gaussians.capacity)
     rng = np.random.default_rng(args.seed + 1)
     h_train = None
@@ -138,7 +145,8 @@ def run(scene_name, method, args, intr, info_intr, mesh):
         rgb, depth = scene.render(intr, pose, key=jax.random.PRNGKey(1000 * args.seed + frame))
         frame += 1
         upd = mapper.add_frame(rgb, depth, pose)
-        unc = info.update_uncertainty(unc, upd.means_before, upd.means_after, upd.active, kind=spec["kind"])
+        unc = info.update_uncertainty(unc, upd.means_before, upd.means_after, upd.active, kind=spec["kind"],
+                                         fresh=spec.get("fresh", "displacement"))
         if spec["metric"] == "fisher":
             h_train = info.add_views(h_train, mapper.gaussians, info_intr, pose)
 

@@ -50,7 +50,7 @@ def init_uncertainty(capacity: int) -> Uncertainty:
 
 
 def update_uncertainty(state: Uncertainty, means_before, means_after, active, *, kind: str = "l2",
-                       eps: float = 1e-9) -> Uncertainty:
+                       fresh: str = "displacement", eps: float = 1e-9) -> Uncertainty:
     """One mapping round's bookkeeping.  Grows with the map's capacity (padding free slots).
 
     Args:
@@ -58,9 +58,16 @@ def update_uncertainty(state: Uncertainty, means_before, means_after, active, *,
       means_before, means_after: (N, 3) means around the round (new Gaussians included in both).
       active: (N,) mask of Gaussians alive after the round (pruned slots reset).
       kind: "l2" for |d mu|, "sq" for |d mu|^2.
+      fresh: what a Gaussian's first round (the one it was born in) records.  "displacement":
+        its displacement, as for any other Gaussian.  "mean": the mean u of the Gaussians that
+        had been through a round before and moved in this one; the birth round's displacement
+        is not recorded, since a fresh Adam state makes the first steps of every new Gaussian
+        about lr long whatever its gradient (a property of the optimiser, not of the map).
     """
     if kind not in ("l2", "sq"):
         raise ValueError(f"unknown uncertainty kind {kind!r}; use 'l2' or 'sq'")
+    if fresh not in ("displacement", "mean"):
+        raise ValueError(f"unknown fresh rule {fresh!r}; use 'displacement' or 'mean'")
     means_before = jnp.asarray(means_before, jnp.float32)
     means_after = jnp.asarray(means_after, jnp.float32)
     n = means_after.shape[0]
@@ -74,11 +81,19 @@ def update_uncertainty(state: Uncertainty, means_before, means_after, active, *,
     sq = jnp.sum((means_after - means_before) ** 2, axis=-1)
     disp = sq if kind == "sq" else jnp.sqrt(sq)
     moved = active & (disp > eps)
+    born = active & ~seen
+    if fresh == "mean":
+        # The movers that existed before this round set the newborns' value (all movers in
+        # the first round, when every Gaussian is new).
+        ref = moved & ~born
+        ref = jnp.where(jnp.any(ref), ref, moved)
+        new = born
+    else:
+        ref, new = moved, born & ~moved
     value = jnp.where(moved, disp, value)
-    n_moved = jnp.sum(moved)
-    fresh_value = jnp.where(n_moved > 0, jnp.sum(jnp.where(moved, disp, 0.0)) / jnp.maximum(n_moved, 1), 0.0)
-    fresh = active & ~seen & ~moved
-    value = jnp.where(fresh, fresh_value, value)
+    n_ref = jnp.sum(ref)
+    fresh_value = jnp.where(n_ref > 0, jnp.sum(jnp.where(ref, disp, 0.0)) / jnp.maximum(n_ref, 1), 0.0)
+    value = jnp.where(new, fresh_value, value)
     value = jnp.where(active, value, 0.0)
     return Uncertainty(value, active)
 

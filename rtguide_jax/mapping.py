@@ -56,6 +56,9 @@ class MapperConfig:
     # but one more compiled train step per buffer size.  Off until its speed is measured alone.
     cull: bool = False
     cull_margin: float = 8.0
+    # SplaTAM re-initialises Adam before every frame's mapping; False keeps the moments across
+    # frames (new slots start from zero moments either way).
+    reset_optimizer: bool = False
 
 
 class Frame(NamedTuple):
@@ -224,6 +227,8 @@ class OnlineMapper:
         before = np.asarray(self.gaussians.means)
         losses = []
         slots = [self._view_slots(f.pose) for f in window]
+        if self.cfg.reset_optimizer:
+            self.opt_state = self.optimizer.init(self.gaussians)
         for _ in range(self.cfg.iterations):
             k = self.rng.integers(len(window))
             self.gaussians, self.opt_state, loss = self._step(self.gaussians, self.opt_state, window[k], slots[k],

@@ -142,6 +142,32 @@ def test_uncertainty_bookkeeping():
     assert float(sq.value[0]) == pytest.approx(0.09)
     with pytest.raises(ValueError):
         info.update_uncertainty(st, before, after, active, kind="cube")
+    with pytest.raises(ValueError):
+        info.update_uncertainty(st, before, after, active, fresh="max")
+
+
+def test_birth_round_not_recorded_with_fresh_mean():
+    # Round 1: slots 0-2 are born; slot 0 moves 0.3, slot 1 0.1, slot 2 stays.  With nothing older,
+    # every newborn starts at the movers' mean (0.2).
+    before = np.zeros((5, 3))
+    after = before.copy()
+    after[0, 0], after[1, 1] = 0.3, 0.1
+    active = np.array([1, 1, 1, 0, 0], bool)
+    st = info.update_uncertainty(info.init_uncertainty(5), before, after, active, fresh="mean")
+    np.testing.assert_allclose(np.asarray(st.value), [0.2, 0.2, 0.2, 0, 0], atol=1e-7)
+    # Round 2: slots 3, 4 are born and move 0.9 and 0.5; old slot 0 moves 0.4, slot 1 0.2, slot 2
+    # stays (keeps 0.2).  The newborns get the mean of the old movers (0.3), not their own.
+    after2 = after.copy()
+    after2[0, 0] += 0.4
+    after2[1, 1] += 0.2
+    after2[3, 2], after2[4, 2] = 0.9, 0.5
+    active = np.ones(5, bool)
+    st = info.update_uncertainty(st, after, after2, active, fresh="mean")
+    np.testing.assert_allclose(np.asarray(st.value), [0.4, 0.2, 0.2, 0.3, 0.3], atol=1e-6)
+    # The default records the birth round like any other.
+    d = info.update_uncertainty(info.init_uncertainty(5), before, after, np.array([1, 1, 1, 0, 0], bool))
+    d = info.update_uncertainty(d, after, after2, active)
+    np.testing.assert_allclose(np.asarray(d.value), [0.4, 0.2, 0.2, 0.9, 0.5], atol=1e-6)
 
 
 def numpy_occluded_utility(means, radii, un, keep, intr, R, t, cell, tol, lam=1.0):
