@@ -1,6 +1,7 @@
 """The tiled renderer against the dense NumPy reference, finite differences and laws."""
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -297,3 +298,42 @@ def test_render_batch_matches_single():
     for i in range(2):
         single = rg.render.render(g, intr, rg.Pose(poses.R[i], poses.t[i]))
         np.testing.assert_allclose(batch.color[i], single.color, atol=1e-6)
+
+
+def test_grouped_walk_equals_lockstep(monkeypatch):
+    """Tiles walked in groups of similar list length give what walking them all in lockstep
+    (one group) gives: colour, depth, silhouette and every gradient, with one crowded corner."""
+    from rtguide_jax.render import _composite
+    from rtguide_jax.render._binning import bin_gaussians
+    from rtguide_jax.render._project import project
+
+    rng = np.random.default_rng(0)
+    crowd = rng.uniform([-1.6, -1.2, 2.0], [-1.0, -0.7, 4.0], (300, 3))
+    rest = rng.uniform([-2.0, -1.5, 1.0], [2.0, 1.5, 5.0], (40, 3))
+    means = np.concatenate([crowd, rest])
+    g = rg.Gaussians.create(means, rng.uniform(0.02, 0.08, len(means)), rng.uniform(0, 1, (len(means), 3)),
+                            rng.uniform(0.05, 0.6, len(means)))
+    intr = rg.Intrinsics.from_fov(52, 44, 80.0)  # 7 x 6 = 42 tiles: 8 groups of 6, 6 padding tiles
+    proj = project(g, intr, IDENTITY)
+    tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=8, tile_capacity=512, max_pairs=1 << 15)
+    counts = np.asarray(tiles.counts)
+    assert counts.max() > 8 * max(np.median(counts), 1) and counts.max() <= 512
+    n_steps = jnp.int32(-(-counts.max() // 16))
+    pixels = _composite.tile_pixels(intr.width, intr.height, 8)
+    params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
+    cot = tuple(jnp.asarray(rng.normal(size=s), jnp.float32) for s in
+                ((pixels.shape[0], pixels.shape[1], 3), pixels.shape[:2], pixels.shape[:2]))
+
+    def run():
+        f = lambda *p: _composite.composite(*p, tiles.ids, n_steps, 16, pixels)  # noqa: E731
+        out, vjp = jax.vjp(f, *params)
+        return out, vjp(cot)
+
+    grouped = run()
+    monkeypatch.setattr(_composite, "_grouped_loop", functools.partial(_composite._grouped_loop, groups=1))
+    lockstep = run()
+    for a, b in zip(jax.tree_util.tree_leaves(grouped[0]), jax.tree_util.tree_leaves(lockstep[0])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree_util.tree_leaves(grouped[1]), jax.tree_util.tree_leaves(lockstep[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        assert np.abs(np.asarray(a)).max() > 0

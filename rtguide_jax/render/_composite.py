@@ -9,9 +9,9 @@ For pixel p and the depth-sorted Gaussians of its tile (DESIGN.md):
 
 The forward pass walks the tile lists in chunks inside ``lax.while_loop``s that
 stop once every pixel is saturated or the lists are exhausted, so the work
-follows the map, not the capacity; the walk runs in tiers of ever fewer, longer
-lists (``_tiered_loop``), so one crowded tile does not make all tiles walk its
-length (2.4x faster mapping steps on survey views, identical results).  Within a chunk the Gaussian terms are
+follows the map, not the capacity; tiles are walked in groups of similar list
+length (``_grouped_loop``), so one crowded tile does not make all tiles walk its
+length.  Within a chunk the Gaussian terms are
 computed vectorised (T, C, P) and the blend runs sequentially over the chunk,
 unrolled, which reproduces the 3DGS loop's products exactly and lets XLA fuse
 the chunk into one pass over the pixels.  ``lax.while_loop`` has no reverse-mode
@@ -113,47 +113,56 @@ def _tile_steps(ids, n, chunk):
     return (jnp.sum(ids < n, axis=1, dtype=jnp.int32) + chunk - 1) // chunk
 
 
-def _tiered_loop(n_steps, steps, body, tile, targs, glob, *, done_index, factor=2, tiers=7):
-    """Walks chunks as :func:`_loop`, but only the tiles that still have Gaussians to blend.
+def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups=8):
+    """Walks chunks as :func:`_loop`, but each group of tiles only as far as its own lists go.
 
-    Tiles in lockstep would all walk as many chunks as the longest list (a close wall in one
-    corner of the view makes every tile walk its 1000 Gaussians).  Instead the walk runs in
-    tiers: every tile up to the step count of the (T/4 + 1)-th longest list, then only the
-    T/4 longest up to that of the (T/16 + 1)-th, and so on (static tier sizes, dynamic
-    bounds), gathering the tiers' per-tile state and scattering it back.  A tile walking
-    steps past the end of its list blends nothing, so the result is the lockstep result.
+    Tiles in lockstep all walk as many chunks as the longest list (a close wall in one corner
+    of the view makes every tile walk its 1000 Gaussians).  Instead the tiles are sorted by
+    list length and cut into ``groups`` groups of equal (static) size; a loop over the groups
+    gathers each group's per-tile state, walks it as far as the group's longest list (or
+    until all its pixels are saturated) and scatters it back.  One compiled body serves all
+    groups.  A tile walking past the end of its list blends nothing, so the result is the
+    lockstep result, bit for bit.
 
     body(step, tile, targs, glob) -> (tile, glob): ``tile`` and ``targs`` are tuples of
     per-tile arrays (leading axis T), ``glob`` anything carried whole (e.g. gradient sums).
-    Each tier stops early once every pixel of its tiles is saturated (``tile[done_index]``).
     """
-    num = steps.shape[0]
-    sizes = [num]
-    while len(sizes) < tiers and sizes[-1] > factor:
-        sizes.append(-(-sizes[-1] // factor))
-    order = jnp.argsort(-steps)
-    longest_first = steps[order]
-    step = jnp.int32(0)
     tmap = jax.tree_util.tree_map
-    for level, m in enumerate(sizes):
-        end = n_steps if level + 1 == len(sizes) else jnp.minimum(longest_first[sizes[level + 1]], n_steps)
-        if level == 0:
-            sub, sargs = tile, targs
-        else:
-            idx = order[:m]
-            sub, sargs = tmap(lambda x: x[idx], tile), tmap(lambda x: x[idx], targs)
+    num = steps.shape[0]
+    n_groups = max(1, min(groups, num))
+    size = -(-num // n_groups)
+    pad = n_groups * size - num
+    if pad:  # padding tiles sort last; integer fields (the lists) get the largest id: empty
 
-        def cond(state, end=end):
+        def grow(x):
+            fill = jnp.iinfo(x.dtype).max if jnp.issubdtype(x.dtype, jnp.integer) else 0
+            return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)])
+
+        steps = jnp.concatenate([steps, jnp.zeros((pad,), steps.dtype)])
+        tile, targs = tmap(grow, tile), tmap(grow, targs)
+    order = jnp.argsort(-steps)
+    longest = steps[order]
+
+    def group(k, carry):
+        tile, glob = carry
+        idx = jax.lax.dynamic_slice_in_dim(order, k * size, size)
+        end = jnp.minimum(longest[k * size], n_steps)
+        sub, sargs = tmap(lambda x: x[idx], tile), tmap(lambda x: x[idx], targs)
+
+        def cond(state):
             return (state[0] < end) & ~jnp.all(state[1][done_index])
 
-        def wbody(state, sargs=sargs):
-            k, sub, glob = state
-            sub, glob = body(k, sub, sargs, glob)
-            return k + 1, sub, glob
+        def walk(state):
+            step, sub, glob = state
+            sub, glob = body(step, sub, sargs, glob)
+            return step + 1, sub, glob
 
-        step, sub, glob = jax.lax.while_loop(cond, wbody, (step, sub, glob))
-        step = jnp.maximum(step, end)  # a tier that saturated early skips to its end
-        tile = sub if level == 0 else tmap(lambda x, y: x.at[idx].set(y), tile, sub)
+        _, sub, glob = jax.lax.while_loop(cond, walk, (jnp.int32(0), sub, glob))
+        return tmap(lambda x, y: x.at[idx].set(y), tile, sub), glob
+
+    tile, glob = jax.lax.fori_loop(0, n_groups, group, (tile, glob))
+    if pad:
+        tile = tmap(lambda x: x[:num], tile)
     return tile, glob
 
 
@@ -181,7 +190,7 @@ def _forward(params, ids, n_steps, pixels, chunk):
         jnp.zeros((num_tiles, num_pix), jnp.float32),
     )
     steps = _tile_steps(ids, params[2].shape[0], chunk)
-    (T, _, col, dep, sil), _ = _tiered_loop(n_steps, steps, body, init, (ids, pixels), (), done_index=1)
+    (T, _, col, dep, sil), _ = _grouped_loop(n_steps, steps, body, init, (ids, pixels), (), done_index=1)
     return col, dep, sil, T
 
 
@@ -252,7 +261,7 @@ def _composite_bwd(chunk, res, cotangents):
         jnp.zeros((num_tiles, num_pix), jnp.float32),
     )
     targs = (ids, pixels, g_col, g_dep, g_sil, g_total)
-    _, grads = _tiered_loop(n_steps, _tile_steps(ids, n, chunk), body, init, targs,
+    _, grads = _grouped_loop(n_steps, _tile_steps(ids, n, chunk), body, init, targs,
                             tuple(jnp.zeros_like(p) for p in params), done_index=1)
     g_m2, g_r2, g_alpha, g_color, g_depth = grads
     return (g_m2, g_r2, g_alpha, g_color, g_depth, None, None, None)
