@@ -245,10 +245,10 @@ class OnlineMapper:
     def _view_slots(self, pose: Pose):
         """Slot indices rendered by an iteration at ``pose``: those :func:`view_mask` keeps (in
         index order, so depth ties break as in the full map), padded with an out-of-range index
-        to a power of two >= 1024; every slot when culling is off."""
+        to a power of two >= 1024; None (every slot, no gather) when culling is off."""
         n = self.gaussians.capacity
         if not self.cfg.cull:
-            return jnp.arange(n, dtype=jnp.int32)
+            return None  # the whole map: no gather (nor its scatter in the backward pass)
         keep = np.flatnonzero(np.asarray(view_mask(self.gaussians, self.intr, pose, margin=float(self.cfg.cull_margin))))
         size = min(n, max(1024, 1 << int(max(len(keep) - 1, 0)).bit_length()))
         return jnp.asarray(np.concatenate([keep, np.full(size - len(keep), n)]).astype(np.int32))
@@ -346,7 +346,8 @@ def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0
 
 
 def _train_step(g, opt_state, frame, idx, *, intr, cfg, optimizer, max_pairs):
-    loss_fn = lambda g: mapping_loss(_take(g, idx), intr, frame, cfg, max_pairs)  # noqa: E731
+    view = (lambda g: g) if idx is None else (lambda g: _take(g, idx))  # noqa: E731
+    loss_fn = lambda g: mapping_loss(view(g), intr, frame, cfg, max_pairs)  # noqa: E731
     loss, grads = jax.value_and_grad(loss_fn)(g)
     updates, opt_state = optimizer.update(grads, opt_state, g)
     g = optax.apply_updates(g, updates)
