@@ -159,12 +159,22 @@ class Explorer:
         collides = self._collides(idx)
 
         def free(a, b):
-            a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-            n = max(2, int(np.linalg.norm(b - a) / 0.1) + 1)
-            ts = np.linspace(0, 1, n)[:, None]
-            states = np.c_[a + ts * (b - a), np.zeros(n)][None]  # (1, n, 3) along the segment
-            pts = search.sample_points(states, heights)
-            return not bool(np.any(np.asarray(collides(_pad(pts)))[: len(pts)]))
+            """(K, 2), (K, 2) -> (K,) bool: every segment sampled every 10 cm, one query for all."""
+            a, b = np.asarray(a, np.float64).reshape(-1, 2), np.asarray(b, np.float64).reshape(-1, 2)
+            pts, owner = [], []
+            for k in range(len(a)):
+                n = max(2, int(np.linalg.norm(b[k] - a[k]) / 0.1) + 1)
+                ts = np.linspace(0, 1, n)[:, None]
+                states = np.c_[a[k] + ts * (b[k] - a[k]), np.zeros(n)][None]  # (1, n, 3) along it
+                p = search.sample_points(states, heights)
+                pts.append(p)
+                owner.append(np.full(len(p), k))
+            if not pts:
+                return np.ones(0, bool)
+            pts, owner = np.concatenate(pts), np.concatenate(owner)
+            size = max(64, 1 << int(len(pts) - 1).bit_length())  # powers of two: few compiled shapes
+            hit = np.asarray(collides(_pad(pts, size)))[: len(pts)]
+            return ~np.bincount(owner, weights=hit, minlength=len(a)).astype(bool)
 
         return free
 

@@ -215,6 +215,51 @@ def test_guidance_graph_plans_to_the_best_viewpoint():
     assert scores[1] > scores[0] and best == 1 and np.allclose(path[-1], [0.2, 0.4])
 
 
+def test_guidance_graph_links_checked_in_one_call_equal_a_loop():
+    """Links through a wall are refused; one batched check per call gives the edges a
+    per-segment loop (the textbook rule: link to the nearest free of the 3 nearest) gives."""
+    rng = np.random.default_rng(1)
+    calls = []
+
+    def crosses(a, b):  # a closed wall at x = 1
+        t = (1.0 - a[:, 0]) / np.where(b[:, 0] == a[:, 0], np.inf, b[:, 0] - a[:, 0])
+        y = a[:, 1] + t * (b[:, 1] - a[:, 1])
+        return (t > 0) & (t < 1) & np.isfinite(y)
+
+    def free(a, b):
+        calls.append(len(a))
+        return ~crosses(a, b)
+
+    gg = graph.GuidanceGraph(spacing=0.4)
+    pts = rng.uniform([-1, -1.5], [3, 1.5], (30, 2))
+    for p in pts:
+        gg.add_odometry(p, free)
+    assert all(n <= gg.neighbours for n in calls)
+    for i, e in gg.odom_edges.items():
+        for j, _ in e:
+            assert not crosses(np.asarray([gg.odom[i]]), np.asarray([gg.odom[j]]))[0]
+    vps = np.c_[rng.uniform([-1, -1.5], [3, 1.5], (12, 2)), np.zeros(12)]
+    calls.clear()
+    omegas = rng.uniform(0.5, 2, 12)
+    best, path, scores = gg.plan(pts[0], vps, omegas, free)
+    assert len(calls) == 1
+    odom = np.asarray(gg.odom)
+    start = gg.nearest_odometry(pts[0])
+    # Reference: per viewpoint, the nearest of its 3 nearest odometry nodes with a free link.
+    edges = {k: list(v) for k, v in gg.odom_edges.items()}
+    for i, vp in enumerate(vps):
+        d = np.linalg.norm(odom - vp[:2], axis=1)
+        for j in np.argsort(d)[:3]:
+            if not crosses(odom[j][None], vp[None, :2])[0]:
+                edges.setdefault(int(j), []).append((len(odom) + i, float(d[j])))
+                break
+    dist, _ = graph.dijkstra(len(odom) + len(vps), edges, start)
+    np.testing.assert_allclose(scores, graph.cost_benefit(omegas, dist[len(odom):], scale=1.0))
+    reachable = np.isfinite(dist[len(odom):])
+    assert reachable.any() and not reachable.all()  # the wall cuts some viewpoints off
+    assert best == int(np.argmax(scores))
+
+
 def test_region_utilities_equal_numpy():
     rng = np.random.default_rng(0)
     means = rng.uniform([0, 0, 0], [7, 5, 2.6], (500, 3))

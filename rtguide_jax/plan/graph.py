@@ -77,10 +77,11 @@ class GuidanceGraph:
         self.odom_edges.setdefault(idx, [])
         if idx > 0:
             d = np.linalg.norm(np.asarray(self.odom[:-1]) - xy, axis=1)
-            for j in np.argsort(d)[: self.neighbours]:
-                if segment_free is None or segment_free(self.odom[j], xy):
-                    self.odom_edges[idx].append((int(j), float(d[j])))
-                    self.odom_edges.setdefault(int(j), []).append((idx, float(d[j])))
+            near = np.argsort(d)[: self.neighbours]
+            ok = _free(segment_free, np.asarray(self.odom)[near], np.repeat([xy], len(near), 0))
+            for j in near[ok]:
+                self.odom_edges[idx].append((int(j), float(d[j])))
+                self.odom_edges.setdefault(int(j), []).append((idx, float(d[j])))
         return idx
 
     def nearest_odometry(self, xy) -> int:
@@ -91,17 +92,22 @@ class GuidanceGraph:
 
         Args:
           viewpoints: (V, 3) candidate (x, y, yaw); omegas: (V,) their region's Omega.
-          segment_free: callable((x, y), (x, y)) -> bool, for viewpoint-to-odometry links.
+          segment_free: callable(a (K, 2), b (K, 2)) -> (K,) bool, whether each segment a -> b is
+            free, for viewpoint-to-odometry links (all candidate links are checked in one call).
         Returns: (index of the viewpoint or -1, path as a list of (x, y), scores (V,)).
         """
         n_odom = len(self.odom)
         edges = {k: list(v) for k, v in self.odom_edges.items()}
         start = self.nearest_odometry(robot_xy)
-        for i, vp in enumerate(np.asarray(viewpoints).reshape(-1, 3)):
-            d = np.linalg.norm(np.asarray(self.odom) - vp[:2], axis=1)
-            for j in np.argsort(d)[: self.neighbours]:
-                if segment_free is None or segment_free(self.odom[j], (vp[0], vp[1])):
-                    edges.setdefault(int(j), []).append((n_odom + i, float(d[j])))
+        vps = np.asarray(viewpoints, np.float64).reshape(-1, 3)
+        odom = np.asarray(self.odom, np.float64).reshape(-1, 2)
+        d = np.linalg.norm(odom[None] - vps[:, None, :2], axis=-1)  # (V, O)
+        near = np.argsort(d, axis=1)[:, : self.neighbours]  # (V, k)
+        ok = _free(segment_free, odom[near.reshape(-1)], np.repeat(vps[:, :2], near.shape[1], 0)).reshape(near.shape)
+        for i in range(len(vps)):
+            for j, free in zip(near[i], ok[i]):
+                if free:  # the nearest odometry node with a free link
+                    edges.setdefault(int(j), []).append((n_odom + i, float(d[i, j])))
                     break
         n = n_odom + len(viewpoints)
         dist, prev = dijkstra(n, edges, start)
@@ -112,6 +118,13 @@ class GuidanceGraph:
         nodes = path_to(prev, n_odom + best)
         pts = [self.odom[k] if k < n_odom else tuple(np.asarray(viewpoints)[k - n_odom][:2]) for k in nodes]
         return best, [tuple(robot_xy[:2])] + pts, scores
+
+
+def _free(segment_free, a, b) -> np.ndarray:
+    """(K,) bool: segment_free on the K segments a -> b in one call (all free without a check)."""
+    if segment_free is None or len(a) == 0:
+        return np.ones(len(a), bool)
+    return np.asarray(segment_free(np.asarray(a, np.float64), np.asarray(b, np.float64)), bool).reshape(len(a))
 
 
 def sample_viewpoints(centroids, omegas, counts, intr, *, size: float, n_per_region: int = 8, top_regions: int = 4,
