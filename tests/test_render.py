@@ -324,10 +324,12 @@ def test_grouped_walk_equals_lockstep(monkeypatch):
     cot = tuple(jnp.asarray(rng.normal(size=s), jnp.float32) for s in
                 ((pixels.shape[0], pixels.shape[1], 3), pixels.shape[:2], pixels.shape[:2]))
 
-    def run():
-        f = lambda *p: _composite.composite(*p, tiles.ids, n_steps, 16, pixels)  # noqa: E731
-        out, vjp = jax.vjp(f, *params)
-        return out, vjp(cot)
+    def run():  # a fresh jit: traced anew, with whatever _grouped_loop is at the time
+        def both(params, cot):
+            out, vjp = jax.vjp(lambda *p: _composite.composite(*p, tiles.ids, n_steps, 16, pixels), *params)
+            return out, vjp(cot)
+
+        return jax.jit(both)(params, cot)
 
     grouped = run()
     monkeypatch.setattr(_composite, "_grouped_loop", functools.partial(_composite._grouped_loop, groups=1))
