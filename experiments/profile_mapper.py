@@ -1,0 +1,115 @@
+"""Where a mapping frame's time goes, and how the render's pair buffer size drives it (issue 3).
+
+Maps the first ``--frames`` frames of the apartment survey (``map_survey.py``'s path) and times,
+per frame after ``--skip`` frames, densification, the optimisation iterations (each train step
+blocked on), keyframe selection and pruning.  Then, on the final map, one value_and_grad of the
+mapping loss over the last 8 survey views for several pair-buffer sizes (the sort and expansion
+of the (tile, Gaussian) buffer are the remaining cost).  Run it with ``PYTHONPATH`` pointing at
+another checkout to compare code versions on the same machine, back to back.
+
+Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40]
+Writes experiments/results/profile_mapper[_TAG].json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import rtguide_jax as rg
+from rtguide_jax import mapping, sim
+
+sys.path.insert(0, os.path.dirname(__file__))
+from map_survey import survey_poses  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene", default="apartment0")
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--skip", type=int, default=40, help="frames mapped before timing starts")
+    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--densify-stride", type=int, default=2)
+    ap.add_argument("--pairs", nargs="+", type=int, default=[16, 17, 18, 19], help="log2 pair-buffer sizes")
+    ap.add_argument("--tag", default="")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = ap.parse_args()
+    intr = rg.Intrinsics.from_fov(160, 120, 90.0)
+    scene = sim.make_scene(args.scene)
+    path = survey_poses(scene, 1.25, 8)[: args.frames]
+    frames = []
+    for x, y, th in path:
+        pose = rg.camera_pose(x, y, th, 0.5)
+        rgb, depth = scene.render(intr, pose)
+        frames.append((rgb, depth, pose))
+    m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride))
+    times = {"densify": [], "iterations": [], "window": [], "prune": [], "total": []}
+    step_times = []
+
+    def timed(fn, key):
+        def run(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            jax.block_until_ready(out)
+            times[key].append(time.perf_counter() - t0)
+            return out
+        return run
+
+    step = m._step
+
+    def timed_step(*a, **k):
+        t0 = time.perf_counter()
+        out = step(*a, **k)
+        jax.block_until_ready(out)
+        step_times.append(time.perf_counter() - t0)
+        return out
+
+    m._step = timed_step
+    m._densify, m._window, m._prune = timed(m._densify, "densify"), timed(m._window, "window"), timed(m._prune, "prune")
+    for i, (rgb, depth, pose) in enumerate(frames):
+        n0 = len(step_times)
+        t0 = time.perf_counter()
+        m.add_frame(rgb, depth, pose)
+        jax.block_until_ready(m.gaussians.means)
+        times["total"].append(time.perf_counter() - t0)
+        times["iterations"].append(sum(step_times[n0:]))
+    per_frame = {k: float(np.median(v[args.skip:])) for k, v in times.items()}
+    # value_and_grad of the loss on the last views against the pair-buffer size.
+    cfg = mapping.MapperConfig()
+    views = [mapping.Frame(jnp.asarray(r), jnp.asarray(d), p) for r, d, p in frames[-8:]]
+    by_pairs = {}
+    for lg in args.pairs:
+        f = jax.jit(jax.value_and_grad(lambda g, fr, mp=1 << lg: mapping.mapping_loss(g, intr, fr, cfg, mp)))
+        total = 0.0
+        for fr in views:
+            jax.block_until_ready(f(m.gaussians, fr))
+            ts = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(m.gaussians, fr))
+                ts.append(time.perf_counter() - t0)
+            total += float(np.median(ts))
+        by_pairs[str(1 << lg)] = total
+        print(f"max_pairs 2^{lg}: value_and_grad on 8 views {total:.3f} s", flush=True)
+    out = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+                       "backend": jax.default_backend()},
+           "settings": {k: v for k, v in vars(args).items() if k != "out"},
+           "code": os.path.dirname(rg.__file__),
+           "gaussians": int(np.asarray(m.gaussians.num_active())), "mapper_max_pairs": int(m.max_pairs),
+           "per_frame_median_s": per_frame, "value_and_grad_8_views_s_by_max_pairs": by_pairs}
+    print(json.dumps(out["per_frame_median_s"]), "mapper max_pairs", m.max_pairs)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, f"profile_mapper{args.tag}.json"), "w") as f:
+        json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
