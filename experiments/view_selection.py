@@ -146,7 +146,7 @@ def run(scene_name, method, args, intr, info_intr, mesh):
         frame += 1
         upd = mapper.add_frame(rgb, depth, pose)
         unc = info.update_uncertainty(unc, upd.means_before, upd.means_after, upd.active, kind=spec["kind"],
-                                         fresh=spec.get("fresh", "displacement"))
+                                      fresh=spec.get("fresh", "displacement"))
         if spec["metric"] == "fisher":
             h_train = info.add_views(h_train, mapper.gaussians, info_intr, pose)
 
