@@ -83,7 +83,10 @@ class Explorer:
         self.state = np.asarray(start, np.float64)
         self.sim_time = 0.0
         self.step_count = 0
-        self.collisions = 0
+        self.collisions = 0  # primitives stopped by a ground-truth contact
+        # One row per stopped primitive: where, what was planned, and whether the planner's map
+        # knew the obstacle (the contact point is in collision in the planning index).
+        self.contacts: list[dict] = []
         self.stuck = 0
         self.log: list[dict] = []  # one row per executed segment / observation
         self.history: list[dict] = []  # one row per step (for plots)
@@ -312,6 +315,7 @@ class Explorer:
         if not free.all():
             self.collisions += 1
             k = int(np.argmin(free))  # first colliding sample: stop just before it (a bumper)
+            self._record_contact(samples[k], control)
             if k > 0:
                 self.state = samples[k - 1]
             self.sim_time += dt * k / 8
@@ -320,6 +324,17 @@ class Explorer:
         self.state[2] = math.atan2(math.sin(self.state[2]), math.cos(self.state[2]))
         self.sim_time += dt
         return True
+
+    def _record_contact(self, sample, control):
+        mapped = None
+        if self.last_index is not None:
+            pts = search.sample_points(np.asarray(sample, np.float64)[None, None], self.cfg.planner.check_heights)
+            mapped = bool(np.asarray(self.last_index.check(_pad(pts)))[: len(pts)].any())
+        plan = self.last_plan
+        self.contacts.append({"step": self.step_count, "t": self.sim_time, "state": [float(x) for x in self.state],
+                              "at": [float(sample[0]), float(sample[1])], "control": [float(c) for c in control],
+                              "status": None if plan is None else plan.status, "in_planning_map": mapped,
+                              "policy": self.cfg.policy})
 
     def _recover(self):
         """Stuck: turn in place (a different way each time, half turns after repeated failures)."""
@@ -398,7 +413,9 @@ class Explorer:
                 shots.append((np.asarray(rgb), np.asarray(out.color), np.asarray(depth), np.asarray(out.depth)))
         result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
         result.update(self.coverage())
-        result.update(collisions=self.collisions, sim_time_s=self.sim_time, steps=self.step_count,
+        result.update(collisions=self.collisions,
+                      collisions_unmapped=sum(c["in_planning_map"] is False for c in self.contacts),
+                      sim_time_s=self.sim_time, steps=self.step_count,
                       n_gaussians=int(np.asarray(self.mapper.gaussians.num_active())))
         return result, shots
 
@@ -419,7 +436,8 @@ class Explorer:
             arrays.update({"h_train_" + f: np.asarray(getattr(h_train, f)) for f in info._FIELDS + ("active",)})
         meta = {
             "step": self.step_count, "sim_time": self.sim_time, "state": self.state.tolist(),
-            "collisions": self.collisions, "stuck": self.stuck, "log": self.log, "history": self.history,
+            "collisions": self.collisions, "contacts": self.contacts, "stuck": self.stuck, "log": self.log,
+            "history": self.history,
             "graph": {"odom": self.graph.odom, "edges": {str(k): v for k, v in self.graph.odom_edges.items()}},
             "rng": _rng_state(self.rng), "mapper_rng": _rng_state(self.mapper.rng),
             "mapper": {"frames_seen": self.mapper.frames_seen, "max_pairs": self.mapper.max_pairs,
@@ -449,6 +467,7 @@ class Explorer:
         self.step_count, self.sim_time = meta["step"], meta["sim_time"]
         self.state = np.asarray(meta["state"], np.float64)
         self.collisions, self.stuck = meta["collisions"], meta["stuck"]
+        self.contacts = list(meta.get("contacts", []))
         self.log, self.history = meta["log"], meta["history"]
         self.graph.odom = [tuple(p) for p in meta["graph"]["odom"]]
         self.graph.odom_edges = {int(k): [tuple(e) for e in v] for k, v in meta["graph"]["edges"].items()}

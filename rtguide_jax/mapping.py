@@ -59,6 +59,12 @@ class MapperConfig:
     # SplaTAM re-initialises Adam before every frame's mapping; False keeps the moments across
     # frames (new slots start from zero moments either way).
     reset_optimizer: bool = False
+    # The iterations' candidate-pair buffer covers every window view: before each round it grows
+    # (in powers of two, never shrinking: few compiled train steps) to pair_headroom x the most
+    # crowded window view's candidate count, the headroom for what grows during the round.
+    # (Per-view buffers were measured no faster: apartment0 survey median 2.04 s/frame against
+    # 1.98 s, with more compiles.)
+    pair_headroom: float = 1.25
 
 
 class Frame(NamedTuple):
@@ -118,13 +124,17 @@ def ssim(a, b, *, filter_size: int = 11, filter_sigma: float = 1.5, k1: float = 
 
 
 def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig, max_pairs: int | None = None):
+    return _loss_and_render(g, intr, frame, cfg, max_pairs)[0]
+
+
+def _loss_and_render(g, intr, frame, cfg, max_pairs):
     out = _render.render(g, intr, frame.pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs)
     valid = frame.depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
     color_l1 = jnp.mean(jnp.abs(out.color - frame.rgb))
     similarity = ssim(out.color, frame.rgb)
-    return depth_l1 + cfg.color_weight * color_l1 + cfg.ssim_weight * (1.0 - similarity)
+    return depth_l1 + cfg.color_weight * color_l1 + cfg.ssim_weight * (1.0 - similarity), out
 
 
 def densify_mask(out, depth, cfg: MapperConfig):
@@ -197,6 +207,7 @@ class MapUpdate(NamedTuple):
     pruned: int
     loss_first: float
     loss_last: float
+    pairs_unexamined: int = 0  # candidate pairs past a view's buffer, summed over the round (0: exact)
 
 
 class OnlineMapper:
@@ -214,6 +225,7 @@ class OnlineMapper:
         self.max_pairs = 0  # candidate-pair buffer of the renderer; grown by _fit_pairs
         self._step = jax.jit(functools.partial(_train_step, intr=intr, cfg=cfg, optimizer=self.optimizer),
                              static_argnames="max_pairs")
+        self._count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr), in_axes=(None, 0, 0)))
         self._render_jit = jax.jit(
             lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs),
             static_argnames="max_pairs")
@@ -227,20 +239,33 @@ class OnlineMapper:
         before = np.asarray(self.gaussians.means)
         losses = []
         slots = [self._view_slots(f.pose) for f in window]
+        budget = self._pair_budget(window)
         if self.cfg.reset_optimizer:
             self.opt_state = self.optimizer.init(self.gaussians)
+        unexamined = []
         for _ in range(self.cfg.iterations):
             k = self.rng.integers(len(window))
-            self.gaussians, self.opt_state, loss = self._step(self.gaussians, self.opt_state, window[k], slots[k],
-                                                              max_pairs=self.max_pairs)
+            self.gaussians, self.opt_state, loss, missing = self._step(
+                self.gaussians, self.opt_state, window[k], slots[k], max_pairs=budget)
             losses.append(loss)
+            unexamined.append(missing)
         pruned = self._prune()
         if self.frames_seen % self.cfg.keyframe_every == 0:
             self.keyframes.append(frame)
         self.frames_seen += 1
         losses = [float(x) for x in losses] or [float("nan")]
         return MapUpdate(before, np.asarray(self.gaussians.means), np.asarray(self.gaussians.active) > 0.5,
-                         added, pruned, losses[0], losses[-1])
+                         added, pruned, losses[0], losses[-1], int(sum(int(m) for m in unexamined)))
+
+    def _pair_budget(self, window: list[Frame]) -> int:
+        """The round's pair buffer (see ``MapperConfig.pair_headroom``): one vmapped candidate
+        count over the window's poses."""
+        R = jnp.stack([f.pose.R for f in window])
+        t = jnp.stack([f.pose.t for f in window])
+        need = int(np.ceil(self.cfg.pair_headroom * int(np.max(np.asarray(self._count(self.gaussians, R, t))))))
+        if need > self.max_pairs:
+            self.max_pairs = 1 << int(need - 1).bit_length()
+        return self.max_pairs
 
     def _view_slots(self, pose: Pose):
         """Slot indices rendered by an iteration at ``pose``: those :func:`view_mask` keeps (in
@@ -345,13 +370,24 @@ def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0
     return (proj.visible & (u + ex >= 0) & (u - ex <= intr.width) & (v + ey >= 0) & (v - ey <= intr.height))
 
 
+def _candidates(g, R, t, *, intr, tile_size: int = 8):
+    from rtguide_jax.render._binning import candidate_pairs
+    from rtguide_jax.render._project import project
+
+    return candidate_pairs(project(g, intr, Pose(R, t)), intr.width, intr.height, tile_size)
+
+
 def _train_step(g, opt_state, frame, idx, *, intr, cfg, optimizer, max_pairs):
     view = (lambda g: g) if idx is None else (lambda g: _take(g, idx))  # noqa: E731
-    loss_fn = lambda g: mapping_loss(view(g), intr, frame, cfg, max_pairs)  # noqa: E731
-    loss, grads = jax.value_and_grad(loss_fn)(g)
+
+    def loss_fn(g):
+        loss, out = _loss_and_render(view(g), intr, frame, cfg, max_pairs)
+        return loss, out.candidates_unexamined
+
+    (loss, missing), grads = jax.value_and_grad(loss_fn, has_aux=True)(g)
     updates, opt_state = optimizer.update(grads, opt_state, g)
     g = optax.apply_updates(g, updates)
-    return g, opt_state, loss
+    return g, opt_state, loss, missing
 
 
 __all__ = [

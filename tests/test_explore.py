@@ -205,3 +205,22 @@ def test_cli_plan_bad_input(extra, message, tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
     assert cli.main(["plan", "--map", str(tmp_path / "bad.ply"), "--start", "0,0,0", "--goal", "1,1"]) == 2
+
+
+def test_a_contact_is_stopped_counted_and_explained():
+    """Driving into a wall stops the robot before the contact, counts it, and records whether the
+    planner's map knew the obstacle (it does once the wall is observed, not on an empty map)."""
+    scene = sim.make_scene("box_room")  # 4 x 3 m, inner wall faces at x = 3.95
+    for observed in (True, False):
+        ex = explore.Explorer(scene, SMALL, seed=0, start=(3.3, 1.5, 0.0))
+        if observed:
+            ex.observe()
+        ex.last_index = ex._index()
+        v = ex.cfg.planner.v_max
+        assert 3.3 + v * ex.cfg.planner.dt > 3.75  # a full-speed second reaches the wall
+        assert not ex._execute(np.array([v, 0.0], np.float32))
+        assert ex.collisions == 1 and len(ex.contacts) == 1
+        contact = ex.contacts[0]
+        assert not scene.is_free(np.array([contact["at"]]), SMALL.robot_radius)[0]
+        assert scene.is_free(ex.state[None, :2], SMALL.robot_radius)[0] and ex.state[0] <= 3.75 + 1e-9
+        assert contact["in_planning_map"] is observed

@@ -107,3 +107,35 @@ def test_culled_iterations_equal_full_ones():
     assert 0 < kept < int(np.asarray(culled.gaussians.num_active()))  # the last view really culls
     np.testing.assert_allclose(np.asarray(full.gaussians.means), np.asarray(culled.gaussians.means), atol=1e-6)
     np.testing.assert_allclose(np.asarray(full.gaussians.colors), np.asarray(culled.gaussians.colors), atol=1e-6)
+
+
+def test_round_pair_buffer_covers_every_window_view(monkeypatch):
+    """The iterations' buffer is sized for the most crowded window view (MapperConfig.pair_headroom):
+    nothing is left unexamined, and the map is the one a buffer large enough for anything gives."""
+    scene = sim.make_scene("box_room")
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    cfg = mapping.MapperConfig(iterations=4, densify_stride=2, keyframe_window=3)
+    sized = mapping.OnlineMapper(intr, cfg)
+    large = mapping.OnlineMapper(intr, cfg)
+    monkeypatch.setattr(large, "_pair_budget", lambda window: 1 << 16)
+    budgets, counts = [], []
+    orig = sized._pair_budget
+
+    def spy(window):
+        R, t = jnp.stack([f.pose.R for f in window]), jnp.stack([f.pose.t for f in window])
+        counts.append(int(np.max(np.asarray(sized._count(sized.gaussians, R, t)))))
+        budgets.append(orig(window))
+        return budgets[-1]
+
+    monkeypatch.setattr(sized, "_pair_budget", spy)
+    lo, hi = scene.bounds
+    cx, cy = (lo[:2] + hi[:2]) / 2
+    for theta in (0.0, 1.6, 3.2, 4.8):
+        pose = rg.camera_pose(cx, cy, theta, 0.5)
+        rgb, depth = scene.render(intr, pose)
+        a, b = sized.add_frame(rgb, depth, pose), large.add_frame(rgb, depth, pose)
+        assert a.pairs_unexamined == 0 and a.loss_last == b.loss_last
+    assert all(cfg.pair_headroom * c <= b < 1 << 16 for c, b in zip(counts, budgets))
+    assert budgets == sorted(budgets)  # never shrinks: few compiled shapes
+    for name in ("means", "colors", "log_radii", "logit_opacities"):
+        np.testing.assert_array_equal(np.asarray(getattr(sized.gaussians, name)), np.asarray(getattr(large.gaussians, name)))

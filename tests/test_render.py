@@ -339,3 +339,30 @@ def test_grouped_walk_equals_lockstep(monkeypatch):
     for a, b in zip(jax.tree_util.tree_leaves(grouped[1]), jax.tree_util.tree_leaves(lockstep[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
         assert np.abs(np.asarray(a)).max() > 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_candidate_count_is_the_buffer_that_examines_everything(seed):
+    """candidate_pairs = sum over Gaussians of their footprint's tile boxes (a NumPy loop), and a
+    buffer of exactly that size leaves nothing unexamined while one fewer leaves one."""
+    from rtguide_jax.render._binning import candidate_pairs
+
+    g = random_scene(seed, 60)
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    proj = rg.render.project(g, intr, IDENTITY)
+    count = int(candidate_pairs(proj, intr.width, intr.height, 8))
+    u, v = np.asarray(proj.means2d).T
+    ex, ey = (np.asarray(proj.footprint)[:, None] * np.asarray(proj.radii2d)).T
+    brute = 0
+    for k in np.flatnonzero(np.asarray(proj.visible)):
+        # A tile is a candidate when the footprint's extent, shifted by the pixel-centre offset,
+        # overlaps the tile's cell [8 tx, 8 tx + 8) (the conservative box before the exact test).
+        tiles_x = [tx for tx in range(5) if u[k] - ex[k] - 0.5 < tx * 8 + 8 and u[k] + ex[k] - 0.5 >= tx * 8]
+        tiles_y = [ty for ty in range(4) if v[k] - ey[k] - 0.5 < ty * 8 + 8 and v[k] + ey[k] - 0.5 >= ty * 8]
+        brute += len(tiles_x) * len(tiles_y)
+    assert count == brute and count > 60
+    exact = rg.render.render(g, intr, IDENTITY, max_pairs=count)
+    assert int(exact.candidates_unexamined) == 0
+    assert int(rg.render.render(g, intr, IDENTITY, max_pairs=count - 1).candidates_unexamined) == 1
+    big = rg.render.render(g, intr, IDENTITY, max_pairs=4 * count)
+    np.testing.assert_array_equal(np.asarray(exact.color), np.asarray(big.color))

@@ -72,6 +72,39 @@ def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:
     return -(-width // tile_size), -(-height // tile_size)
 
 
+def tile_boxes(proj: Projected, width: int, height: int, tile_size: int):
+    """Per Gaussian, the tiles its footprint may touch: those whose cell the footprint's extent,
+    shifted by the pixel-centre offset, overlaps (conservative: the exact test comes later).
+    Returns (tx0, tx1, ty0, ty1, live), inclusive ranges; ``live`` is False for culled Gaussians
+    and those whose box misses the image."""
+    ntx, nty = tile_grid(width, height, tile_size)
+    ts = float(tile_size)
+    u = jax.lax.stop_gradient(proj.means2d[:, 0])
+    v = jax.lax.stop_gradient(proj.means2d[:, 1])
+    radii2d = jax.lax.stop_gradient(proj.radii2d)
+    ex = proj.footprint * radii2d[:, 0]  # semi-axes of the footprint ellipse, pixels
+    ey = proj.footprint * radii2d[:, 1]
+
+    def tile_range(c, e, ntiles):
+        lo = jnp.floor(jnp.clip((c - e - 0.5) / ts - 1e-4, -1.0, ntiles))
+        hi = jnp.floor(jnp.clip((c + e - 0.5) / ts + 1e-4, -1.0, ntiles))
+        on = (hi >= 0) & (lo <= ntiles - 1)
+        lo = jnp.clip(lo, 0, ntiles - 1).astype(jnp.int32)
+        hi = jnp.clip(hi, 0, ntiles - 1).astype(jnp.int32)
+        return lo, hi, on
+
+    tx0, tx1, on_x = tile_range(u, ex, ntx)
+    ty0, ty1, on_y = tile_range(v, ey, nty)
+    return tx0, tx1, ty0, ty1, proj.visible & on_x & on_y
+
+
+def candidate_pairs(proj: Projected, width: int, height: int, tile_size: int) -> jax.Array:
+    """() int32: the (tile, Gaussian) bounding-box candidates :func:`bin_gaussians` examines,
+    i.e. the ``max_pairs`` that leaves ``candidates_unexamined`` at 0."""
+    tx0, tx1, ty0, ty1, live = tile_boxes(proj, width, height, tile_size)
+    return jnp.sum(jnp.where(live, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0))
+
+
 def bin_gaussians(
     proj: Projected,
     width: int,
@@ -90,21 +123,7 @@ def bin_gaussians(
     radii2d = jax.lax.stop_gradient(proj.radii2d)
     depths = jax.lax.stop_gradient(proj.depths)
     u, v = means2d[:, 0], means2d[:, 1]
-    ex = proj.footprint * radii2d[:, 0]  # semi-axes of the footprint ellipse, pixels
-    ey = proj.footprint * radii2d[:, 1]
-
-    # Tile bounding box of the footprint over pixel centres (j + 0.5), conservative by a hair.
-    def tile_range(c, e, ntiles):
-        lo = jnp.floor(jnp.clip((c - e - 0.5) / ts - 1e-4, -1.0, ntiles))
-        hi = jnp.floor(jnp.clip((c + e - 0.5) / ts + 1e-4, -1.0, ntiles))
-        on = (hi >= 0) & (lo <= ntiles - 1)
-        lo = jnp.clip(lo, 0, ntiles - 1).astype(jnp.int32)
-        hi = jnp.clip(hi, 0, ntiles - 1).astype(jnp.int32)
-        return lo, hi, on
-
-    tx0, tx1, on_x = tile_range(u, ex, ntx)
-    ty0, ty1, on_y = tile_range(v, ey, nty)
-    live = proj.visible & on_x & on_y
+    tx0, tx1, ty0, ty1, live = tile_boxes(proj, width, height, tile_size)
     wx = jnp.where(live, tx1 - tx0 + 1, 0)
     wy = jnp.where(live, ty1 - ty0 + 1, 0)
     n_boxes = wx * wy  # (N,)
