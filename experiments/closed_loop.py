@@ -24,7 +24,8 @@ import numpy as np
 from rtguide_jax import explore, report, sim
 
 COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
-           ("coverage", "coverage"), ("collisions", "collisions"), ("compute_per_step_s", "s/step"),
+           ("coverage", "coverage"), ("collisions", "collisions"),
+           ("collisions_unmapped", "unmapped"), ("compute_per_step_s", "s/step"),
            ("plan_per_step_s", "plan s/step"), ("map_per_frame_s", "map s/frame"), ("frames_per_step", "frames/step")]
 
 
@@ -64,12 +65,14 @@ def main():
                        plan_per_step_s=float(np.median([h["plan_s"] for h in ex.history])),
                        map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
                                              max(1, np.sum([h["frames"] for h in ex.history]))),
-                       frames_per_step=float(np.mean([h["frames"] for h in ex.history])))
+                       frames_per_step=float(np.mean([h["frames"] for h in ex.history])),
+                       contacts=ex.contacts)
             rows.append(res)
             run_dir = os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
             os.makedirs(run_dir, exist_ok=True)
             report.plot_topdown(os.path.join(run_dir, "topdown.png"), ex)
-            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()}), flush=True)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()
+                              if k != "contacts"}), flush=True)
             with open(path, "w") as f:
                 json.dump({"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                                        "jax": jax.__version__}, "settings": vars(args), "rows": rows}, f, indent=2)
@@ -83,15 +86,16 @@ def write_table(rows, args):
     lines = ["| scene | method | " + " | ".join(c[1] for c in COLUMNS) + " |",
              "|---|---|" + "---|" * len(COLUMNS)]
     for r in rows:
-        lines.append(f"| {r['scene']} | {r['method']} | " + " | ".join(f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k, _ in COLUMNS) + " |")
+        lines.append(f"| {r['scene']} | {r['method']} | " + " | ".join(f"{r.get(k, np.nan):.3f}" if isinstance(r.get(k, np.nan), float) else str(r[k]) for k, _ in COLUMNS) + " |")
     for m in args.methods:
         rs = [r for r in rows if r["method"] == m]
         if rs:
-            lines.append(f"| **mean** | **{m}** | " + " | ".join(f"{np.mean([r[k] for r in rs]):.3f}" for k, _ in COLUMNS) + " |")
+            lines.append(f"| **mean** | **{m}** | " + " | ".join(f"{np.mean([r.get(k, np.nan) for r in rs]):.3f}" for k, _ in COLUMNS) + " |")
     with open(os.path.join(args.out, f"closed_loop{args.tag}.md"), "w") as f:
         f.write(f"Closed loop, budget {args.budget:g} simulated s, seed {args.seed}; s/step is the median wall time "
                 f"of a step (plan + mapping of its frames), plan s/step the planner's part, map s/frame the "
-                f"mapper's time per frame\n\n" + "\n".join(lines) + "\n")
+                f"mapper's time per frame; collisions counts primitives stopped by a contact, unmapped those whose "
+                f"obstacle was not in the planner's map\n\n" + "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -65,7 +65,24 @@ def evaluate(mapper, scene, intr, n_test: int, seed: int = 123):
     geo["coverage_all_surfaces"] = metrics.coverage(np.asarray(mapper.gaussians.means)[active],
                                                     scene.surface_samples(20000, seed=0))["coverage"]
     geo["observable_fraction"] = len(surface) / 20000
+    geo.update(coverage_diagnosis(mapper.gaussians, surface))
     return {**mean, **geo, "n_gaussians": int(active.sum())}, shots
+
+
+def coverage_diagnosis(g, surface) -> dict:
+    """Why samples are not covered: coverage at looser thresholds (spacing-limited maps gain
+    there), and of the uncovered samples the share lying within two radii of their nearest
+    Gaussian (inside the map's splats, only too far from a centre) and their median distance."""
+    from scipy.spatial import cKDTree
+
+    active = np.asarray(g.active) > 0.5
+    means, radii = np.asarray(g.means)[active], np.asarray(g.radii)[active]
+    d, i = cKDTree(means).query(surface)
+    miss = d >= 0.05
+    return {"coverage_10cm": float(np.mean(d < 0.10)), "coverage_20cm": float(np.mean(d < 0.20)),
+            "uncovered_within_2_radii": float(np.mean(d[miss] < 2 * radii[i[miss]])) if miss.any() else 0.0,
+            "uncovered_median_distance_cm": float(np.median(d[miss]) * 100) if miss.any() else 0.0,
+            "median_radius_cm": float(np.median(radii) * 100)}
 
 
 def run_scene(name, intr, iterations, args):

@@ -4,8 +4,10 @@ Maps the first ``--frames`` frames of the apartment survey (``map_survey.py``'s 
 per frame after ``--skip`` frames, densification, the optimisation iterations (each train step
 blocked on), keyframe selection and pruning.  Then, on the final map, one value_and_grad of the
 mapping loss over the last 8 survey views for several pair-buffer sizes (the sort and expansion
-of the (tile, Gaussian) buffer are the remaining cost).  Run it with ``PYTHONPATH`` pointing at
-another checkout to compare code versions on the same machine, back to back.
+of the (tile, Gaussian) buffer), and one iteration taken apart on the mapper's last window
+(projection, binning, forward render, the loss's forward and value_and_grad, the Adam update),
+each as a median over the window's views.  Run it with ``PYTHONPATH`` pointing at another
+checkout to compare code versions on the same machine, back to back.
 
 Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40]
 Writes experiments/results/profile_mapper[_TAG].json.
@@ -23,6 +25,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 import rtguide_jax as rg
 from rtguide_jax import mapping, sim
@@ -99,16 +102,58 @@ def main():
             total += float(np.median(ts))
         by_pairs[str(1 << lg)] = total
         print(f"max_pairs 2^{lg}: value_and_grad on 8 views {total:.3f} s", flush=True)
+    parts = iteration_parts(m, intr, frames[-1])
+    print("one iteration by part (ms, median over the window):", json.dumps(parts), flush=True)
     out = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
                        "backend": jax.default_backend()},
            "settings": {k: v for k, v in vars(args).items() if k != "out"},
            "code": os.path.dirname(rg.__file__),
            "gaussians": int(np.asarray(m.gaussians.num_active())), "mapper_max_pairs": int(m.max_pairs),
-           "per_frame_median_s": per_frame, "value_and_grad_8_views_s_by_max_pairs": by_pairs}
+           "per_frame_median_s": per_frame, "value_and_grad_8_views_s_by_max_pairs": by_pairs,
+           "iteration_parts_ms": parts}
     print(json.dumps(out["per_frame_median_s"]), "mapper max_pairs", m.max_pairs)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, f"profile_mapper{args.tag}.json"), "w") as f:
         json.dump(out, f, indent=2)
+
+
+def iteration_parts(m, intr, last):
+    """Times (ms) of an iteration's parts on the window the mapper would use for ``last``."""
+    from rtguide_jax import render
+    from rtguide_jax.render._binning import bin_gaussians
+    from rtguide_jax.render._project import project
+
+    g, cfg = m.gaussians, m.cfg
+    window = m._window(mapping.Frame(jnp.asarray(last[0]), jnp.asarray(last[1]), last[2]))
+    mp = m._pair_budget(window)
+    w, h = intr.width, intr.height
+    fns = {
+        "project": jax.jit(lambda g, fr: project(g, intr, fr.pose).means2d),
+        "project_and_bin": jax.jit(lambda g, fr: bin_gaussians(project(g, intr, fr.pose), w, h, tile_size=8,
+                                                               tile_capacity=cfg.tile_capacity, max_pairs=mp).ids),
+        "render_forward": jax.jit(lambda g, fr: render.render(g, intr, fr.pose, tile_capacity=cfg.tile_capacity,
+                                                              max_pairs=mp).color),
+        "loss_forward": jax.jit(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp)),
+        "loss_value_and_grad": jax.jit(jax.value_and_grad(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp))),
+        "train_step": lambda g, fr: m._step(g, m.opt_state, fr, None, max_pairs=mp),
+    }
+    out = {}
+    for name, f in fns.items():
+        ts = []
+        for fr in window:
+            jax.block_until_ready(f(g, fr))
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(g, fr))
+            ts.append(time.perf_counter() - t0)
+        out[name] = round(1e3 * float(np.median(ts)), 2)
+    grads = jax.tree_util.tree_map(jnp.ones_like, g)
+    adam = jax.jit(lambda g, s, gr: optax.apply_updates(g, m.optimizer.update(gr, s, g)[0]))
+    jax.block_until_ready(adam(g, m.opt_state, grads))
+    t0 = time.perf_counter()
+    jax.block_until_ready(adam(g, m.opt_state, grads))
+    out["adam_update"] = round(1e3 * (time.perf_counter() - t0), 2)
+    out.update(max_pairs=mp, window_views=len(window))
+    return out
 
 
 if __name__ == "__main__":

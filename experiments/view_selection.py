@@ -60,6 +60,10 @@ METHODS = {
                           label="RT-GuIDE (birth round not recorded)"),
     "rtguide_reset": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, reset=True,
                           label="RT-GuIDE (Adam reset per frame)"),
+    "rtguide_touched": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True,
+                            label="RT-GuIDE (moved = got a gradient)"),
+    "rtguide_per_step": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True, per_step=True,
+                             label="RT-GuIDE (displacement per gradient step)"),
 }
 TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
@@ -146,7 +150,9 @@ def run(scene_name, method, args, intr, info_intr, mesh):
         frame += 1
         upd = mapper.add_frame(rgb, depth, pose)
         unc = info.update_uncertainty(unc, upd.means_before, upd.means_after, upd.active, kind=spec["kind"],
-                                      fresh=spec.get("fresh", "displacement"))
+                                      fresh=spec.get("fresh", "displacement"),
+                                      touched=upd.touched if spec.get("touched") else None,
+                                      per_step=spec.get("per_step", False))
         if spec["metric"] == "fisher":
             h_train = info.add_views(h_train, mapper.gaussians, info_intr, pose)
 

@@ -150,12 +150,33 @@ class Explorer:
         return self._mesh if self._mesh is not None else parallel.make_mesh(devices=jax.devices()[:1])
 
     def _collides(self, idx):
-        """points (M, 3) -> (M,) bool against ``idx``, on one device or spread over the mesh."""
+        """points (M, 3) -> (M,) bool against ``idx``, on one device or spread over the mesh,
+        and against the obstacles the bumper found (``_bumps``)."""
         if self._mesh is None:
-            return idx.check
-        from rtguide_jax import parallel
+            check = idx.check
+        else:
+            from rtguide_jax import parallel
 
-        return lambda pts: parallel.index_check(idx, pts, mesh=self._mesh)
+            check = lambda pts: parallel.index_check(idx, pts, mesh=self._mesh)  # noqa: E731
+        bumps = self._bumps()
+        if not len(bumps):
+            return check
+        # A robot centre closer than its radius (+2 cm) to a bumped obstacle point is in collision,
+        # at every height: the map may not hold the obstacle (seen late, or never: a contact
+        # while turning into space the camera has not seen).
+        reach = self.cfg.planner.robot_radius + 0.02
+
+        def with_bumps(pts):
+            xy = np.asarray(pts, np.float64)[:, :2]
+            d2 = np.min(np.sum((xy[:, None, :] - bumps[None]) ** 2, -1), axis=1)
+            return np.asarray(check(pts)) | (d2 < reach * reach)
+
+        return with_bumps
+
+    def _bumps(self):
+        """(B, 2) obstacle points found by contacts: the robot's front at its radius along the
+        heading of the blocked motion (what a bumper reports)."""
+        return np.asarray([c["obstacle"] for c in self.contacts if "obstacle" in c], np.float64).reshape(-1, 2)
 
     def _segment_free(self, idx):
         heights = self.cfg.planner.check_heights
@@ -318,7 +339,10 @@ class Explorer:
             self._record_contact(samples[k], control)
             if k > 0:
                 self.state = samples[k - 1]
-            self.sim_time += dt * k / 8
+            # The bump itself takes time (a blocked motion at its first sample still costs one
+            # sample): simulated time always advances, so a plan repeated into the same obstacle
+            # cannot stall the budget.
+            self.sim_time += dt * max(k, 1) / 8
             return False
         self.state = samples[-1]
         self.state[2] = math.atan2(math.sin(self.state[2]), math.cos(self.state[2]))
@@ -331,8 +355,11 @@ class Explorer:
             pts = search.sample_points(np.asarray(sample, np.float64)[None, None], self.cfg.planner.check_heights)
             mapped = bool(np.asarray(self.last_index.check(_pad(pts)))[: len(pts)].any())
         plan = self.last_plan
+        r = self.cfg.planner.robot_radius
         self.contacts.append({"step": self.step_count, "t": self.sim_time, "state": [float(x) for x in self.state],
                               "at": [float(sample[0]), float(sample[1])], "control": [float(c) for c in control],
+                              "obstacle": [float(sample[0] + r * math.cos(sample[2])),
+                                           float(sample[1] + r * math.sin(sample[2]))],
                               "status": None if plan is None else plan.status, "in_planning_map": mapped,
                               "policy": self.cfg.policy})
 

@@ -50,7 +50,8 @@ def init_uncertainty(capacity: int) -> Uncertainty:
 
 
 def update_uncertainty(state: Uncertainty, means_before, means_after, active, *, kind: str = "l2",
-                       fresh: str = "displacement", eps: float = 1e-9) -> Uncertainty:
+                       fresh: str = "displacement", touched=None, per_step: bool = False,
+                       eps: float = 1e-9) -> Uncertainty:
     """One mapping round's bookkeeping.  Grows with the map's capacity (padding free slots).
 
     Args:
@@ -63,6 +64,15 @@ def update_uncertainty(state: Uncertainty, means_before, means_after, active, *,
         had been through a round before and moved in this one; the birth round's displacement
         is not recorded, since a fresh Adam state makes the first steps of every new Gaussian
         about lr long whatever its gradient (a property of the optimiser, not of the map).
+      touched: optional (N,) count of the round's iterations in which each mean received a
+        gradient (``MapUpdate.touched``).  Given, a Gaussian "moved" (records a new value) only
+        when it was touched: one out of every view of the round keeps its value although Adam's
+        momentum still drifts it (the paper's "Gaussians that remain unchanged ... retain their
+        previously computed displacement values", read as "not updated by a gradient").
+        None: moved means displaced by more than ``eps`` (the default, as before).
+      per_step: with ``touched``, record the displacement per touched iteration (Adam's steps
+        are about lr long whatever the gradient, so a round's displacement otherwise counts how
+        often a Gaussian was drawn rather than how unsettled it is).
     """
     if kind not in ("l2", "sq"):
         raise ValueError(f"unknown uncertainty kind {kind!r}; use 'l2' or 'sq'")
@@ -78,9 +88,16 @@ def update_uncertainty(state: Uncertainty, means_before, means_after, active, *,
         pad = n - value.shape[0]
         value = jnp.concatenate([value, jnp.zeros((pad,), value.dtype)])
         seen = jnp.concatenate([seen, jnp.zeros((pad,), bool)])
+    if per_step and touched is None:
+        raise ValueError("per_step needs the round's touched counts")
     sq = jnp.sum((means_after - means_before) ** 2, axis=-1)
+    if touched is not None:
+        touched = jnp.asarray(touched, jnp.int32)
+        chex.assert_shape(touched, (n,))
+        if per_step:  # the displacement per touched iteration
+            sq = sq / jnp.maximum(touched, 1).astype(jnp.float32) ** 2
     disp = sq if kind == "sq" else jnp.sqrt(sq)
-    moved = active & (disp > eps)
+    moved = active & ((disp > eps) if touched is None else (touched > 0))
     born = active & ~seen
     if fresh == "mean":
         # The movers that existed before this round set the newborns' value (all movers in

@@ -208,6 +208,10 @@ class MapUpdate(NamedTuple):
     loss_first: float
     loss_last: float
     pairs_unexamined: int = 0  # candidate pairs past a view's buffer, summed over the round (0: exact)
+    # (N,) int32: iterations of the round in which each Gaussian's mean received a nonzero gradient
+    # (0: not drawn in any view it was optimised on; what Adam's momentum moved it by is no
+    # information about it).  None for a round without iterations.
+    touched: np.ndarray | None = None
 
 
 class OnlineMapper:
@@ -243,19 +247,22 @@ class OnlineMapper:
         if self.cfg.reset_optimizer:
             self.opt_state = self.optimizer.init(self.gaussians)
         unexamined = []
+        touched = jnp.zeros((self.gaussians.capacity,), jnp.int32)
         for _ in range(self.cfg.iterations):
             k = self.rng.integers(len(window))
-            self.gaussians, self.opt_state, loss, missing = self._step(
+            self.gaussians, self.opt_state, loss, missing, hit = self._step(
                 self.gaussians, self.opt_state, window[k], slots[k], max_pairs=budget)
             losses.append(loss)
             unexamined.append(missing)
+            touched = touched + hit
         pruned = self._prune()
         if self.frames_seen % self.cfg.keyframe_every == 0:
             self.keyframes.append(frame)
         self.frames_seen += 1
         losses = [float(x) for x in losses] or [float("nan")]
         return MapUpdate(before, np.asarray(self.gaussians.means), np.asarray(self.gaussians.active) > 0.5,
-                         added, pruned, losses[0], losses[-1], int(sum(int(m) for m in unexamined)))
+                         added, pruned, losses[0], losses[-1], int(sum(int(m) for m in unexamined)),
+                         np.asarray(touched) if self.cfg.iterations else None)
 
     def _pair_budget(self, window: list[Frame]) -> int:
         """The round's pair buffer (see ``MapperConfig.pair_headroom``): one vmapped candidate
@@ -387,7 +394,7 @@ def _train_step(g, opt_state, frame, idx, *, intr, cfg, optimizer, max_pairs):
     (loss, missing), grads = jax.value_and_grad(loss_fn, has_aux=True)(g)
     updates, opt_state = optimizer.update(grads, opt_state, g)
     g = optax.apply_updates(g, updates)
-    return g, opt_state, loss, missing
+    return g, opt_state, loss, missing, jnp.any(grads.means != 0, axis=-1).astype(jnp.int32)
 
 
 __all__ = [

@@ -224,3 +224,14 @@ def test_a_contact_is_stopped_counted_and_explained():
         assert not scene.is_free(np.array([contact["at"]]), SMALL.robot_radius)[0]
         assert scene.is_free(ex.state[None, :2], SMALL.robot_radius)[0] and ex.state[0] <= 3.75 + 1e-9
         assert contact["in_planning_map"] is observed
+        # The bump is remembered: the planner's check now refuses the contact position (though the
+        # unobserved map holds nothing there); on the empty map the robot's own position stays free.
+        here, there = np.array([[*ex.state[:2], 0.3]]), np.array([[*contact["at"], 0.3]])
+        collides = ex._collides(ex._index())
+        assert bool(np.asarray(collides(there))[0])
+        assert bool(np.asarray(ex._index().check(there))[0]) is observed
+        assert observed or not bool(np.asarray(collides(here))[0])
+        assert contact["obstacle"][0] == pytest.approx(contact["at"][0] + SMALL.planner.robot_radius, abs=1e-6)
+        t = ex.sim_time
+        ex._execute(np.array([v, 0.0], np.float32))  # into the wall again: time still advances
+        assert ex.sim_time > t and ex.collisions == 2

@@ -170,6 +170,33 @@ def test_birth_round_not_recorded_with_fresh_mean():
     np.testing.assert_allclose(np.asarray(d.value), [0.4, 0.2, 0.2, 0.9, 0.5], atol=1e-6)
 
 
+def test_touched_rule_keeps_drifted_values_and_per_step_divides():
+    # Round 1 (all born): slot 0 moves 0.4 over 4 touched iterations, slot 1 0.3 over 1, slot 2
+    # drifts 0.05 without a gradient (momentum), slot 3 is untouched and still.
+    before = np.zeros((4, 3))
+    r1 = before.copy()
+    r1[0, 0], r1[1, 1], r1[2, 2] = 0.4, 0.3, 0.05
+    active = np.ones(4, bool)
+    touched = np.array([4, 1, 0, 0])
+    plain = info.update_uncertainty(info.init_uncertainty(4), before, r1, active)
+    np.testing.assert_allclose(np.asarray(plain.value), [0.4, 0.3, 0.05, 0.25], atol=1e-6)  # born still: mean
+    st = info.update_uncertainty(info.init_uncertainty(4), before, r1, active, touched=touched)
+    np.testing.assert_allclose(np.asarray(st.value), [0.4, 0.3, 0.35, 0.35], atol=1e-6)  # drift is not a move
+    per = info.update_uncertainty(info.init_uncertainty(4), before, r1, active, touched=touched, per_step=True)
+    np.testing.assert_allclose(np.asarray(per.value), [0.1, 0.3, 0.2, 0.2], atol=1e-6)
+    # Round 2: slot 0 is untouched but drifts 0.02: it keeps 0.1; slot 1 moves 0.6 in 3 iterations.
+    r2 = r1.copy()
+    r2[0, 0] += 0.02
+    r2[1, 1] += 0.6
+    per = info.update_uncertainty(per, r1, r2, active, touched=np.array([0, 3, 0, 0]), per_step=True)
+    np.testing.assert_allclose(np.asarray(per.value), [0.1, 0.2, 0.2, 0.2], atol=1e-6)
+    sq = info.update_uncertainty(info.init_uncertainty(4), before, r1, active, kind="sq", touched=touched,
+                                 per_step=True)
+    np.testing.assert_allclose(np.asarray(sq.value)[:2], [0.01, 0.09], atol=1e-6)
+    with pytest.raises(ValueError, match="touched"):
+        info.update_uncertainty(info.init_uncertainty(4), before, r1, active, per_step=True)
+
+
 def numpy_occluded_utility(means, radii, un, keep, intr, R, t, cell, tol, lam=1.0):
     """A loop over Gaussians: footprint visibility, then the centres' z-buffer test."""
     m, s = un[keep].mean(), un[keep].std()

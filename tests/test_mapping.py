@@ -139,3 +139,26 @@ def test_round_pair_buffer_covers_every_window_view(monkeypatch):
     assert budgets == sorted(budgets)  # never shrinks: few compiled shapes
     for name in ("means", "colors", "log_radii", "logit_opacities"):
         np.testing.assert_array_equal(np.asarray(getattr(sized.gaussians, name)), np.asarray(getattr(large.gaussians, name)))
+
+
+def test_touched_counts_the_iterations_that_reached_a_gaussian():
+    """MapUpdate.touched: the Gaussians behind the camera get no gradient (0) though Adam's
+    momentum still drifts them; the ones in view count up to the iterations."""
+    scene = sim.make_scene("box_room")
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    cfg = mapping.MapperConfig(iterations=5, densify_stride=2, keyframe_window=1)
+    m = mapping.OnlineMapper(intr, cfg)
+    lo, hi = scene.bounds
+    cx, cy = (lo[:2] + hi[:2]) / 2
+    first = m.add_frame(*scene.render(intr, rg.camera_pose(cx, cy, 0.0, 0.5)), rg.camera_pose(cx, cy, 0.0, 0.5))
+    assert np.all(first.touched[first.active] > 0) and first.touched.max() <= 5
+    old = first.active.copy()
+    pose = rg.camera_pose(cx, cy, np.pi, 0.5)
+    upd = m.add_frame(*scene.render(intr, pose), pose)
+    old = np.concatenate([old, np.zeros(len(upd.touched) - len(old), bool)])
+    behind = old & ~np.asarray(mapping.view_mask(m.gaussians, intr, pose))
+    assert behind.sum() > 10 and np.all(upd.touched[behind] == 0)
+    drift = np.linalg.norm(upd.means_after - upd.means_before, axis=1)
+    assert np.max(drift[behind]) > 0  # momentum moved them: displacement alone would call this a move
+    seen = np.asarray(mapping.view_mask(m.gaussians, intr, pose)) & upd.active
+    assert np.all(upd.touched[~seen] == 0) and np.mean(upd.touched[seen] > 0) > 0.9
