@@ -29,10 +29,22 @@ COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_
            ("plan_per_step_s", "plan s/step"), ("map_per_frame_s", "map s/frame"), ("frames_per_step", "frames/step")]
 
 
+# Methods: the explorer's policies, and RT-GuIDE with the uncertainty-rule variants of
+# info.update_uncertainty (not in the paper's table).
+METHODS = {
+    "rtguide": dict(policy="rtguide"),
+    "frontier": dict(policy="frontier"),
+    "fisherrf": dict(policy="fisherrf"),
+    "gt": dict(policy="gt"),
+    "rtguide_touched": dict(policy="rtguide", uncertainty_rule="touched"),
+    "rtguide_per_step": dict(policy="rtguide", uncertainty_rule="per_step"),
+}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", nargs="+", default=["apartment0", "apartment1", "apartment2"])
-    ap.add_argument("--methods", nargs="+", default=["rtguide", "frontier", "fisherrf", "gt"])
+    ap.add_argument("--methods", nargs="+", default=["rtguide", "frontier", "fisherrf", "gt"], choices=list(METHODS))
     ap.add_argument("--budget", type=float, default=150.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="", help="suffix of the result files")
@@ -57,7 +69,7 @@ def main():
             if any(r["scene"] == scene_name and r["method"] == method for r in rows):
                 continue
             t0 = time.perf_counter()
-            ex = explore.Explorer(scene, explore.ExploreConfig(policy=method), seed=args.seed)
+            ex = explore.Explorer(scene, explore.ExploreConfig(**METHODS[method]), seed=args.seed)
             ex.run(args.budget)
             res, _ = ex.evaluate()
             res.update(scene=scene_name, method=method, wall_time_s=time.perf_counter() - t0,

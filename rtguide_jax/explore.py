@@ -47,6 +47,11 @@ class ExploreConfig:
     lambda_xi: float = 1.0
     ground_band: float = 0.1
     uncertainty: str = "l2"
+    # Which Gaussians record a new displacement after a round (info.update_uncertainty):
+    # "displacement" (the paper: any that moved), "touched" (those a gradient reached; the rest
+    # keep their value however far Adam's momentum drifts them), "per_step" (touched, and the
+    # displacement per touched iteration).
+    uncertainty_rule: str = "displacement"
     occlusion: info.Occlusion | None = None  # occlusion-aware v(x, g) (a z-buffer test); None: the paper's
     # The planner's robot radius equals the body's (robot_radius): its margin, robot radius + 3 r, then
     # always covers the body however small the Gaussians of a close-up surface are.
@@ -68,6 +73,8 @@ class Explorer:
     def __init__(self, scene, cfg: ExploreConfig = ExploreConfig(), *, seed: int = 0, start=None):
         if cfg.policy not in ("rtguide", "gt", "frontier", "fisherrf"):
             raise ValueError(f"unknown policy {cfg.policy!r}")
+        if cfg.uncertainty_rule not in ("displacement", "touched", "per_step"):
+            raise ValueError(f"unknown uncertainty rule {cfg.uncertainty_rule!r}; use displacement, touched or per_step")
         self.scene = scene
         self.cfg = cfg
         self.seed = seed
@@ -121,8 +128,11 @@ class Explorer:
         upd = self.mapper.add_frame(rgb, depth, pose)
         self._map_s += time.perf_counter() - t_map
         self._frames += 1
+        rule = self.cfg.uncertainty_rule
         self.uncertainty = info.update_uncertainty(self.uncertainty, upd.means_before, upd.means_after, upd.active,
-                                                   kind=self.cfg.uncertainty)
+                                                   kind=self.cfg.uncertainty,
+                                                   touched=None if rule == "displacement" else upd.touched,
+                                                   per_step=rule == "per_step")
         if self._frontier is not None:
             self._frontier.integrate(np.asarray(depth), pose, self.intr)
         self.log.append({"t": self.sim_time, "x": float(self.state[0]), "y": float(self.state[1]),

@@ -235,3 +235,11 @@ def test_a_contact_is_stopped_counted_and_explained():
         t = ex.sim_time
         ex._execute(np.array([v, 0.0], np.float32))  # into the wall again: time still advances
         assert ex.sim_time > t and ex.collisions == 2
+
+
+def test_unknown_policy_or_uncertainty_rule_fails_clearly():
+    scene = sim.make_scene("box_room")
+    with pytest.raises(ValueError, match="unknown policy"):
+        explore.Explorer(scene, dataclasses.replace(SMALL, policy="greedy"))
+    with pytest.raises(ValueError, match="uncertainty rule"):
+        explore.Explorer(scene, dataclasses.replace(SMALL, uncertainty_rule="gradient"))
