@@ -61,7 +61,8 @@ def evaluate(mapper, scene, intr, n_test: int, seed: int = 123):
     mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
     active = np.asarray(mapper.gaussians.active) > 0.5
     surface = sim.observable_samples(scene, 20000, seed=0, intr=intr)
-    geo = metrics.coverage(np.asarray(mapper.gaussians.means)[active], surface)
+    geo = metrics.coverage(np.asarray(mapper.gaussians.means)[active], surface,
+                           accuracy_points=scene.surface_samples(metrics.ACCURACY_SAMPLES, seed=1))
     geo["coverage_all_surfaces"] = metrics.coverage(np.asarray(mapper.gaussians.means)[active],
                                                     scene.surface_samples(20000, seed=0))["coverage"]
     geo["observable_fraction"] = len(surface) / 20000

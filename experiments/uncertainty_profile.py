@@ -15,8 +15,9 @@ just taken, the rank correlation of u with a Gaussian's age and with how many fr
 seen it, and the policy's heading change per step.  If u measured what the paper reads into
 it, u would fall with the number of observations and H would lie outside the last view.
 
-Usage:  python experiments/uncertainty_profile.py [--scene room0] [--steps 30] [--policy rtguide random]
-Writes experiments/results/uncertainty_profile.json and .png.
+Usage:  python experiments/uncertainty_profile.py [--scenes room0] [--steps 30] [--policy rtguide random]
+                                                 [--rule displacement|touched|per_step] [--tag T]
+Writes experiments/results/uncertainty_profile[T].json and .png.
 """
 
 from __future__ import annotations
@@ -74,7 +75,9 @@ def run(scene_name, policy, args, intr):
         seen_now = np.asarray(info.visible(g, intr, pose, depth_image=mapper.render(pose).depth)) & act
         n_obs[seen_now] += 1
         disp = np.linalg.norm(upd.means_after - upd.means_before, axis=1)
-        unc = info.update_uncertainty(unc, upd.means_before, upd.means_after, upd.active)
+        unc = info.update_uncertainty(unc, upd.means_before, upd.means_after, upd.active,
+                                      touched=None if args.rule == "displacement" else upd.touched,
+                                      per_step=args.rule == "per_step")
         u = np.asarray(unc.value)
         plan = np.asarray(info.planning_mask(g))
         cls = np.asarray(info.classify(u, plan))
@@ -158,6 +161,9 @@ def main():
     ap.add_argument("--height", type=int, default=72)
     ap.add_argument("--densify-stride", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rule", default="displacement", choices=["displacement", "touched", "per_step"],
+                    help="which Gaussians record a new u after a round (info.update_uncertainty)")
+    ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
@@ -173,9 +179,9 @@ def main():
                            "backend": jax.default_backend()},
                "settings": {k: v for k, v in vars(args).items() if k != "out"},
                "summary": summaries, "runs": runs}
-    with open(os.path.join(args.out, "uncertainty_profile.json"), "w") as f:
+    with open(os.path.join(args.out, f"uncertainty_profile{args.tag}.json"), "w") as f:
         json.dump(payload, f, indent=1)
-    plot(os.path.join(args.out, "uncertainty_profile.png"), runs)
+    plot(os.path.join(args.out, f"uncertainty_profile{args.tag}.png"), runs)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,11 @@ Methods (Table I: the heuristic against the exact metrics; Table II: the heurist
                        is what an online robot can afford)
 * ``random``           a random reachable neighbour
 
+Variants of the bookkeeping (info.update_uncertainty), not in the paper's tables:
+``rtguide_fresh`` (a newborn's birth round is not recorded), ``rtguide_reset`` (Adam re-initialised
+every frame, as SplaTAM), ``rtguide_touched`` (only Gaussians a gradient reached record a new u)
+and ``rtguide_per_step`` (touched, and u is the displacement per touched iteration).
+
 Beside each step of ``exact_trace`` the heuristic is evaluated on the same candidates, and the
 Spearman rank correlation between the two is recorded.  The time per step is the metric's
 time to score all candidates (median after two warm-up steps, results on the host).

@@ -59,6 +59,7 @@ class ExploreConfig:
                                                          max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
     test_views: int = 20
     coverage_samples: int = 20000
+    accuracy_samples: int = metrics.ACCURACY_SAMPLES  # dense surface sample for accuracy_cm
     frontier_horizon: float = 2.5  # metres of the grid path the frontier baselines' primitives aim along
     # Spread collision checks and view utilities over every local device (rtguide_jax.parallel);
     # the answers are those of the single-device path.
@@ -74,7 +75,8 @@ class Explorer:
         if cfg.policy not in ("rtguide", "gt", "frontier", "fisherrf"):
             raise ValueError(f"unknown policy {cfg.policy!r}")
         if cfg.uncertainty_rule not in ("displacement", "touched", "per_step"):
-            raise ValueError(f"unknown uncertainty rule {cfg.uncertainty_rule!r}; use displacement, touched or per_step")
+            raise ValueError(f"unknown uncertainty rule {cfg.uncertainty_rule!r}; "
+                             "use displacement, touched or per_step")
         self.scene = scene
         self.cfg = cfg
         self.seed = seed
@@ -108,6 +110,7 @@ class Explorer:
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
                                                cfg.planner.omega_max)
         self._coverage_pts = None
+        self._accuracy_pts = None
         self._map_s, self._frames = 0.0, 0  # mapping time and frames of the step in flight
         self._budgets: dict = {}  # collision-query pair buffers, kept across map updates (no regrowth)
         self._mesh = None
@@ -435,7 +438,11 @@ class Explorer:
             pts = pts[np.random.default_rng(0).choice(len(pts), n, replace=False)]
         g = self.mapper.gaussians
         active = np.asarray(g.active) > 0.5
-        return metrics.coverage(np.asarray(g.means)[active], pts)
+        if n is not None:  # the progress bar's quick look: no accuracy against the dense sample
+            return metrics.coverage(np.asarray(g.means)[active], pts)
+        if self._accuracy_pts is None:
+            self._accuracy_pts = self.scene.surface_samples(self.cfg.accuracy_samples, seed=1)
+        return metrics.coverage(np.asarray(g.means)[active], pts, accuracy_points=self._accuracy_pts)
 
     def evaluate(self, n_views: int | None = None):
         n_views = n_views or self.cfg.test_views

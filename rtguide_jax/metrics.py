@@ -93,15 +93,23 @@ def _nearest_distances(queries, points, chunk=4096):
         return out
 
 
-def coverage(map_points, surface_points, *, threshold=0.05) -> dict:
+ACCURACY_SAMPLES = 500_000  # dense ground truth for accuracy_cm: a perfect map scores ~1 cm
+
+
+def coverage(map_points, surface_points, *, threshold=0.05, accuracy_points=None) -> dict:
     """Geometry of a map against ground-truth surface samples.
 
     coverage: fraction of surface samples within ``threshold`` (5 cm) of a map point;
     completion_cm: mean distance from surface samples to the map;
-    accuracy_cm: mean distance from map points to the surface samples.
+    accuracy_cm: mean distance from map points to the surface, measured against
+      ``accuracy_points`` when given (a dense sample of every surface, e.g.
+      ``scene.surface_samples(ACCURACY_SAMPLES)``), else against ``surface_points``.  The
+      distance to the nearest of a finite sample overstates the distance to the surface by
+      about the samples' spacing: a perfect map scores 5.3 cm against 20k samples of apartment0,
+      1.7 cm against 200k, ~1 cm against 500k.
     """
     to_map = _nearest_distances(surface_points, map_points)
-    to_surface = _nearest_distances(map_points, surface_points)
+    to_surface = _nearest_distances(map_points, surface_points if accuracy_points is None else accuracy_points)
     return {
         "coverage": float(np.mean(to_map < threshold)),
         "completion_cm": float(np.mean(to_map) * 100.0),

@@ -47,7 +47,8 @@ def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160
         rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
     result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
     active = np.asarray(g.active) > 0.5
-    result.update(metrics.coverage(np.asarray(g.means)[active], sim.observable_samples(scene, 20000, seed=0, intr=intr)))
+    result.update(metrics.coverage(np.asarray(g.means)[active], sim.observable_samples(scene, 20000, seed=0, intr=intr),
+                                   accuracy_points=scene.surface_samples(metrics.ACCURACY_SAMPLES, seed=1)))
     result["n_gaussians"] = int(active.sum())
     return result
 

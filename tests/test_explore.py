@@ -14,7 +14,7 @@ import rtguide_jax as rg
 from rtguide_jax import cli, explore, io as rio, sim
 
 # Expansions, not wall time, bound the planner here, so runs are deterministic.
-SMALL = explore.ExploreConfig(width=48, height=36, test_views=3, coverage_samples=2000,
+SMALL = explore.ExploreConfig(width=48, height=36, test_views=3, coverage_samples=2000, accuracy_samples=50_000,
                               planner=dataclasses.replace(explore.ExploreConfig().planner, time_limit=1e9, max_expansions=300))
 
 

@@ -44,6 +44,23 @@ def test_coverage_against_brute_force():
     d = np.linalg.norm(surf[:, None] - mp[None], axis=-1).min(1)
     assert out["coverage"] == pytest.approx(np.mean(d < 0.05))
     assert out["completion_cm"] == pytest.approx(d.mean() * 100, rel=1e-4)
+    back = np.linalg.norm(mp[:, None] - surf[None], axis=-1).min(1)
+    assert out["accuracy_cm"] == pytest.approx(back.mean() * 100, rel=1e-4)
+    dense = rng.uniform(0, 1, (500, 3))
+    back = np.linalg.norm(mp[:, None] - dense[None], axis=-1).min(1)
+    assert metrics.coverage(mp, surf, accuracy_points=dense)["accuracy_cm"] == pytest.approx(back.mean() * 100, rel=1e-4)
+
+
+def test_accuracy_of_a_perfect_map_is_near_zero_against_the_dense_sample():
+    """Points on the true surfaces are ~0 cm from them; the sparse 20k sample overstates it."""
+    from rtguide_jax import sim
+
+    scene = sim.make_scene("box_room")
+    perfect = scene.surface_samples(5000, seed=5)
+    sparse = metrics.coverage(perfect, scene.surface_samples(20000, seed=0))["accuracy_cm"]
+    dense = metrics.coverage(perfect, scene.surface_samples(20000, seed=0),
+                             accuracy_points=scene.surface_samples(metrics.ACCURACY_SAMPLES, seed=1))["accuracy_cm"]
+    assert dense < 0.8 < 2.0 < sparse
 
 
 def test_mismatched_shapes_fail_clearly():
