@@ -42,6 +42,7 @@ def main():
     ap.add_argument("--iterations", type=int, default=10)
     ap.add_argument("--densify-stride", type=int, default=2)
     ap.add_argument("--pairs", nargs="+", type=int, default=[16, 17, 18, 19], help="log2 pair-buffer sizes")
+    ap.add_argument("--per-view-pairs", action="store_true", help="MapperConfig.per_view_pairs")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
@@ -53,7 +54,8 @@ def main():
         pose = rg.camera_pose(x, y, th, 0.5)
         rgb, depth = scene.render(intr, pose)
         frames.append((rgb, depth, pose))
-    m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride))
+    m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride,
+                                                              per_view_pairs=args.per_view_pairs))
     times = {"densify": [], "iterations": [], "window": [], "prune": [], "total": []}
     step_times = []
 
@@ -125,7 +127,7 @@ def iteration_parts(m, intr, last):
 
     g, cfg = m.gaussians, m.cfg
     window = m._window(mapping.Frame(jnp.asarray(last[0]), jnp.asarray(last[1]), last[2]))
-    mp = m._pair_budget(window)
+    mp = max(m._pair_budgets(window))
     w, h = intr.width, intr.height
     fns = {
         "project": jax.jit(lambda g, fr: project(g, intr, fr.pose).means2d),

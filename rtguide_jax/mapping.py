@@ -65,6 +65,9 @@ class MapperConfig:
     # (Per-view buffers were measured no faster: apartment0 survey median 2.04 s/frame against
     # 1.98 s, with more compiles.)
     pair_headroom: float = 1.25
+    # True: each window view gets its own buffer (the next power of two above pair_headroom x its
+    # count; more compiled train steps, smaller sorts for the sparse views).
+    per_view_pairs: bool = False
 
 
 class Frame(NamedTuple):
@@ -221,18 +224,14 @@ class OnlineMapper:
         self.intr = intr
         self.cfg = cfg
         self.gaussians = Gaussians.empty(capacity)
-        self.optimizer = make_optimizer(cfg)
+        # Compiled pieces are shared by every mapper of the same camera and settings (a new
+        # mapper per run of an experiment, or two in a test, compile once).
+        self.optimizer, self._step, self._count, self._render_jit = _kernels(intr, _step_config(cfg))
         self.opt_state = self.optimizer.init(self.gaussians)
         self.keyframes: list[Frame] = []
         self.rng = np.random.default_rng(seed)
         self.frames_seen = 0
-        self.max_pairs = 0  # candidate-pair buffer of the renderer; grown by _fit_pairs
-        self._step = jax.jit(functools.partial(_train_step, intr=intr, cfg=cfg, optimizer=self.optimizer),
-                             static_argnames="max_pairs")
-        self._count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr), in_axes=(None, 0, 0)))
-        self._render_jit = jax.jit(
-            lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs),
-            static_argnames="max_pairs")
+        self.max_pairs = 0  # candidate-pair buffer of the renderer; grown by render() and each round
 
     # ------------------------------------------------------------------
     def add_frame(self, rgb, depth, pose: Pose) -> MapUpdate:
@@ -243,7 +242,7 @@ class OnlineMapper:
         before = np.asarray(self.gaussians.means)
         losses = []
         slots = [self._view_slots(f.pose) for f in window]
-        budget = self._pair_budget(window)
+        budgets = self._pair_budgets(window)
         if self.cfg.reset_optimizer:
             self.opt_state = self.optimizer.init(self.gaussians)
         unexamined = []
@@ -251,7 +250,7 @@ class OnlineMapper:
         for _ in range(self.cfg.iterations):
             k = self.rng.integers(len(window))
             self.gaussians, self.opt_state, loss, missing, hit = self._step(
-                self.gaussians, self.opt_state, window[k], slots[k], max_pairs=budget)
+                self.gaussians, self.opt_state, window[k], slots[k], max_pairs=budgets[k])
             losses.append(loss)
             unexamined.append(missing)
             touched = touched + hit
@@ -264,15 +263,18 @@ class OnlineMapper:
                          added, pruned, losses[0], losses[-1], int(sum(int(m) for m in unexamined)),
                          np.asarray(touched) if self.cfg.iterations else None)
 
-    def _pair_budget(self, window: list[Frame]) -> int:
-        """The round's pair buffer (see ``MapperConfig.pair_headroom``): one vmapped candidate
-        count over the window's poses."""
+    def _pair_budgets(self, window: list[Frame]) -> list[int]:
+        """Each window view's pair buffer (see ``MapperConfig.pair_headroom``, ``per_view_pairs``):
+        one vmapped candidate count over the window's poses."""
         R = jnp.stack([f.pose.R for f in window])
         t = jnp.stack([f.pose.t for f in window])
-        need = int(np.ceil(self.cfg.pair_headroom * int(np.max(np.asarray(self._count(self.gaussians, R, t))))))
-        if need > self.max_pairs:
-            self.max_pairs = 1 << int(need - 1).bit_length()
-        return self.max_pairs
+        need = np.ceil(self.cfg.pair_headroom * np.asarray(self._count(self.gaussians, R, t))).astype(np.int64)
+        if self.cfg.per_view_pairs:
+            floor = 64 * self._num_tiles()
+            return [1 << int(max(floor, int(c)) - 1).bit_length() for c in need]
+        if int(need.max()) > self.max_pairs:
+            self.max_pairs = 1 << int(need.max() - 1).bit_length()
+        return [self.max_pairs] * len(window)
 
     def _view_slots(self, pose: Pose):
         """Slot indices rendered by an iteration at ``pose``: those :func:`view_mask` keeps (in
@@ -375,6 +377,23 @@ def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0
     ex = proj.footprint * proj.radii2d[:, 0] + margin
     ey = proj.footprint * proj.radii2d[:, 1] + margin
     return (proj.visible & (u + ex >= 0) & (u - ex <= intr.width) & (v + ey >= 0) & (v - ey <= intr.height))
+
+
+def _step_config(cfg: MapperConfig) -> MapperConfig:
+    """``cfg`` with the fields the compiled train step does not read set to their defaults."""
+    used = ("lr_means", "lr_colors", "lr_log_radii", "lr_opacities", "color_weight", "ssim_weight", "tile_capacity")
+    return MapperConfig(**{k: getattr(cfg, k) for k in used})
+
+
+@functools.lru_cache(maxsize=None)
+def _kernels(intr: Intrinsics, cfg: MapperConfig):
+    optimizer = make_optimizer(cfg)
+    step = jax.jit(functools.partial(_train_step, intr=intr, cfg=cfg, optimizer=optimizer), static_argnames="max_pairs")
+    count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr), in_axes=(None, 0, 0)))
+    render = jax.jit(
+        lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs),
+        static_argnames="max_pairs")
+    return optimizer, step, count, render
 
 
 def _candidates(g, R, t, *, intr, tile_size: int = 8):

@@ -117,17 +117,17 @@ def test_round_pair_buffer_covers_every_window_view(monkeypatch):
     cfg = mapping.MapperConfig(iterations=4, densify_stride=2, keyframe_window=3)
     sized = mapping.OnlineMapper(intr, cfg)
     large = mapping.OnlineMapper(intr, cfg)
-    monkeypatch.setattr(large, "_pair_budget", lambda window: 1 << 16)
+    monkeypatch.setattr(large, "_pair_budgets", lambda window: [1 << 16] * len(window))
     budgets, counts = [], []
-    orig = sized._pair_budget
+    orig = sized._pair_budgets
 
     def spy(window):
         R, t = jnp.stack([f.pose.R for f in window]), jnp.stack([f.pose.t for f in window])
         counts.append(int(np.max(np.asarray(sized._count(sized.gaussians, R, t)))))
-        budgets.append(orig(window))
-        return budgets[-1]
+        budgets.append(orig(window)[0])
+        return [budgets[-1]] * len(window)
 
-    monkeypatch.setattr(sized, "_pair_budget", spy)
+    monkeypatch.setattr(sized, "_pair_budgets", spy)
     lo, hi = scene.bounds
     cx, cy = (lo[:2] + hi[:2]) / 2
     for theta in (0.0, 1.6, 3.2, 4.8):
@@ -162,3 +162,19 @@ def test_touched_counts_the_iterations_that_reached_a_gaussian():
     assert np.max(drift[behind]) > 0  # momentum moved them: displacement alone would call this a move
     seen = np.asarray(mapping.view_mask(m.gaussians, intr, pose)) & upd.active
     assert np.all(upd.touched[~seen] == 0) and np.mean(upd.touched[seen] > 0) > 0.9
+
+
+def test_per_view_pair_buffers_equal_one_large_buffer(monkeypatch):
+    scene = sim.make_scene("box_room")
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    cfg = mapping.MapperConfig(iterations=3, densify_stride=2, keyframe_window=3, per_view_pairs=True)
+    sized, large = mapping.OnlineMapper(intr, cfg), mapping.OnlineMapper(intr, cfg)
+    monkeypatch.setattr(large, "_pair_budgets", lambda window: [1 << 16] * len(window))
+    lo, hi = scene.bounds
+    cx, cy = (lo[:2] + hi[:2]) / 2
+    for theta in (0.0, 2.0, 4.0):
+        pose = rg.camera_pose(cx, cy, theta, 0.5)
+        rgb, depth = scene.render(intr, pose)
+        a, b = sized.add_frame(rgb, depth, pose), large.add_frame(rgb, depth, pose)
+        assert a.pairs_unexamined == 0 and a.loss_last == b.loss_last
+    np.testing.assert_array_equal(np.asarray(sized.gaussians.means), np.asarray(large.gaussians.means))
