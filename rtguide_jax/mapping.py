@@ -379,10 +379,17 @@ def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0
     return (proj.visible & (u + ex >= 0) & (u - ex <= intr.width) & (v + ey >= 0) & (v - ey <= intr.height))
 
 
+# Fields only the shell reads (densification, pruning, keyframes, buffers): mappers differing in
+# them share compiled kernels.  A field missing here costs a compile, never a wrong kernel.
+_SHELL_FIELDS = ("iterations", "silhouette_threshold", "depth_error_factor", "new_opacity", "prune_opacity",
+                 "max_radius", "keyframe_window", "densify_stride", "keyframe_every", "cull", "cull_margin",
+                 "reset_optimizer", "pair_headroom", "per_view_pairs")
+
+
 def _step_config(cfg: MapperConfig) -> MapperConfig:
-    """``cfg`` with the fields the compiled train step does not read set to their defaults."""
-    used = ("lr_means", "lr_colors", "lr_log_radii", "lr_opacities", "color_weight", "ssim_weight", "tile_capacity")
-    return MapperConfig(**{k: getattr(cfg, k) for k in used})
+    """``cfg`` with the shell-only fields at their defaults: the key of the compiled kernels."""
+    default = MapperConfig()
+    return dataclasses.replace(cfg, **{k: getattr(default, k) for k in _SHELL_FIELDS})
 
 
 @functools.lru_cache(maxsize=None)

@@ -178,3 +178,12 @@ def test_per_view_pair_buffers_equal_one_large_buffer(monkeypatch):
         a, b = sized.add_frame(rgb, depth, pose), large.add_frame(rgb, depth, pose)
         assert a.pairs_unexamined == 0 and a.loss_last == b.loss_last
     np.testing.assert_array_equal(np.asarray(sized.gaussians.means), np.asarray(large.gaussians.means))
+
+
+def test_mappers_share_kernels_only_when_the_step_is_the_same():
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    a = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=50, densify_stride=2, keyframe_window=3))
+    b = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=10, per_view_pairs=True))
+    c = mapping.OnlineMapper(intr, mapping.MapperConfig(lr_means=1e-3))
+    d = mapping.OnlineMapper(rg.Intrinsics.from_fov(48, 36, 90.0), mapping.MapperConfig())
+    assert a._step is b._step and a._step is not c._step and a._step is not d._step
