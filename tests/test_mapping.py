@@ -10,6 +10,16 @@ from rtguide_jax import mapping, metrics, sim
 INTR = rg.Intrinsics.from_fov(64, 48, 90.0)
 
 
+def box_room_views(intr, thetas):
+    """(rgb, depth, pose) of box_room from its centre, one per heading."""
+    scene = sim.make_scene("box_room")
+    lo, hi = scene.bounds
+    cx, cy = (lo[:2] + hi[:2]) / 2
+    for theta in thetas:
+        pose = rg.camera_pose(cx, cy, theta, 0.5)
+        yield (*scene.render(intr, pose), pose)
+
+
 @pytest.fixture(scope="module")
 def frame():
     scene = sim.make_scene("apartment0")
@@ -91,16 +101,11 @@ def test_fast_ssim_equals_dm_pix():
 def test_culled_iterations_equal_full_ones():
     """Rendering only the Gaussians in view (MapperConfig.cull) changes no update: the rest draw
     nothing and get zero gradients.  Three views of a room, the later ones seeing part of the map."""
-    scene = sim.make_scene("box_room")
     intr = rg.Intrinsics.from_fov(40, 30, 90.0)
     cfg = mapping.MapperConfig(iterations=3, densify_stride=2, keyframe_window=3)
     full = mapping.OnlineMapper(intr, cfg)
     culled = mapping.OnlineMapper(intr, dataclasses.replace(cfg, cull=True))
-    lo, hi = scene.bounds
-    cx, cy = (lo[:2] + hi[:2]) / 2
-    for theta in (0.0, 1.6, 3.2):
-        pose = rg.camera_pose(cx, cy, theta, 0.5)
-        rgb, depth = scene.render(intr, pose)
+    for rgb, depth, pose in box_room_views(intr, (0.0, 1.6, 3.2)):
         a, b = full.add_frame(rgb, depth, pose), culled.add_frame(rgb, depth, pose)
         assert a.loss_last == pytest.approx(b.loss_last, rel=1e-6)
     kept = np.asarray(mapping.view_mask(culled.gaussians, intr, pose)).sum()
@@ -112,7 +117,6 @@ def test_culled_iterations_equal_full_ones():
 def test_round_pair_buffer_covers_every_window_view(monkeypatch):
     """The iterations' buffer is sized for the most crowded window view (MapperConfig.pair_headroom):
     nothing is left unexamined, and the map is the one a buffer large enough for anything gives."""
-    scene = sim.make_scene("box_room")
     intr = rg.Intrinsics.from_fov(40, 30, 90.0)
     cfg = mapping.MapperConfig(iterations=4, densify_stride=2, keyframe_window=3)
     sized = mapping.OnlineMapper(intr, cfg)
@@ -128,11 +132,7 @@ def test_round_pair_buffer_covers_every_window_view(monkeypatch):
         return [budgets[-1]] * len(window)
 
     monkeypatch.setattr(sized, "_pair_budgets", spy)
-    lo, hi = scene.bounds
-    cx, cy = (lo[:2] + hi[:2]) / 2
-    for theta in (0.0, 1.6, 3.2, 4.8):
-        pose = rg.camera_pose(cx, cy, theta, 0.5)
-        rgb, depth = scene.render(intr, pose)
+    for rgb, depth, pose in box_room_views(intr, (0.0, 1.6, 3.2, 4.8)):
         a, b = sized.add_frame(rgb, depth, pose), large.add_frame(rgb, depth, pose)
         assert a.pairs_unexamined == 0 and a.loss_last == b.loss_last
     assert all(cfg.pair_headroom * c <= b < 1 << 16 for c, b in zip(counts, budgets))
@@ -165,16 +165,11 @@ def test_touched_counts_the_iterations_that_reached_a_gaussian():
 
 
 def test_per_view_pair_buffers_equal_one_large_buffer(monkeypatch):
-    scene = sim.make_scene("box_room")
     intr = rg.Intrinsics.from_fov(40, 30, 90.0)
     cfg = mapping.MapperConfig(iterations=3, densify_stride=2, keyframe_window=3, per_view_pairs=True)
     sized, large = mapping.OnlineMapper(intr, cfg), mapping.OnlineMapper(intr, cfg)
     monkeypatch.setattr(large, "_pair_budgets", lambda window: [1 << 16] * len(window))
-    lo, hi = scene.bounds
-    cx, cy = (lo[:2] + hi[:2]) / 2
-    for theta in (0.0, 2.0, 4.0):
-        pose = rg.camera_pose(cx, cy, theta, 0.5)
-        rgb, depth = scene.render(intr, pose)
+    for rgb, depth, pose in box_room_views(intr, (0.0, 2.0, 4.0)):
         a, b = sized.add_frame(rgb, depth, pose), large.add_frame(rgb, depth, pose)
         assert a.pairs_unexamined == 0 and a.loss_last == b.loss_last
     np.testing.assert_array_equal(np.asarray(sized.gaussians.means), np.asarray(large.gaussians.means))
