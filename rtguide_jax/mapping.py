@@ -62,11 +62,11 @@ class MapperConfig:
     # The iterations' candidate-pair buffer covers every window view: before each round it grows
     # (in powers of two, never shrinking: few compiled train steps) to pair_headroom x the most
     # crowded window view's candidate count, the headroom for what grows during the round.
-    # (Per-view buffers were measured no faster: apartment0 survey median 2.04 s/frame against
-    # 1.98 s, with more compiles.)
     pair_headroom: float = 1.25
     # True: each window view gets its own buffer (the next power of two above pair_headroom x its
-    # count; more compiled train steps, smaller sorts for the sparse views).
+    # count; more compiled train steps, smaller sorts for the sparse views).  Measured within the
+    # noise of the shared buffer: 1.83 vs 1.93 s/frame on apartment0 survey frames 40-60 back to
+    # back (profile_mapper_per_view / _window.json), so it stays off.
     per_view_pairs: bool = False
 
 
