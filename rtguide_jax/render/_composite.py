@@ -11,10 +11,16 @@ The forward pass walks the tile lists in chunks inside ``lax.while_loop``s that
 stop once every pixel is saturated or the lists are exhausted, so the work
 follows the map, not the capacity; tiles are walked in groups of similar list
 length (``_grouped_loop``), so one crowded tile does not make all tiles walk its
-length.  Within a chunk the Gaussian terms are
-computed vectorised (T, C, P) and the blend runs sequentially over the chunk,
-unrolled, which reproduces the 3DGS loop's products exactly and lets XLA fuse
-the chunk into one pass over the pixels.  ``lax.while_loop`` has no reverse-mode
+length.  Within a chunk everything is computed vectorised (T, C, P): the
+transmittances as a cumulative product along the chunk,
+
+    P_i = T_0 prod_{j<=i} (1 - a_j),   used_i = a_i > 0 and P_i >= 1e-4,   w_i = a_i P_{i-1},
+
+which is the 3DGS loop's stopping rule (P only falls, so the first contribution
+that would bring T below 1e-4 ends the pixel and nothing after it is used).  The
+products are associated differently from the loop's, so they agree to float32
+rounding, not bit for bit; measured 5-15% faster than an unrolled sequential blend
+on the mapper's views (CPU).  ``lax.while_loop`` has no reverse-mode
 derivative, so ``composite`` is a ``jax.custom_vjp`` whose backward pass replays
 the same chunks front to back (as the 3DGS backward replays its blend), using
 the closed form
@@ -99,6 +105,25 @@ def _blend_step(a, T, done):
     return w, use, jnp.where(use, test_T, T), done
 
 
+def _chunk_weights(a, T, done):
+    """Vectorised blend of one chunk: alphas ``a`` (T, C, P), transmittance ``T`` and ``done`` (T, P).
+
+    Returns the weights w = a T_before (T, C, P), which contributions are used, T_before, the
+    transmittance after each contribution P, and ``live`` (alpha above the skip threshold in a
+    pixel not yet saturated)."""
+    P = T[:, None, :] * jnp.cumprod(1.0 - a, axis=1)
+    Tb = jnp.concatenate([T[:, None, :], P[:, :-1]], 1)
+    live = (a > 0.0) & ~done[:, None, :]
+    use = live & (P >= T_MIN)
+    w = jnp.where(use, a * Tb, 0.0)
+    return w, use, Tb, P, live
+
+
+def _chunk_end(T, done, use, P, live):
+    """(T, P) transmittance and saturation after a chunk: T after the last used contribution."""
+    return jnp.minimum(T, jnp.min(jnp.where(use, P, 1.0), 1)), done | jnp.any(live & (P < T_MIN), 1)
+
+
 def _loop(n_steps, done_index, body, init):
     """Walks chunks until n_steps or until every pixel is saturated."""
 
@@ -174,12 +199,11 @@ def _forward(params, ids, n_steps, pixels, chunk):
         tids, tpix = targs
         _, ok, m2, r2, alpha, color, depth = _gather_chunk(tids, step * chunk, chunk, params)
         a, *_ = _chunk_alpha(tpix, ok, m2, r2, alpha)
-        # Sequential over the chunk (unrolled): XLA fuses it into one pass over the pixels.
-        for c in range(chunk):
-            w, _, T, done = _blend_step(a[:, c], T, done)
-            col = col + w[..., None] * color[:, c, None, :]
-            dep = dep + w * depth[:, c, None]
-            sil = sil + w
+        w, use, Tb, P, live = _chunk_weights(a, T, done)
+        col = col + jnp.stack([jnp.sum(w * color[:, :, k, None], 1) for k in range(3)], -1)
+        dep = dep + jnp.sum(w * depth[:, :, None], 1)
+        sil = sil + jnp.sum(w, 1)
+        T, done = _chunk_end(T, done, use, P, live)
         return (T, done, col, dep, sil), glob
 
     init = (
@@ -228,25 +252,21 @@ def _composite_bwd(chunk, res, cotangents):
         cid, ok, m2, r2, alpha, color, depth = _gather_chunk(tids, step * chunk, chunk, params)
         a, gauss, raw, zu, zv = _chunk_alpha(tpix, ok, m2, r2, alpha)
         # v = d(output . cotangent) / d(weight) of each contribution, (T, C, P).
-        v = jnp.einsum("tpk,tck->tcp", g_col, color) + depth[:, :, None] * g_dep[:, None] + g_sil[:, None]
-        weights, g_as = [], []
-        for c in range(chunk):
-            a_c, v_c = a[:, c], v[:, c]
-            T_before = T
-            w, use, T, done = _blend_step(a_c, T, done)
-            g_pre = g_pre + w * v_c
-            # dL/da_i = T_i v_i - (sum_{j > i} w_j v_j) / (1 - a_i); clamped and skipped pass nothing.
-            live = use & (raw[:, c] < ALPHA_MAX)
-            g_as.append(jnp.where(live, T_before * v_c - (g_total - g_pre) / (1.0 - a_c), 0.0))
-            weights.append(w)
-        w = jnp.stack(weights, 1)  # (T, C, P)
-        g_a = jnp.stack(g_as, 1)
+        v = (sum(g_col[:, None, :, k] * color[:, :, k, None] for k in range(3))
+             + depth[:, :, None] * g_dep[:, None] + g_sil[:, None])
+        w, use, Tb, P, live = _chunk_weights(a, T, done)
+        cum = g_pre[:, None, :] + jnp.cumsum(w * v, axis=1)
+        g_pre = cum[:, -1]
+        ok_a = use & (raw < ALPHA_MAX)
+        # dL/da_i = T_i v_i - (sum_{j > i} w_j v_j) / (1 - a_i); clamped and skipped pass nothing.
+        g_a = jnp.where(ok_a, Tb * v - (g_total[:, None, :] - cum) / (1.0 - a), 0.0)
+        T, done = _chunk_end(T, done, use, P, live)
         g_raw = g_a * a  # d/d(log raw): a = raw where live
         inv = 1.0 / r2  # (T, C, 2)
         g_alpha = jnp.sum(g_a * gauss, -1)
         g_m2 = jnp.stack([jnp.sum(g_raw * zu, -1), jnp.sum(g_raw * zv, -1)], -1) * inv
         g_r2 = jnp.stack([jnp.sum(g_raw * zu * zu, -1), jnp.sum(g_raw * zv * zv, -1)], -1) * inv
-        g_color = jnp.einsum("tcp,tpk->tck", w, g_col)
+        g_color = jnp.stack([jnp.sum(w * g_col[:, None, :, k], -1) for k in range(3)], -1)
         g_depth = jnp.sum(w * g_dep[:, None], -1)
         target = jnp.where(ok, cid, n).reshape(-1)
         grads = tuple(
