@@ -4,8 +4,9 @@ A 40 m x 40 m x 3 m "parking lot" (walls, pillars, parked cars, floor) is covere
 Gaussians, 1e4 to 3e6.  A 5 m horizon of motion primitives gives 129 collision-checking points
 (16 primitives of 8 samples along the path plus the start).  Three implementations are timed in
 the same run: a per-point NumPy loop (the paper's CPU planner), the dense JAX kernel
-(``plan.collision.check``) and the grid-culled JAX kernel (``CollisionIndex``), with the index's
-build time beside them, and a full primitive A* plan with the culled kernel.
+(``plan.collision.check``), the grid-culled JAX kernel (``CollisionIndex``) and its slab variant
+(``CollisionIndex.build(..., heights=(0.3,))``, what the explorer uses), with the indices' build
+times beside them, and a full primitive A* plan with each index.
 
 Usage:  python experiments/planner_scaling.py [--quick] -> experiments/results/planner_scaling.json + .png
 """
@@ -118,6 +119,10 @@ def main():
         expected = numpy_loop(pts, means, reach_sq, keep)
         row["dense_agrees"] = bool(np.array_equal(np.asarray(collision.check(pts, g, ROBOT_RADIUS)), expected))
         row["culled_agrees"] = bool(np.array_equal(np.asarray(idx.check(pts)), expected))
+        slab = collision.CollisionIndex.build(g, ROBOT_RADIUS, heights=(0.3,))
+        row["slab_build"] = timed(lambda: collision.CollisionIndex.build(g, ROBOT_RADIUS, heights=(0.3,)).order, 3)
+        row["slab_jax"] = timed(lambda: slab.check(pts), args.reps)
+        row["slab_agrees"] = bool(np.array_equal(np.asarray(slab.check(pts)), expected))
         row["collisions"] = int(expected.sum())
         row["cell_capacity"] = idx.capacity
         cfg = search.PlannerConfig(time_limit=10.0)
@@ -125,15 +130,23 @@ def main():
         res = search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), idx.check, None, cfg)
         row["astar"] = {"status": res.status, "time_s": res.time_s, "expansions": res.expansions,
                         "checked_points": res.checked_points}
+        search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), slab.check, None, cfg)  # compile
+        res = search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), slab.check, None, cfg)
+        row["astar_slab"] = {"status": res.status, "time_s": res.time_s, "expansions": res.expansions,
+                             "checked_points": res.checked_points}
         row["speedup_culled_vs_numpy"] = row["numpy_loop"]["median_s"] / row["culled_jax"]["median_s"]
         row["speedup_dense_vs_numpy"] = row["numpy_loop"]["median_s"] / row["dense_jax"]["median_s"]
         rows.append(row)
         print(f"n={n:>8d}: numpy {row['numpy_loop']['median_s']*1e3:9.2f} ms  dense {row['dense_jax']['median_s']*1e3:8.2f} ms"
               f"  culled {row['culled_jax']['median_s']*1e3:7.3f} ms (x{row['speedup_culled_vs_numpy']:.0f})"
               f"  build {row['index_build']['median_s']*1e3:7.1f} ms  A* {res.status} {res.time_s*1e3:.0f} ms"
-              f"  agree {row['dense_agrees']}/{row['culled_agrees']}", flush=True)
+              f"  agree {row['dense_agrees']}/{row['culled_agrees']}"
+              f"  | slab {row['slab_jax']['median_s']*1e3:7.3f} ms build {row['slab_build']['median_s']*1e3:7.1f} ms"
+              f"  A* {row['astar_slab']['time_s']*1e3:.0f} ms agree {row['slab_agrees']}", flush=True)
     big = rows[-1]
     summary = {"n": big["n"], "culled_ms": big["culled_jax"]["median_s"] * 1e3,
+               "slab_ms": big["slab_jax"]["median_s"] * 1e3, "slab_build_s": big["slab_build"]["median_s"],
+               "astar_s": big["astar"]["time_s"], "astar_slab_s": big["astar_slab"]["time_s"],
                "speedup_vs_numpy": big["speedup_culled_vs_numpy"], "index_build_s": big["index_build"]["median_s"],
                "targets": {"speedup>=100": big["speedup_culled_vs_numpy"] >= 100,
                            "plan_query<100ms": big["culled_jax"]["median_s"] < 0.1,
@@ -152,7 +165,9 @@ def main():
     ns = [r["n"] for r in rows]
     for key, label, style in [("numpy_loop", "NumPy per-point loop (CPU planner)", "o--"),
                               ("dense_jax", "dense JAX kernel", "s-"), ("culled_jax", "culled JAX kernel", "^-"),
-                              ("index_build", "index build (once per map update)", "x:")]:
+                              ("index_build", "index build (once per map update)", "x:"),
+                              ("slab_jax", "slab index kernel (check heights only)", "v-"),
+                              ("slab_build", "slab index build", "+:")]:
         med = np.array([r[key]["median_s"] for r in rows]) * 1e3
         lo = med - np.array([r[key]["min_s"] for r in rows]) * 1e3
         hi = np.array([r[key]["max_s"] for r in rows]) * 1e3 - med

@@ -119,10 +119,10 @@ def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, 
 
 # ------------------------------------------------------------------ collision (culled index)
 
-@functools.partial(jax.jit, static_argnames=("mesh", "budget"))
-def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, budget):
+@functools.partial(jax.jit, static_argnames=("mesh", "budget", "span"))
+def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, budget, span):
     def local(pts, *rest):
-        counts, total = collision._query(pts, *rest, budget)
+        counts, total = collision._query(pts, *rest, budget, span)
         return counts, jax.lax.pmax(total, ALL)
 
     rep = P()
@@ -138,16 +138,17 @@ def index_hit_counts(index: collision.CollisionIndex, points, *, mesh: Mesh) -> 
     """
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 2)
+    index._check_heights(points)
     m = points.shape[0]
     n = _size(mesh, ALL)
     padded = _pad(points, n)
     per = padded.shape[0] // n
-    key = ("sharded", per, n)
+    key = ("sharded", per, n, index.span)
     budget = index._budget.get(key, 1 << int(max(64 * per, 1024) - 1).bit_length())
     while True:
         counts, total = _sharded_query(padded, index.origin, index.cell, index.dims, index.order, index.cell_start,
                                        index.centres, index.reach_sq, index.big, index.valid, mesh=mesh,
-                                       budget=budget)
+                                       budget=budget, span=index.span)
         if int(total) <= budget:
             index._budget[key] = budget
             return counts[:m]

@@ -39,6 +39,11 @@ def test_sharded_collision_equals_single_device(seed, n, m, cand, rr):
     idx = collision.CollisionIndex.build(g, rr)
     np.testing.assert_array_equal(np.asarray(parallel.index_hit_counts(idx, pts, mesh=mesh)), ref)
     np.testing.assert_array_equal(np.asarray(parallel.index_check(idx, pts, mesh=mesh)), ref > 0)
+    flat = pts.copy()
+    flat[:, 2] = 0.3
+    slab = collision.CollisionIndex.build(g, rr, heights=(0.3,))
+    np.testing.assert_array_equal(np.asarray(parallel.index_hit_counts(slab, flat, mesh=mesh)),
+                                  np.asarray(collision.hit_counts(flat, g, rr)))
 
 
 def test_sharded_planner_takes_the_same_path():

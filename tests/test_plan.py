@@ -86,6 +86,30 @@ def test_dense_and_culled_collision_equal_brute_force(seed, n, rr, tol):
     np.testing.assert_array_equal(culled, dense)
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), n=st.sampled_from([1, 50, 400]), rr=st.floats(0.05, 0.4), tol=st.integers(0, 3),
+       heights=st.sampled_from([(0.3,), (0.2, 0.6), (0.05, 0.3, 1.2)]), cell=st.sampled_from([0.03, 0.1, 0.5]))
+def test_slab_index_equals_brute_force_at_its_heights(seed, n, rr, tol, heights, cell):
+    g = random_map(seed, n)
+    rng = np.random.default_rng(seed + 2)
+    pts = rng.uniform([-0.5, -0.5, 0], [4.5, 4.5, 0], (96, 3)).astype(np.float32)
+    pts[:, 2] = rng.choice(np.asarray(heights, np.float32), len(pts))
+    idx = collision.CollisionIndex.build(g, rr, 3.0, tolerance=tol, heights=heights, slab_cell=cell)
+    expected = brute_counts(pts, g, rr, 3.0, 0.1)
+    np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
+    np.testing.assert_array_equal(np.asarray(idx.check(pts)), expected > tol)
+
+
+def test_slab_index_refuses_points_off_its_heights():
+    g = random_map(0, 50)
+    idx = collision.CollisionIndex.build(g, 0.2, heights=(0.3, 0.5))
+    idx.check(np.array([[1.0, 1.0, 0.4]], np.float32))  # between the heights: answered
+    with pytest.raises(ValueError, match="heights"):
+        idx.check(np.array([[1.0, 1.0, 0.3], [1.0, 1.0, 0.9]], np.float32))
+    with pytest.raises(ValueError, match="heights"):
+        collision.CollisionIndex.build(g, 0.2, heights=())
+
+
 def test_collision_symmetry_and_monotonicity():
     g = random_map(3, 200)
     pts = np.random.default_rng(0).uniform([0, 0, 0.2], [4, 4, 1.5], (100, 3)).astype(np.float32)

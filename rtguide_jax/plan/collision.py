@@ -10,7 +10,11 @@ chance constraint: how many hits count).  Two kernels with identical answers:
 * ``CollisionIndex``: a uniform grid built once per map update; a query looks at the 27 cells
   around a point (cells as large as the influence radius of ordinary Gaussians, so they hold
   every Gaussian that can reach it) plus a short dense list of the few Gaussians whose
-  influence is larger than a cell.
+  influence is larger than a cell.  Built with ``heights`` (the planner's check heights), it is
+  a *slab* index instead: a 2-D grid of small cells over the ground plane, each listing every
+  Gaussian whose influence ball reaches into the cell's column within the height range, so a
+  query looks at one cell, and only Gaussians near the checked heights are candidates.  The
+  final test is the same 3-D distance test either way, so the answers are those of ``check``.
 """
 
 from __future__ import annotations
@@ -96,10 +100,23 @@ class CollisionIndex:
     tolerance: int = 0
     _budget: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)  # pair buffer per query size
 
+    span: int = 1  # cells searched on each side of a point's cell: 1 (3-D grid), 0 (slab)
+    heights: tuple | None = None  # (lowest, highest) height a slab index answers for
+
     @classmethod
     def build(cls, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
-              tolerance: int = 0, quantile: float = 0.99) -> "CollisionIndex":
+              tolerance: int = 0, quantile: float = 0.99, heights=None,
+              slab_cell: float = 0.1) -> "CollisionIndex":
+        """The index of ``g``'s obstacles.
+
+        ``heights``: None for the 3-D grid (any point); a sequence of heights for a slab index,
+        which answers only points at heights within [min, max] of them (the planner checks its
+        robot at fixed heights) with ``slab_cell``-metre cells.
+        """
         centres, reach_sq, valid = _obstacles(g, robot_radius, radius_scale, ground_band)
+        if heights is not None:
+            return cls._build_slab(g, centres, reach_sq, valid, tuple(float(h) for h in heights), float(slab_cell),
+                                   int(tolerance))
         reach = np.sqrt(np.asarray(reach_sq))
         v = np.asarray(valid)
         if v.any():
@@ -117,17 +134,70 @@ class CollisionIndex:
         return cls(jnp.asarray(lo, jnp.float32), jnp.float32(cell), jnp.asarray(dims, jnp.int32), order, start, cap,
                    centres, reach_sq, jnp.asarray(big), valid, int(tolerance))
 
+    @classmethod
+    def _build_slab(cls, g, centres, reach_sq, valid, heights, cell, tolerance):
+        if not heights or cell <= 0:
+            raise ValueError(f"a slab index needs heights and a positive cell, got {heights} and {cell}")
+        zlo, zhi = min(heights), max(heights)
+        c = np.asarray(centres, np.float64)
+        r2 = np.asarray(reach_sq, np.float64)
+        v = np.asarray(valid)
+        # Squared radius of the ball's widest cut within [zlo, zhi]: a point of the slab can only
+        # be hit from within this disk.  Grown by 1 mm so float32 cell rounding cannot lose one.
+        dz = np.maximum(0.0, np.maximum(zlo - c[:, 2], c[:, 2] - zhi))
+        in_slab = v & (r2 - dz * dz > 0)
+        rho = np.sqrt(np.maximum(r2 - dz * dz, 0.0)) + 1e-3
+        n = g.capacity
+        if in_slab.any():
+            lo = (c[in_slab, :2] - rho[in_slab, None]).min(0) - 1e-3
+            hi = (c[in_slab, :2] + rho[in_slab, None]).max(0) + 1e-3
+        else:
+            lo, hi = np.zeros(2), np.ones(2)
+        dims = np.maximum(np.ceil((hi - lo) / cell), 1).astype(np.int64)
+        i0 = np.clip(np.floor((c[:, :2] - rho[:, None] - lo) / cell), 0, dims - 1).astype(np.int64)
+        i1 = np.clip(np.floor((c[:, :2] + rho[:, None] - lo) / cell), 0, dims - 1).astype(np.int64)
+        w = np.where(in_slab[:, None], i1 - i0 + 1, 0)
+        ncells = w[:, 0] * w[:, 1]
+        # Gaussians spanning more than 16 x 16 cells are few (huge ones): a dense list, as the grid's.
+        huge = ncells > 256
+        ncells = np.where(huge, 0, ncells)
+        gid = np.repeat(np.arange(n), ncells)
+        local = np.arange(len(gid)) - np.repeat(np.cumsum(ncells) - ncells, ncells)
+        wx = np.maximum(w[gid, 0], 1)
+        ix, iy = i0[gid, 0] + local % wx, i0[gid, 1] + local // wx
+        cid = ix * dims[1] + iy
+        order = gid[np.argsort(cid, kind="stable")]
+        n_cells = int(dims[0] * dims[1])
+        counts = np.bincount(cid, minlength=n_cells)
+        # Powers of two (cells, list length, big list) above floors: few compiled query shapes
+        # across the map updates of an exploration.
+        bucket = max(1 << 12, 1 << int(n_cells).bit_length())
+        start = np.zeros(bucket + 1, np.int64)
+        start[1: n_cells + 1] = np.cumsum(counts)
+        start[n_cells + 1:] = start[n_cells]
+        size = max(1 << 16, 1 << int(max(len(order), 1) - 1).bit_length())
+        order = np.concatenate([order, np.zeros(size - len(order), np.int64)])
+        big = np.flatnonzero(huge)
+        nbig = max(1, 1 << int(max(len(big) - 1, 0)).bit_length())
+        big = np.concatenate([big, np.full(nbig - len(big), n)])
+        cap = 1 << int(max(int(counts.max()) if n_cells else 1, 1) - 1).bit_length()
+        return cls(jnp.asarray(np.r_[lo, zlo], jnp.float32), jnp.float32(cell),
+                   jnp.asarray([dims[0], dims[1], 1], jnp.int32), jnp.asarray(order, jnp.int32),
+                   jnp.asarray(start, jnp.int32), cap, centres, reach_sq, jnp.asarray(big, jnp.int32), valid,
+                   int(tolerance), span=0, heights=(zlo, zhi))
+
     def hit_counts(self, points) -> jax.Array:
         """(M,) hits per point.  Work follows the candidates actually near the points: their
         (point, Gaussian) pairs fill a buffer whose size doubles (eagerly) until all fit."""
         points = jnp.asarray(points, jnp.float32)
         chex.assert_rank(points, 2)
+        self._check_heights(points)
         m = points.shape[0]
-        key = m
+        key = (m, self.span)
         budget = self._budget.get(key, 1 << int(max(64 * m, 1024) - 1).bit_length())
         while True:
             counts, total = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start,
-                                   self.centres, self.reach_sq, self.big, self.valid, budget)
+                                   self.centres, self.reach_sq, self.big, self.valid, budget, self.span)
             if isinstance(total, jax.core.Tracer) or int(total) <= budget:
                 self._budget[key] = budget
                 return counts
@@ -136,6 +206,16 @@ class CollisionIndex:
     def check(self, points) -> jax.Array:
         """(M,) bool: the same answers as :func:`check` on the map the index was built from."""
         return self.hit_counts(points) > self.tolerance
+
+    def _check_heights(self, points):
+        """A slab index answers only for points at its heights (concrete points are checked)."""
+        if self.heights is None or isinstance(points, jax.core.Tracer):
+            return
+        z = np.asarray(points)[:, 2]
+        lo, hi = self.heights
+        if z.size and (z.min() < lo - 1e-6 or z.max() > hi + 1e-6):
+            raise ValueError(f"this slab index answers for heights in [{lo}, {hi}]; got points at "
+                             f"{float(z.min()):.3f}..{float(z.max()):.3f} (build it with those heights)")
 
 
 def _cell_ids(points, origin, cell, dims):
@@ -170,18 +250,24 @@ def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
     return order, start, jnp.max(counts)
 
 
-@functools.partial(jax.jit, static_argnames=("budget",))
-def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, budget):
-    """Hits per point from the 27 cells around it plus the big list; returns (counts, pairs needed)."""
+@functools.partial(jax.jit, static_argnames=("budget", "span"))
+def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, budget, span=1):
+    """Hits per point from the cells around it (27 for span 1, its own for span 0) plus the big
+    list; returns (counts, pairs needed)."""
     n = centres.shape[0]
     m = points.shape[0]
-    offsets = jnp.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)], jnp.int32)
-    # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell.
+    near = tuple(range(-span, span + 1))
+    offsets = jnp.array([(a, b, c) for a in near for b in near for c in near], jnp.int32)
+    k = offsets.shape[0]
+    # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell (a
+    # slab index lists each Gaussian in every cell its disk reaches: p's own cell suffices).
     ijk = jnp.floor((points - origin) / cell).astype(jnp.int32)
-    nb = ijk[:, None, :] + offsets[None]  # (M, 27, 3)
+    if span == 0:
+        ijk = ijk.at[:, 2].set(0)  # the slab is one cell high
+    nb = ijk[:, None, :] + offsets[None]  # (M, k, 3)
     inside = jnp.all((nb >= 0) & (nb < dims), axis=-1)
     cid = jnp.where(inside, (nb[..., 0] * dims[1] + nb[..., 1]) * dims[2] + nb[..., 2], 0).reshape(-1)
-    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * 27,)
+    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * k,)
     ends = jnp.cumsum(cnt)
     first = ends - cnt
     total = ends[-1]
@@ -189,9 +275,9 @@ def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, val
     # pair whose first slot is <= q (pairs with no Gaussians share their successor's start).
     slot = jnp.arange(budget, dtype=jnp.int32)
     marks = jnp.zeros((budget,), jnp.int32).at[first].add(1, mode="drop")
-    pair = jnp.clip(jnp.cumsum(marks) - 1, 0, m * 27 - 1)
-    gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, n - 1)]
-    owner = pair // 27
+    pair = jnp.clip(jnp.cumsum(marks) - 1, 0, m * k - 1)
+    gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, order.shape[0] - 1)]
+    owner = pair // k
     d2 = jnp.sum((centres[gauss] - points[owner]) ** 2, -1)
     hit = (slot < total) & (d2 < reach_sq[gauss])
     grid_hits = jax.ops.segment_sum(hit.astype(jnp.int32), owner, m)
