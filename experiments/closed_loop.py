@@ -1,6 +1,7 @@
 """The paper's closed-loop table (Table III) on our scenes: RT-GuIDE against the baselines.
 
-Methods: rtguide (the paper), frontier (frontier-based exploration on a 5 cm grid),
+Methods: rtguide (the paper's uncertainty rule), rtguide_per_step (the explorer's default rule,
+displacement per gradient step), frontier (frontier-based exploration on a 5 cm grid),
 fisherrf (frontier targets scored by FisherRF's information), gt (a uniform survey path).
 Each runs for the same simulated-time budget from the same start; metrics on held-out test
 views (PSNR, SSIM, LPIPS, depth RMSE), coverage of observable surfaces, collisions and compute
@@ -32,7 +33,7 @@ COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_
 # Methods: the explorer's policies, and RT-GuIDE with the uncertainty-rule variants of
 # info.update_uncertainty (not in the paper's table).
 METHODS = {
-    "rtguide": dict(policy="rtguide"),
+    "rtguide": dict(policy="rtguide", uncertainty_rule="displacement"),  # the paper's rule
     "frontier": dict(policy="frontier"),
     "fisherrf": dict(policy="fisherrf"),
     "gt": dict(policy="gt"),
@@ -44,7 +45,8 @@ METHODS = {
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", nargs="+", default=["apartment0", "apartment1", "apartment2"])
-    ap.add_argument("--methods", nargs="+", default=["rtguide", "frontier", "fisherrf", "gt"], choices=list(METHODS))
+    ap.add_argument("--methods", nargs="+", default=["rtguide_per_step", "rtguide", "frontier", "fisherrf", "gt"],
+                    choices=list(METHODS))
     ap.add_argument("--budget", type=float, default=150.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="", help="suffix of the result files")

@@ -50,8 +50,12 @@ class ExploreConfig:
     # Which Gaussians record a new displacement after a round (info.update_uncertainty):
     # "displacement" (the paper: any that moved), "touched" (those a gradient reached; the rest
     # keep their value however far Adam's momentum drifts them), "per_step" (touched, and the
-    # displacement per touched iteration).
-    uncertainty_rule: str = "displacement"
+    # displacement per touched iteration).  The default departs from the paper: with Adam a
+    # round's displacement grows with the iterations a Gaussian was drawn in, so the paper's
+    # rule marks what was just looked at.  Measured (README, "Status"): view selection on five
+    # rooms, PSNR 19.83 vs 18.33 dB (mean; 3 rooms better by 0.4-4.8 dB, 2 worse by 0.1-1.6 dB);
+    # closed loop apartment3 60 s, 21.92 vs 16.34 dB.
+    uncertainty_rule: str = "per_step"
     occlusion: info.Occlusion | None = None  # occlusion-aware v(x, g) (a z-buffer test); None: the paper's
     # The planner's robot radius equals the body's (robot_radius): its margin, robot radius + 3 r, then
     # always covers the body however small the Gaussians of a close-up surface are.
