@@ -21,6 +21,7 @@ import time
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from rtguide_jax import explore, report, sim
 
@@ -72,7 +73,12 @@ def main():
                 continue
             t0 = time.perf_counter()
             ex = explore.Explorer(scene, explore.ExploreConfig(**METHODS[method]), seed=args.seed)
-            ex.run(args.budget)
+            with tqdm(total=args.budget, desc=f"{scene_name} {method}", unit="sim s",
+                      bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]{postfix}") as bar:
+                def progress(row, bar=bar):
+                    bar.update(min(row["sim_time_s"], args.budget) - bar.n)
+                    bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], s_per_step=f"{row['wall_s']:.1f}")
+                ex.run(args.budget, callback=progress)
             res, _ = ex.evaluate()
             res.update(scene=scene_name, method=method, wall_time_s=time.perf_counter() - t0,
                        compute_per_step_s=float(np.median([h["wall_s"] for h in ex.history])),
