@@ -14,6 +14,7 @@ Methods (Table I: the heuristic against the exact metrics; Table II: the heurist
 * ``rtguide_sq``       xi with u = |d mu|^2 (the paper's derivation)
 * ``rtguide_noise``, ``rtguide_sq_noise``   the same with depth noise of variance 0.1
 * ``exact_trace``      Tr(J Var J^T), Var from u on the means (eq. 9), exact by autodiff (64 x 48)
+* ``exact_trace_per_step``  the same with u kept per gradient step (the explorer's default)
 * ``fisherrf``         FisherRF's sum(diag(J^T J) / (H_train + 1e-6)) (64 x 48); H_train is
                        accumulated when a view is taken (FisherRF recomputes it over all
                        training views at the current parameters each selection; accumulation
@@ -69,8 +70,13 @@ METHODS = {
                             label="RT-GuIDE (moved = got a gradient)"),
     "rtguide_per_step": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True, per_step=True,
                              label="RT-GuIDE (displacement per gradient step)"),
+    # The exact metric with Var from the per-step u (the explorer's default bookkeeping); its
+    # Spearman column compares it with rtguide_per_step's xi on the same candidates.
+    "exact_trace_per_step": dict(metric="exact", kind="l2", noise=0.0, touched=True, per_step=True,
+                                 label="exact trace (u per gradient step)"),
 }
 TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
+TABLE_I_PER_STEP = ["rtguide_per_step", "exact_trace_per_step", "fisherrf", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
 GRID = 0.5
 YAWS = 8
@@ -247,13 +253,17 @@ def write(out_dir, tag, payload):
           f"JAX {payload['machine']['jax']} ({payload['machine']['backend']}).", "",
           "## Table I: the heuristic against the exact metrics (means over scenes)", "",
           table(rows, TABLE_I, common(TABLE_I)), "",
+          "## Table I with the per-step bookkeeping (the explorer's default; means over scenes)", "",
+          table(rows, TABLE_I_PER_STEP, common(TABLE_I_PER_STEP)), "",
           "## Table II: ablation of the heuristic (means over scenes)", "",
           table(rows, TABLE_II, common(TABLE_II)), "",
           "## Spearman rank correlation, heuristic xi vs exact trace, over each step's candidates", "",
-          "| scene | steps | mean rho | median rho |", "|---|---|---|---|"]
+          "| scene | bookkeeping | steps | mean rho | median rho |", "|---|---|---|---|---|"]
     for r in rows:
-        if r["method"] == "exact_trace" and r["spearman_mean"] is not None:
-            md.append(f"| {r['scene']} | {r['spearman_steps']} | {r['spearman_mean']:.3f} | {r['spearman_median']:.3f} |")
+        if METHODS[r["method"]]["metric"] == "exact" and r["spearman_mean"] is not None:
+            book = "per gradient step" if METHODS[r["method"]].get("per_step") else "paper"
+            md.append(f"| {r['scene']} | {book} | {r['spearman_steps']} | {r['spearman_mean']:.3f} | "
+                      f"{r['spearman_median']:.3f} |")
     md += ["", "## Per scene", "", "| scene | method | PSNR | SSIM | LPIPS | RMSE | metric s/step | Gaussians |",
            "|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -273,16 +283,19 @@ def targets(rows):
         return float(np.mean(v)) if v else None
 
     t = {}
-    h, e, f = (mean(m, "metric_time_per_step_s") for m in ("rtguide", "exact_trace", "fisherrf"))
-    if h and e and f:
-        t["heuristic >= 100x faster than exact trace and FisherRF"] = f"{e / h:.0f}x, {f / h:.0f}x"
     p = {m: mean(m, "psnr") for m in METHODS}
-    if p["rtguide"] is not None and p["exact_trace"] is not None and p["fisherrf"] is not None:
-        best = max(p["exact_trace"], p["fisherrf"])
-        t["within 1.5 dB of the better exact metric"] = f"{p['rtguide'] - best:+.2f} dB ({'met' if p['rtguide'] >= best - 1.5 else 'NOT met'})"
-    for other in ("random", "rtguide_sum"):
-        if p["rtguide"] is not None and p[other] is not None:
-            t[f"above {other}"] = f"{p['rtguide'] - p[other]:+.2f} dB ({'met' if p['rtguide'] > p[other] else 'NOT met'})"
+    for heur, exact in (("rtguide", "exact_trace"), ("rtguide_per_step", "exact_trace_per_step")):
+        tag = "" if heur == "rtguide" else " (per-step bookkeeping)"
+        h, e, f = (mean(m, "metric_time_per_step_s") for m in (heur, exact, "fisherrf"))
+        if h and e and f:
+            t[f"heuristic >= 100x faster than exact trace and FisherRF{tag}"] = f"{e / h:.0f}x, {f / h:.0f}x"
+        if p[heur] is not None and p[exact] is not None and p["fisherrf"] is not None:
+            best = max(p[exact], p["fisherrf"])
+            t[f"within 1.5 dB of the better exact metric{tag}"] = (
+                f"{p[heur] - best:+.2f} dB ({'met' if p[heur] >= best - 1.5 else 'NOT met'})")
+        for other in ("random", "rtguide_sum"):
+            if p[heur] is not None and p[other] is not None:
+                t[f"above {other}{tag}"] = f"{p[heur] - p[other]:+.2f} dB ({'met' if p[heur] > p[other] else 'NOT met'})"
     return t
 
 
