@@ -313,7 +313,7 @@ def test_grouped_walk_equals_lockstep(monkeypatch):
     means = np.concatenate([crowd, rest])
     g = rg.Gaussians.create(means, rng.uniform(0.02, 0.08, len(means)), rng.uniform(0, 1, (len(means), 3)),
                             rng.uniform(0.05, 0.6, len(means)))
-    intr = rg.Intrinsics.from_fov(52, 44, 80.0)  # 7 x 6 = 42 tiles: 8 groups of 6, 6 padding tiles
+    intr = rg.Intrinsics.from_fov(52, 44, 80.0)  # 7 x 6 = 42 tiles: 16 groups of 3, 6 padding tiles
     proj = project(g, intr, IDENTITY)
     tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=8, tile_capacity=512, max_pairs=1 << 15)
     counts = np.asarray(tiles.counts)
@@ -334,8 +334,9 @@ def test_grouped_walk_equals_lockstep(monkeypatch):
     grouped = run()
     monkeypatch.setattr(_composite, "_grouped_loop", functools.partial(_composite._grouped_loop, groups=1))
     lockstep = run()
+    # Equal to float rounding: XLA may vectorise a chunk's sums differently for another group size.
     for a, b in zip(jax.tree_util.tree_leaves(grouped[0]), jax.tree_util.tree_leaves(lockstep[0])):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(grouped[1]), jax.tree_util.tree_leaves(lockstep[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
         assert np.abs(np.asarray(a)).max() > 0

@@ -138,7 +138,7 @@ def _tile_steps(ids, n, chunk):
     return (jnp.sum(ids < n, axis=1, dtype=jnp.int32) + chunk - 1) // chunk
 
 
-def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups=8):
+def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups=16):
     """Walks chunks as :func:`_loop`, but each group of tiles only as far as its own lists go.
 
     Tiles in lockstep all walk as many chunks as the longest list (a close wall in one corner
@@ -147,7 +147,9 @@ def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups
     gathers each group's per-tile state, walks it as far as the group's longest list (or
     until all its pixels are saturated) and scatters it back.  One compiled body serves all
     groups.  A tile walking past the end of its list blends nothing, so the result is the
-    lockstep result, bit for bit.
+    lockstep result (to float rounding: XLA may vectorise a chunk's sums differently for
+    another group size).  16 groups: 14-18% less gradient time than 8 on the mapper's views
+    (experiments/composite_ab.py).
 
     body(step, tile, targs, glob) -> (tile, glob): ``tile`` and ``targs`` are tuples of
     per-tile arrays (leading axis T), ``glob`` anything carried whole (e.g. gradient sums).
