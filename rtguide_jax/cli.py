@@ -137,7 +137,7 @@ def cmd_explore(args) -> int:
         err = _writable(os.path.dirname(os.path.abspath(args.rerun)))
         if err:
             return _fail(err)
-    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard)
+    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, uncertainty_rule=args.uncertainty_rule)
     explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
     budget = args.budget if args.budget is not None else DEFAULT_BUDGET
     ckpt_dir = os.path.join(out, "checkpoint")
@@ -145,6 +145,10 @@ def cmd_explore(args) -> int:
         arrays, meta = rio.load_checkpoint(ckpt_dir)
         if meta.get("config", {}).get("seed") != args.seed:
             return _fail(f"checkpoint was made with --seed {meta.get('config', {}).get('seed')}, not {args.seed}")
+        for key, flag in (("policy", "--policy"), ("uncertainty_rule", "--uncertainty-rule")):
+            made = meta.get("config", {}).get(key)
+            if made is not None and made != getattr(args, key):
+                return _fail(f"checkpoint was made with {flag} {made}, not {getattr(args, key)}")
         explorer.load_state_dict(arrays, meta)
         budget = meta.get("budget", budget) if args.budget is None else budget
     sinks = []
@@ -294,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--budget", type=float, default=None, help=f"simulated seconds (default {DEFAULT_BUDGET:g})")
     e.add_argument("--policy", default="rtguide", choices=["rtguide", "frontier", "fisherrf", "gt"])
+    e.add_argument("--uncertainty-rule", default="per_step", choices=["per_step", "displacement", "touched"],
+                   help="RT-GuIDE's uncertainty bookkeeping: per_step (default: displacement per gradient step), "
+                        "displacement (the paper's), touched")
     e.add_argument("--out", default="out")
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")

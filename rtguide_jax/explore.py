@@ -494,7 +494,7 @@ class Explorer:
                        "n_keyframes": len(self.mapper.keyframes), "n_opt": len(leaves)},
             "survey": None if self._survey is None else [list(map(float, p)) for p in self._survey],
             "frontier_done": self._frontier_done,
-            "config": {"seed": self.seed},
+            "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule},
         }
         return arrays, meta
 

@@ -118,6 +118,21 @@ def test_cli_unwritable_output_and_unreadable_scene(tmp_path, capsys):
     assert "scene file" in capsys.readouterr().err
 
 
+def test_cli_resume_with_other_settings_fails_and_keeps_the_checkpoint(tmp_path, capsys):
+    from rtguide_jax import io as rio
+
+    ckpt = tmp_path / "run" / "checkpoint"
+    meta = {"step": 3, "config": {"seed": 0, "policy": "rtguide", "uncertainty_rule": "displacement"}}
+    rio.save_checkpoint(str(ckpt), {"x": np.zeros(3)}, meta)
+    before = sorted(p.name for p in ckpt.iterdir())
+    for extra, message in ((["--uncertainty-rule", "per_step"], "--uncertainty-rule displacement"),
+                           (["--uncertainty-rule", "displacement", "--policy", "frontier"], "--policy rtguide")):
+        code = cli.main(["explore", "--resume", str(tmp_path / "run"), "--quiet"] + extra)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0]
+    assert sorted(p.name for p in ckpt.iterdir()) == before
+
+
 def _free_port():
     import socket
 
