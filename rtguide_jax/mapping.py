@@ -320,7 +320,8 @@ class OnlineMapper:
         padded_free = np.concatenate([was_free, np.ones(new_cap - old_cap, bool)])
         fresh = now_active & padded_free
         self.opt_state = _pad_state(self.opt_state, old_cap, new_cap, fresh)
-        self.render(frame.pose)  # sizes the pair buffer for the grown map at this view
+        # No render here to size the pair buffer for the grown map: the round's candidate count
+        # over the window (_pair_budgets, this view included) does it, with headroom.
         return k
 
     def _prune(self) -> int:

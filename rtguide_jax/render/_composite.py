@@ -148,8 +148,8 @@ def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups
     until all its pixels are saturated) and scatters it back.  One compiled body serves all
     groups.  A tile walking past the end of its list blends nothing, so the result is the
     lockstep result (to float rounding: XLA may vectorise a chunk's sums differently for
-    another group size).  16 groups: 14-18% less gradient time than 8 on the mapper's views
-    (experiments/composite_ab.py).
+    another group size).  16 groups: 7% less gradient wall time (15% less CPU time) than 8 on
+    the mapper's views (experiments/composite_ab.py, results/composite_ab_groups.json).
 
     body(step, tile, targs, glob) -> (tile, glob): ``tile`` and ``targs`` are tuples of
     per-tile arrays (leading axis T), ``glob`` anything carried whole (e.g. gradient sums).
