@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rtguide_jax import info, mapping, metrics, sim
+from rtguide_jax.baselines import FREE, UNKNOWN
 from rtguide_jax.plan import collision, graph, primitives, regions, search
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
@@ -61,6 +62,12 @@ class ExploreConfig:
     # always covers the body however small the Gaussians of a close-up surface are.
     planner: search.PlannerConfig = search.PlannerConfig(robot_radius=0.2, radius_scale=3.0, time_limit=1.0,
                                                          max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
+    # Drive only where the camera has looked: a planned robot position whose footprint holds a
+    # cell of a 5 cm floor grid that no depth ray has crossed (baselines.FrontierMap's UNKNOWN)
+    # is in collision; the footprints the robot has stood on count as seen.  The Gaussian map
+    # treats unseen space as free, so without it a turn into unseen space can meet an obstacle
+    # the map does not hold (Explorer.contacts, in_planning_map False).
+    known_space: bool = False
     test_views: int = 20
     coverage_samples: int = 20000
     accuracy_samples: int = metrics.ACCURACY_SAMPLES  # dense surface sample for accuracy_cm
@@ -111,6 +118,9 @@ class Explorer:
         self._frontier_done: list = []  # frontier targets reached (no longer goals)
         if cfg.policy in ("frontier", "fisherrf"):
             self._frontier = self._new_frontier_map()
+        # The floor grid of known_space (the frontier map itself where a baseline keeps one).
+        self._seen = self._frontier if self._frontier is not None else (
+            self._new_frontier_map() if cfg.known_space else None)
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
                                                cfg.planner.omega_max)
         self._coverage_pts = None
@@ -140,8 +150,10 @@ class Explorer:
                                                    kind=self.cfg.uncertainty,
                                                    touched=None if rule == "displacement" else upd.touched,
                                                    per_step=rule == "per_step")
-        if self._frontier is not None:
-            self._frontier.integrate(np.asarray(depth), pose, self.intr)
+        if self._seen is not None:
+            self._seen.integrate(np.asarray(depth), pose, self.intr)
+            if self.cfg.known_space:
+                self._mark_footprint()
         self.log.append({"t": self.sim_time, "x": float(self.state[0]), "y": float(self.state[1]),
                          "theta": float(self.state[2]), "step": self.step_count, "event": event})
         return upd
@@ -177,6 +189,13 @@ class Explorer:
             from rtguide_jax import parallel
 
             check = lambda pts: parallel.index_check(idx, pts, mesh=self._mesh)  # noqa: E731
+        if self.cfg.known_space:
+            unseen, fm = self._unseen_near(), self._seen
+            inner = check
+
+            def check(pts):
+                ij = fm.cell(np.asarray(pts, np.float64)[:, :2])
+                return np.asarray(inner(pts)) | unseen[ij[:, 0], ij[:, 1]]
         bumps = self._bumps()
         if not len(bumps):
             return check
@@ -191,6 +210,27 @@ class Explorer:
             return np.asarray(check(pts)) | (d2 < reach * reach)
 
         return with_bumps
+
+    def _mark_footprint(self):
+        """The cells under the robot's footprint are known (it stands there): unknown -> free."""
+        fm = self._seen
+        r = int(np.ceil(self.cfg.robot_radius / fm.res)) + 1  # the disk _unseen_near dilates by, + a cell
+        c = fm.cell(self.state[:2])
+        ii, jj = np.mgrid[c[0] - r:c[0] + r + 1, c[1] - r:c[1] + r + 1]
+        keep = ((ii - c[0]) ** 2 + (jj - c[1]) ** 2 <= r * r) & (ii >= 0) & (jj >= 0) & (ii < fm.shape[0]) & (
+            jj < fm.shape[1])
+        sub = fm.grid[ii[keep], jj[keep]]
+        fm.grid[ii[keep], jj[keep]] = np.where(sub == UNKNOWN, FREE, sub)
+
+    def _unseen_near(self):
+        """(X, Y) bool over the floor grid: a robot centre in such a cell has an unseen cell
+        within its footprint (the unknown cells dilated by the robot radius)."""
+        from scipy import ndimage
+
+        fm = self._seen
+        r = int(np.ceil(self.cfg.robot_radius / fm.res))
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        return ndimage.binary_dilation(fm.grid == UNKNOWN, structure=(xx * xx + yy * yy) <= r * r)
 
     def _bumps(self):
         """(B, 2) obstacle points found by contacts: the robot's front at its radius along the
@@ -481,6 +521,8 @@ class Explorer:
             arrays[f"kf_R_{i}"], arrays[f"kf_t_{i}"] = np.asarray(kf.pose.R), np.asarray(kf.pose.t)
         if self._frontier is not None:
             arrays["frontier_grid"] = self._frontier.grid
+        elif self._seen is not None:
+            arrays["seen_grid"] = self._seen.grid
         h_train = getattr(self, "_h_train", None)
         if h_train is not None:  # FisherRF's accumulated Hessian
             arrays.update({"h_train_" + f: np.asarray(getattr(h_train, f)) for f in info._FIELDS + ("active",)})
@@ -528,6 +570,10 @@ class Explorer:
         if "frontier_grid" in arrays:
             self._frontier = self._new_frontier_map()
             self._frontier.grid = arrays["frontier_grid"]
+            self._seen = self._frontier
+        if "seen_grid" in arrays:
+            self._seen = self._new_frontier_map()
+            self._seen.grid = arrays["seen_grid"]
         if "h_train_means" in arrays:
             from rtguide_jax.types import Gaussians
 

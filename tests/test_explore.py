@@ -252,6 +252,29 @@ def test_a_contact_is_stopped_counted_and_explained():
         assert ex.sim_time > t and ex.collisions == 2
 
 
+def test_known_space_refuses_only_unseen_space():
+    """With known_space, a robot position whose footprint holds a floor cell no ray has crossed is
+    in collision: behind the camera yes, ahead in free view and where the robot stands no; the
+    grid survives a checkpoint."""
+    scene = sim.make_scene("box_room")  # 4 x 3 m, walls at x = 0.05 / 3.95
+    cfg = dataclasses.replace(SMALL, known_space=True)
+    ex = explore.Explorer(scene, cfg, seed=0, start=(1.5, 1.5, 0.0))
+    ex.observe()
+    ahead, behind, here = (np.array([[x, 1.5, 0.3]], np.float32) for x in (2.6, 0.6, 1.5))
+    idx = ex._index()
+    assert not any(bool(np.asarray(idx.check(p))[0]) for p in (ahead, behind, here))  # the map: all free
+    collides = ex._collides(idx)
+    assert not bool(np.asarray(collides(ahead))[0]) and not bool(np.asarray(collides(here))[0])
+    assert bool(np.asarray(collides(behind))[0])
+    plain = explore.Explorer(scene, SMALL, seed=0, start=(1.5, 1.5, 0.0))
+    plain.observe()
+    assert not bool(np.asarray(plain._collides(plain._index())(behind))[0])
+    arrays, meta = ex.state_dict()
+    back = explore.Explorer(scene, cfg, seed=0, start=(1.5, 1.5, 0.0))
+    back.load_state_dict(arrays, meta)
+    np.testing.assert_array_equal(back._seen.grid, ex._seen.grid)
+
+
 def test_unknown_policy_or_uncertainty_rule_fails_clearly():
     scene = sim.make_scene("box_room")
     with pytest.raises(ValueError, match="unknown policy"):
