@@ -40,6 +40,9 @@ METHODS = {
     "gt": dict(policy="gt"),
     "rtguide_touched": dict(policy="rtguide", uncertainty_rule="touched"),
     "rtguide_per_step": dict(policy="rtguide", uncertainty_rule="per_step"),
+    # ExploreConfig.known_space: drive only where the camera has looked.
+    "rtguide_per_step_known": dict(policy="rtguide", uncertainty_rule="per_step", known_space=True),
+    "gt_known": dict(policy="gt", known_space=True),
 }
 
 
