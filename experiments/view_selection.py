@@ -278,14 +278,23 @@ def write(out_dir, tag, payload):
 
 
 def targets(rows):
-    def mean(m, key):
-        v = [r[key] for r in rows if r["method"] == m]
-        return float(np.mean(v)) if v else None
-
     t = {}
-    p = {m: mean(m, "psnr") for m in METHODS}
     for heur, exact in (("rtguide", "exact_trace"), ("rtguide_per_step", "exact_trace_per_step")):
         tag = "" if heur == "rtguide" else " (per-step bookkeeping)"
+        # Every comparison over the scenes all its methods ran on.
+        group = (heur, exact, "fisherrf", "random", "rtguide_sum")
+        have = [m for m in group if any(r["method"] == m for r in rows)]
+        scenes = {r["scene"] for r in rows if r["method"] == heur}
+        for m in have:
+            scenes &= {r["scene"] for r in rows if r["method"] == m}
+
+        def mean(m, key, scenes=scenes):
+            v = [r[key] for r in rows if r["method"] == m and r["scene"] in scenes]
+            return float(np.mean(v)) if v else None
+
+        p = {m: mean(m, "psnr") for m in METHODS}
+        if scenes:
+            t[f"scenes compared{tag}"] = ", ".join(sorted(scenes))
         h, e, f = (mean(m, "metric_time_per_step_s") for m in (heur, exact, "fisherrf"))
         if h and e and f:
             t[f"heuristic >= 100x faster than exact trace and FisherRF{tag}"] = f"{e / h:.0f}x, {f / h:.0f}x"
@@ -381,6 +390,8 @@ def main():
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items() if k != "path"}),
                   flush=True)
             write(args.out, args.tag, {"machine": machine, "settings": settings, "rows": rows, "targets": targets(rows)})
+    if rows:  # the tables and targets again, also when every run was already finished
+        write(args.out, args.tag, {"machine": machine, "settings": settings, "rows": rows, "targets": targets(rows)})
 
 
 if __name__ == "__main__":
