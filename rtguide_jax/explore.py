@@ -320,6 +320,7 @@ class Explorer:
             escape = dataclasses.replace(self.cfg.planner, radius_scale=1.0)
             tight = self._index(escape)
             res = search.plan(self.state, goal, self._collides(tight), utility, escape)
+            self.last_index = tight  # the index this plan was checked against (Explorer.contacts)
         self.last_plan = res
         return res, goal, path
 
