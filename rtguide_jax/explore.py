@@ -55,7 +55,7 @@ class ExploreConfig:
     # round's displacement grows with the iterations a Gaussian was drawn in, so the paper's
     # rule marks what was just looked at.  Measured (README, "Status"): view selection on five
     # rooms, PSNR 19.83 vs 18.33 dB (mean; 3 rooms better by 0.4-4.8 dB, 2 worse by 0.1-1.6 dB);
-    # closed loop apartment3 60 s, 21.92 vs 16.34 dB.
+    # closed loop room0-2 90 s, 23.84 vs 22.71 dB (mean; experiments/results/closed_loop_rooms90.md).
     uncertainty_rule: str = "per_step"
     occlusion: info.Occlusion | None = None  # occlusion-aware v(x, g) (a z-buffer test); None: the paper's
     # The planner's robot radius equals the body's (robot_radius): its margin, robot radius + 3 r, then
