@@ -73,3 +73,24 @@ def test_named_apartment_loads():
     rgb, depth = scene.render(intr, rg.Pose(poses.R[0], poses.t[0]))
     assert rgb.shape == (48, 64, 3) and float(np.asarray(depth).max()) > 0
     assert os.path.basename(scene.path) == "appartment.bam"
+
+
+def test_every_point_of_the_apartment_floor_is_floor():
+    """Points drawn uniformly on the walking surface's triangles are all on the floor grid (the
+    grid once had 5 cm holes under long thin triangles, which the robot met as obstacles)."""
+    pytest.importorskip("assetcoop")
+    scene = sim.make_scene("apartment")
+    tri = scene.triangles
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    floor = (n[:, 2] > 0.95 * np.maximum(norm, 1e-12)) & (np.abs(tri[:, :, 2].mean(1) - scene.floor_z) < 0.02)
+    ft, area = tri[floor], 0.5 * norm[floor]
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(ft), 20000, p=area / area.sum())
+    a, b = rng.uniform(size=(2, len(pick), 1))
+    flip = (a + b) > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    t = ft[pick]
+    pts = t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
+    assert scene.on_floor(pts[:, :2]).all()
+    assert scene.on_floor(np.array([[0.5, 6.02], [0.54, 7.65], [0.52, 6.46]])).all()  # former holes

@@ -220,9 +220,22 @@ class MeshScene:
         floor = (n[:, 2] > 0.95 * norm) & (np.abs(tri[:, :, 2].mean(1) - self.floor_z) < 0.02)
         ft = tri[floor] if floor.any() else tri
         area = 0.5 * norm[floor] if floor.any() else 0.5 * norm
-        counts = np.minimum(np.maximum(1, np.ceil(4 * area / _CELL**2)).astype(int), 200000)
-        pts = _sample_triangles(ft[np.repeat(np.arange(len(ft)), counts)], np.random.default_rng(0))
-        pts = np.concatenate([pts, ft.reshape(-1, 3)])[:, :2]
+        del area
+        # A barycentric lattice on each triangle, spaced at most half a cell along both edges from
+        # the first vertex (so along every direction in the triangle), marks every cell the
+        # triangle covers; random samples left holes under long thin triangles.
+        pts = [ft.reshape(-1, 3)]
+        e1, e2 = ft[:, 1] - ft[:, 0], ft[:, 2] - ft[:, 0]
+        e3 = ft[:, 2] - ft[:, 1]
+        longest = np.max(np.stack([np.linalg.norm(e, axis=1) for e in (e1, e2, e3)]), axis=0)
+        steps = np.maximum(1, np.ceil(longest / (0.5 * _CELL))).astype(int)
+        for m in np.unique(steps):
+            sel = steps == m
+            i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+            keep = (i + j) <= m
+            a, b = (i[keep] / m)[None, :, None], (j[keep] / m)[None, :, None]
+            pts.append((ft[sel, 0][:, None] + a * e1[sel][:, None] + b * e2[sel][:, None]).reshape(-1, 3))
+        pts = np.concatenate(pts)[:, :2]
         origin = pts.min(0)
         idx = np.floor((pts - origin) / _CELL).astype(int)
         grid = np.zeros(idx.max(0) + 1, bool)
