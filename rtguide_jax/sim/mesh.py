@@ -219,8 +219,6 @@ class MeshScene:
         norm = np.maximum(np.linalg.norm(n, axis=1), 1e-12)
         floor = (n[:, 2] > 0.95 * norm) & (np.abs(tri[:, :, 2].mean(1) - self.floor_z) < 0.02)
         ft = tri[floor] if floor.any() else tri
-        area = 0.5 * norm[floor] if floor.any() else 0.5 * norm
-        del area
         # A barycentric lattice on each triangle, spaced at most half a cell along both edges from
         # the first vertex (so along every direction in the triangle), marks every cell the
         # triangle covers; random samples left holes under long thin triangles.
