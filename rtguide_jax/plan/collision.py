@@ -128,9 +128,7 @@ class CollisionIndex:
         dims = tuple(int(x) for x in np.maximum(np.ceil((hi - lo) / cell), 1))
         in_grid = valid & (jnp.sqrt(reach_sq) <= cell)
         order, start, cap = _build(centres, in_grid, jnp.asarray(lo, jnp.float32), cell, dims)
-        big = np.flatnonzero(v & ~np.asarray(in_grid))
-        nbig = max(1, 1 << int(max(len(big) - 1, 0)).bit_length())
-        big = np.concatenate([big, np.full(nbig - len(big), g.capacity)]).astype(np.int32)
+        big = _pow2_pad(np.flatnonzero(v & ~np.asarray(in_grid)), g.capacity).astype(np.int32)
         return cls(jnp.asarray(lo, jnp.float32), jnp.float32(cell), jnp.asarray(dims, jnp.int32), order, start, cap,
                    centres, reach_sq, jnp.asarray(big), valid, int(tolerance))
 
@@ -175,11 +173,8 @@ class CollisionIndex:
         start = np.zeros(bucket + 1, np.int64)
         start[1: n_cells + 1] = np.cumsum(counts)
         start[n_cells + 1:] = start[n_cells]
-        size = max(1 << 16, 1 << int(max(len(order), 1) - 1).bit_length())
-        order = np.concatenate([order, np.zeros(size - len(order), np.int64)])
-        big = np.flatnonzero(huge)
-        nbig = max(1, 1 << int(max(len(big) - 1, 0)).bit_length())
-        big = np.concatenate([big, np.full(nbig - len(big), n)])
+        order = _pow2_pad(order, 0, floor=1 << 16)
+        big = _pow2_pad(np.flatnonzero(huge), n)
         cap = 1 << int(max(int(counts.max()) if n_cells else 1, 1) - 1).bit_length()
         return cls(jnp.asarray(np.r_[lo, zlo], jnp.float32), jnp.float32(cell),
                    jnp.asarray([dims[0], dims[1], 1], jnp.int32), jnp.asarray(order, jnp.int32),
@@ -216,6 +211,13 @@ class CollisionIndex:
         if z.size and (z.min() < lo - 1e-6 or z.max() > hi + 1e-6):
             raise ValueError(f"this slab index answers for heights in [{lo}, {hi}]; got points at "
                              f"{float(z.min()):.3f}..{float(z.max()):.3f} (build it with those heights)")
+
+
+def _pow2_pad(ids, fill, floor: int = 1):
+    """``ids`` padded with ``fill`` to the next power of two >= max(len, floor): one compiled query
+    shape per bucket, however the map changes between updates."""
+    size = max(floor, 1 << int(max(len(ids), 1) - 1).bit_length())
+    return np.concatenate([ids, np.full(size - len(ids), fill, dtype=np.asarray(ids).dtype)])
 
 
 def _cell_ids(points, origin, cell, dims):
