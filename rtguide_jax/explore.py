@@ -214,23 +214,23 @@ class Explorer:
     def _mark_footprint(self):
         """The cells under the robot's footprint are known (it stands there): unknown -> free."""
         fm = self._seen
-        r = int(np.ceil(self.cfg.robot_radius / fm.res)) + 1  # the disk _unseen_near dilates by, + a cell
+        r = self._footprint_cells() + 1  # the disk _unseen_near dilates by, + a cell
         c = fm.cell(self.state[:2])
         ii, jj = np.mgrid[c[0] - r:c[0] + r + 1, c[1] - r:c[1] + r + 1]
-        keep = ((ii - c[0]) ** 2 + (jj - c[1]) ** 2 <= r * r) & (ii >= 0) & (jj >= 0) & (ii < fm.shape[0]) & (
-            jj < fm.shape[1])
+        keep = _disk(r) & (ii >= 0) & (jj >= 0) & (ii < fm.shape[0]) & (jj < fm.shape[1])
         sub = fm.grid[ii[keep], jj[keep]]
         fm.grid[ii[keep], jj[keep]] = np.where(sub == UNKNOWN, FREE, sub)
+
+    def _footprint_cells(self) -> int:
+        """The robot radius in floor-grid cells (rounded up)."""
+        return int(np.ceil(self.cfg.robot_radius / self._seen.res))
 
     def _unseen_near(self):
         """(X, Y) bool over the floor grid: a robot centre in such a cell has an unseen cell
         within its footprint (the unknown cells dilated by the robot radius)."""
         from scipy import ndimage
 
-        fm = self._seen
-        r = int(np.ceil(self.cfg.robot_radius / fm.res))
-        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-        return ndimage.binary_dilation(fm.grid == UNKNOWN, structure=(xx * xx + yy * yy) <= r * r)
+        return ndimage.binary_dilation(self._seen.grid == UNKNOWN, structure=_disk(self._footprint_cells()))
 
     def _bumps(self):
         """(B, 2) obstacle points found by contacts: the robot's front at its radius along the
@@ -579,6 +579,12 @@ class Explorer:
             from rtguide_jax.types import Gaussians
 
             self._h_train = Gaussians(**{f: jnp.asarray(arrays["h_train_" + f]) for f in info._FIELDS + ("active",)})
+
+
+def _disk(r: int) -> np.ndarray:
+    """(2r + 1, 2r + 1) bool: the cells within ``r`` cells of the centre one."""
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return xx * xx + yy * yy <= r * r
 
 
 def _pad(points, multiple: int = 64):
