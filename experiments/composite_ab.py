@@ -10,7 +10,8 @@ older ``_composite.py``, e.g.
 
 Implementations run interleaved (view by view, repetition by repetition) so that the machine's
 drift hits them alike; reported are the per-view medians (summed over the views), the minima
-and the process CPU time.  The gradients of every implementation are checked against the first.
+and the process CPU time.  ``--chunks 16 32`` times each implementation at several chunk
+lengths (Gaussians composited per loop step).  The gradients of every implementation are checked against the first.
 Writes experiments/results/composite_ab[_TAG].json.
 """
 
@@ -53,11 +54,14 @@ def main():
     ap.add_argument("--scene", default="apartment0")
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--reps", type=int, default=11)
+    ap.add_argument("--chunks", nargs="+", type=int, default=[16], help="chunk lengths to time each implementation at")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
-    names = ["current"] + list(args.impls)
-    mods = [load(p) for p in names]
+    files = ["current"] + list(args.impls)
+    pairs = [(f, c) for f in files for c in args.chunks]
+    names = [f if len(args.chunks) == 1 else f"{f} chunk {c}" for f, c in pairs]
+    mods = [(load(f), c) for f, c in pairs]
     intr = rg.Intrinsics.from_fov(160, 120, 90.0)
     scene = sim.make_scene(args.scene)
     m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=10, densify_stride=2))
@@ -73,11 +77,12 @@ def main():
         proj = project(g, intr, pose)
         tl = bin_gaussians(proj, intr.width, intr.height, tile_size=8, tile_capacity=1024, max_pairs=m.max_pairs)
         params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
-        views.append((params, tl.ids, (jnp.minimum(jnp.max(tl.counts), 1024) + 15) // 16, int(tl.pairs)))
+        views.append((params, tl.ids, jnp.minimum(jnp.max(tl.counts), 1024), int(tl.pairs)))
     fns = []
-    for mod in mods:
-        def f(p, ids, n_steps, mod=mod):
-            col, dep, sil = mod.composite(*p, ids, n_steps, 16, pixels)
+    for mod, chunk in mods:
+        def f(p, ids, longest, mod=mod, chunk=chunk):
+            n_steps = (longest + chunk - 1) // chunk
+            col, dep, sil = mod.composite(*p, ids, n_steps, chunk, pixels)
             return jnp.sum(col * jnp.arange(1.0, 4.0)) + jnp.sum(dep) + 0.5 * jnp.sum(sil)
         fns.append((jax.jit(f), jax.jit(jax.grad(f))))
     grad_rel_diff = {}

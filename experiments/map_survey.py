@@ -91,7 +91,9 @@ def run_scene(name, intr, iterations, args):
     path = survey_poses(scene, args.spacing, args.yaws)
     if args.max_frames:
         path = path[: args.max_frames]
-    mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=iterations, densify_stride=args.densify_stride))
+    mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(
+        iterations=iterations, densify_stride=args.densify_stride, min_spacing=args.min_spacing,
+        spacing_factor=args.spacing_factor))
     times = []
     for x, y, th in tqdm(path, desc=f"{name} {iterations} it", leave=False):
         pose = rg.camera_pose(x, y, th, 0.5)
@@ -120,6 +122,9 @@ def main():
     ap.add_argument("--yaws", type=int, default=8)
     ap.add_argument("--test-views", type=int, default=20)
     ap.add_argument("--densify-stride", type=int, default=2, help="1: a Gaussian per pixel (SplaTAM)")
+    ap.add_argument("--min-spacing", type=float, default=mapping.MapperConfig.min_spacing,
+                    help="spacing rule of the densification in metres (0: SplaTAM's rules only)")
+    ap.add_argument("--spacing-factor", type=float, default=mapping.MapperConfig.spacing_factor)
     ap.add_argument("--max-frames", type=int, default=0, help="cut each survey (0: whole)")
     ap.add_argument("--quick", action="store_true", help="one scene, 10 iterations, 12 frames")
     ap.add_argument("--tag", default="", help="suffix for the result files")

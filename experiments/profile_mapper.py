@@ -43,6 +43,9 @@ def main():
     ap.add_argument("--densify-stride", type=int, default=2)
     ap.add_argument("--pairs", nargs="+", type=int, default=[16, 17, 18, 19], help="log2 pair-buffer sizes")
     ap.add_argument("--per-view-pairs", action="store_true", help="MapperConfig.per_view_pairs")
+    ap.add_argument("--cull", action="store_true", help="MapperConfig.cull")
+    ap.add_argument("--min-spacing", type=float, default=mapping.MapperConfig.min_spacing)
+    ap.add_argument("--spacing-factor", type=float, default=mapping.MapperConfig.spacing_factor)
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
@@ -55,7 +58,9 @@ def main():
         rgb, depth = scene.render(intr, pose)
         frames.append((rgb, depth, pose))
     m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride,
-                                                              per_view_pairs=args.per_view_pairs))
+                                                              per_view_pairs=args.per_view_pairs, cull=args.cull,
+                                                              min_spacing=args.min_spacing,
+                                                              spacing_factor=args.spacing_factor))
     times = {"densify": [], "iterations": [], "window": [], "prune": [], "total": []}
     step_times = []
 

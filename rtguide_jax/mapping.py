@@ -6,6 +6,8 @@ Pure pieces:
   densify_mask      pixels where the map is missing: silhouette < 0.5, or the
                     rendered depth lies behind the measurement by more than 50x
                     the median depth error (SplaTAM's rule).
+  sparse_mask       stride-grid pixels whose surface point has no map centre within the
+                    spacing the view resolves (our addition, see MapperConfig.min_spacing).
   backproject       new Gaussians from masked pixels: radius depth / f, opacity 0.5,
                     the pixel's colour (SplaTAM).
   prune_mask        opacity below 0.005 or radius above a bound (3DGS / SplaTAM).
@@ -48,8 +50,25 @@ class MapperConfig:
     max_radius: float = 0.5  # metres; larger Gaussians are pruned
     keyframe_window: int = 8
     densify_stride: int = 1  # 1: a Gaussian per pixel (SplaTAM); 2: every other pixel, twice the radius
+    # Spacing rule (ours; SplaTAM densifies only where the silhouette or the depth says the map
+    # is missing).  A surface first seen from afar is seeded with centres ~stride x depth / f
+    # apart (10 cm at 4 m for stride 2) and keeps that spacing when later seen from close by,
+    # since its silhouette is already full: coverage at 5 cm stayed at 0.52-0.59 on the room
+    # surveys with 86-92% of the missed samples within two radii of a Gaussian.  With the rule
+    # a new Gaussian also goes at every seeding pixel whose back-projected point has no active
+    # centre within max(min_spacing, spacing_factor x stride x depth / f): where this view
+    # resolves the surface finer than the map holds it.  min_spacing = 0 turns it off.
+    # 4 cm / 0.5 from a sweep on the room0 survey (coverage at 5 cm, Gaussians): off 0.53 / 39k;
+    # 3 cm / 1.5 0.78 / 68k; 5 cm / 1.0 0.84 / 51k; 5 cm / 0.75 0.89 / 52k; 4.5 cm / 0.5 0.94 / 58k;
+    # 4 cm / 0.5 0.95 / 64k (experiments/results/map_survey_sp_*.json).
+    min_spacing: float = 0.04
+    spacing_factor: float = 0.5
     keyframe_every: int = 1
     tile_capacity: int = 1024
+    # Gaussians composited per loop step in the iterations' renders.  8, not the renderer's 16:
+    # the gradient on the room0 survey's views is 17% faster (727 vs 873 ms over 8 views; 4: 983,
+    # 32: 1365; experiments/results/composite_ab_chunks2.json): less work past saturated pixels.
+    chunk: int = 8
     # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
     # for what moves during the round) touches the view, gathered into a power-of-two buffer:
     # the same image and gradients (the others contribute nothing), less sorting and projecting,
@@ -131,7 +150,8 @@ def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig
 
 
 def _loss_and_render(g, intr, frame, cfg, max_pairs):
-    out = _render.render(g, intr, frame.pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs)
+    out = _render.render(g, intr, frame.pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs,
+                         chunk=cfg.chunk)
     valid = frame.depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
@@ -148,6 +168,25 @@ def densify_mask(out, depth, cfg: MapperConfig):
     median = jnp.where(jnp.isfinite(median), median, 0.0)
     behind = (out.depth > depth) & (err > cfg.depth_error_factor * median)
     return valid & ((out.silhouette < cfg.silhouette_threshold) | behind)
+
+
+def sparse_mask(map_means, points, thresholds) -> np.ndarray:
+    """(P,) bool: ``points`` (P, 3) with no row of ``map_means`` (N, 3) closer than ``thresholds`` (P,).
+
+    A k-d tree on the host (scipy): the mapper's shell already brings the means to the host
+    every round, and one query per frame of a few thousand points takes milliseconds.
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    thresholds = np.broadcast_to(np.asarray(thresholds, np.float64), points.shape[:1])
+    map_means = np.asarray(map_means, np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    if len(map_means) == 0:
+        return np.ones(len(points), bool)
+    dist, _ = cKDTree(map_means).query(points, k=1, distance_upper_bound=float(thresholds.max()))
+    return dist >= thresholds
 
 
 def backproject(rgb, depth, intr: Intrinsics, pose: Pose, mask, *, opacity=0.5, stride: int = 1) -> Gaussians:
@@ -307,6 +346,8 @@ class OnlineMapper:
     def _densify(self, frame: Frame) -> int:
         out = self.render(frame.pose)
         mask = densify_mask(out, frame.depth, self.cfg)
+        if self.cfg.min_spacing > 0:
+            mask = mask | self._spacing_mask(frame, mask)
         new = backproject(frame.rgb, frame.depth, self.intr, frame.pose, mask, opacity=self.cfg.new_opacity,
                           stride=self.cfg.densify_stride)
         k = int(np.asarray(new.active).sum())
@@ -323,6 +364,27 @@ class OnlineMapper:
         # No render here to size the pair buffer for the grown map: the round's candidate count
         # over the window (_pair_budgets, this view included) does it, with headroom.
         return k
+
+    def _spacing_mask(self, frame: Frame, mask) -> jax.Array:
+        """(H, W) bool, True at the seeding pixels (every ``densify_stride``-th) that the spacing
+        rule (``MapperConfig.min_spacing``) densifies and ``mask`` does not already."""
+        s, intr = self.cfg.densify_stride, self.intr
+        depth = np.asarray(frame.depth)
+        sub = depth[::s, ::s]
+        ii, jj = np.nonzero((sub > 0) & ~np.asarray(mask)[::s, ::s])
+        full = np.zeros(depth.shape, bool)
+        if len(ii) == 0:
+            return jnp.asarray(full)
+        z = sub[ii, jj]
+        u, v = jj * s + 0.5, ii * s + 0.5
+        cam = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], -1)
+        world = cam @ np.asarray(frame.pose.R, np.float64).T + np.asarray(frame.pose.t, np.float64)
+        f = 0.5 * (intr.fx + intr.fy)
+        thresholds = np.maximum(self.cfg.min_spacing, self.cfg.spacing_factor * s * z / f)
+        active = np.asarray(self.gaussians.active) > 0.5
+        far = sparse_mask(np.asarray(self.gaussians.means)[active], world, thresholds)
+        full[ii[far] * s, jj[far] * s] = True
+        return jnp.asarray(full)
 
     def _prune(self) -> int:
         kill = prune_mask(self.gaussians, self.cfg)
@@ -384,7 +446,7 @@ def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0
 # them share compiled kernels.  A field missing here costs a compile, never a wrong kernel.
 _SHELL_FIELDS = ("iterations", "silhouette_threshold", "depth_error_factor", "new_opacity", "prune_opacity",
                  "max_radius", "keyframe_window", "densify_stride", "keyframe_every", "cull", "cull_margin",
-                 "reset_optimizer", "pair_headroom", "per_view_pairs")
+                 "reset_optimizer", "pair_headroom", "per_view_pairs", "min_spacing", "spacing_factor")
 
 
 def _step_config(cfg: MapperConfig) -> MapperConfig:

@@ -3,6 +3,8 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import rtguide_jax as rg
 from rtguide_jax import mapping, metrics, sim
@@ -54,6 +56,53 @@ def test_densify_follows_the_rules():
     expected[1, 1] = True  # rendered depth behind the measurement by far more than 50x the median error (0)
     # (0, 0) has no measurement; (2, 2) is in front of the measurement: neither densifies.
     np.testing.assert_array_equal(mask, expected)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 40), st.integers(0, 30), st.integers(0, 2**31 - 1))
+def test_sparse_mask_equals_brute_force(n, p, seed):
+    rng = np.random.default_rng(seed)
+    means = rng.uniform(-1, 1, (n, 3))
+    points = rng.uniform(-1, 1, (p, 3))
+    thresholds = rng.uniform(0.0, 0.8, p)
+    dist = np.sqrt(((points[:, None] - means[None]) ** 2).sum(-1)).min(1) if n else np.full(p, np.inf)
+    np.testing.assert_array_equal(mapping.sparse_mask(means, points, thresholds), dist >= thresholds)
+
+
+def test_spacing_rule_fills_a_surface_the_map_holds_too_sparsely():
+    """A wall 1 m ahead held by opaque Gaussians 12 cm apart: full silhouette, right depth, so
+    SplaTAM's rules add nothing; the spacing rule adds a Gaussian at exactly the seeding pixels
+    whose wall point has no centre within max(min_spacing, factor x stride x depth / f)."""
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    pose = rg.Pose(np.eye(3, dtype=np.float32), np.zeros(3, np.float32))  # camera looks along +z
+    gx, gy = np.meshgrid(np.arange(-1.2, 1.21, 0.12), np.arange(-1.0, 1.01, 0.12))
+    centres = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], -1)
+    wall = rg.Gaussians.create(centres, np.full(len(centres), 0.1), np.full((len(centres), 3), 0.5),
+                               np.full(len(centres), 0.99))
+    depth = np.ones((30, 40), np.float32)
+    rgb = np.full((30, 40, 3), 0.5, np.float32)
+    counts = []
+    for min_spacing, factor in ((0.0, 1.5), (0.03, 1.5), (0.05, 0.5), (0.03, 0.1), (0.01, 4.0)):
+        cfg = mapping.MapperConfig(iterations=0, densify_stride=2, min_spacing=min_spacing, spacing_factor=factor)
+        m = mapping.OnlineMapper(intr, cfg)
+        m.gaussians = m.gaussians.append(wall)
+        m.opt_state = m.optimizer.init(m.gaussians)
+        frame = mapping.Frame(jnp.asarray(rgb), jnp.asarray(depth), pose)
+        out = m.render(pose)
+        assert not np.asarray(mapping.densify_mask(out, frame.depth, cfg)).any()  # SplaTAM: nothing
+        added = m._densify(frame)
+        jj, ii = np.meshgrid(np.arange(0, 40, 2) + 0.5, np.arange(0, 30, 2) + 0.5)
+        pts = np.stack([(jj - intr.cx) / intr.fx, (ii - intr.cy) / intr.fy, np.ones_like(jj)], -1).reshape(-1, 3)
+        near = np.sqrt(((pts[:, None] - centres[None]) ** 2).sum(-1)).min(1)
+        f = 0.5 * (intr.fx + intr.fy)
+        expected = pts[near >= max(min_spacing, factor * 2 * 1.0 / f)] if min_spacing > 0 else pts[:0]
+        assert added == len(expected)
+        counts.append(added)
+        act = np.asarray(m.gaussians.active) > 0.5
+        new = np.asarray(m.gaussians.means)[act][len(centres):]
+        np.testing.assert_allclose(np.sort(new, 0), np.sort(expected, 0), atol=1e-5)
+    # Off, and a threshold beyond the widest gap (8.5 cm) add nothing; smaller ones fill gaps.
+    assert counts[0] == counts[1] == counts[4] == 0 and 0 < counts[2] < counts[3]
 
 
 def test_prune_removes_faint_and_oversized():
