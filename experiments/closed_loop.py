@@ -89,7 +89,7 @@ def main():
                        map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
                                              max(1, np.sum([h["frames"] for h in ex.history]))),
                        frames_per_step=float(np.mean([h["frames"] for h in ex.history])),
-                       contacts=ex.contacts)
+                       survey_done_at_s=ex.survey_done_at, contacts=ex.contacts)
             rows.append(res)
             run_dir = os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
             os.makedirs(run_dir, exist_ok=True)
@@ -118,8 +118,17 @@ def write_table(rows, args):
         f.write(f"Closed loop, budget {args.budget:g} simulated s, seed {args.seed}; s/step is the median wall time "
                 f"of a step (plan + mapping of its frames), plan s/step the planner's part, map s/frame the "
                 f"mapper's time per frame; collisions counts primitives stopped by a contact, unmapped those whose "
-                f"obstacle was not in the planner's map\n\n" + "\n".join(lines) + "\n")
+                f"obstacle was not in the planner's map\n\n" + "\n".join(lines) + "\n" + survey_note(rows, args))
     print("\n".join(lines))
+
+
+def survey_note(rows, args) -> str:
+    """When the GT survey finished its path in each scene (issue 6 sizes the budget by it)."""
+    done = [(r["scene"], r.get("survey_done_at_s")) for r in rows if r["method"].startswith("gt")]
+    if not done:
+        return ""
+    parts = [f"{sc} {'not within the budget' if t is None else f'{t:.0f} s'}" for sc, t in done]
+    return f"\nGT survey path finished at (simulated): {', '.join(parts)}; budget {args.budget:g} s.\n"
 
 
 def plot(rows, args):

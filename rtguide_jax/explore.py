@@ -114,6 +114,7 @@ class Explorer:
         self.last_regions = None
         self.last_index = None
         self._survey = None
+        self.survey_done_at = None  # gt: simulated time when the last survey point was reached
         self._frontier = None
         self._frontier_done: list = []  # frontier targets reached (no longer goals)
         if cfg.policy in ("frontier", "fisherrf"):
@@ -336,6 +337,8 @@ class Explorer:
         while self._survey and (np.linalg.norm(np.asarray(self._survey[0]) - self.state[:2]) < 0.5 or self.stuck >= 3):
             self._survey.pop(0)  # reached, or unreachable after three failed plans
             self.stuck = 0
+            if not self._survey and self.survey_done_at is None:
+                self.survey_done_at = self.sim_time  # the GT survey's duration (issue 6's budget unit)
         return np.asarray(self._survey[0]) if self._survey else None
 
     def _new_frontier_map(self):
@@ -536,6 +539,7 @@ class Explorer:
             "mapper": {"frames_seen": self.mapper.frames_seen, "max_pairs": self.mapper.max_pairs,
                        "n_keyframes": len(self.mapper.keyframes), "n_opt": len(leaves)},
             "survey": None if self._survey is None else [list(map(float, p)) for p in self._survey],
+            "survey_done_at": self.survey_done_at,
             "frontier_done": self._frontier_done,
             "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule},
         }
@@ -567,6 +571,7 @@ class Explorer:
         self.rng.bit_generator.state = meta["rng"]
         self.mapper.rng.bit_generator.state = meta["mapper_rng"]
         self._survey = None if meta["survey"] is None else [np.asarray(p) for p in meta["survey"]]
+        self.survey_done_at = meta.get("survey_done_at")
         self._frontier_done = [list(p) for p in meta.get("frontier_done", [])]
         if "frontier_grid" in arrays:
             self._frontier = self._new_frontier_map()

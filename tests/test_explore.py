@@ -281,3 +281,25 @@ def test_unknown_policy_or_uncertainty_rule_fails_clearly():
         explore.Explorer(scene, dataclasses.replace(SMALL, policy="greedy"))
     with pytest.raises(ValueError, match="uncertainty rule"):
         explore.Explorer(scene, dataclasses.replace(SMALL, uncertainty_rule="gradient"))
+
+
+def test_gt_survey_records_when_its_path_is_done(tmp_path):
+    """survey_done_at (the GT survey's duration, issue 6's budget unit) is the simulated time at
+    which the last survey point was reached, and survives a checkpoint."""
+    scene = sim.make_scene("box_room")
+    ex = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
+    ex._survey_goal()
+    assert ex._survey and ex.survey_done_at is None
+    far = np.asarray(ex._survey[-1])
+    ex._survey = [ex.state[:2] + 0.1, far]  # the first point is reached, the second not yet
+    ex.sim_time = 12.5
+    assert np.allclose(ex._survey_goal(), far) and ex.survey_done_at is None
+    ex.state[:2] = far
+    ex.sim_time = 30.0
+    assert ex._survey_goal() is None and ex.survey_done_at == 30.0
+    ex.sim_time = 40.0
+    assert ex._survey_goal() is None and ex.survey_done_at == 30.0  # the first completion counts
+    arrays, meta = ex.state_dict()
+    again = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
+    again.load_state_dict(arrays, meta)
+    assert again.survey_done_at == 30.0
