@@ -189,6 +189,25 @@ def sparse_mask(map_means, points, thresholds) -> np.ndarray:
     return dist >= thresholds
 
 
+def depth_noise_std(depth) -> float:
+    """Robust estimate of a depth image's per-pixel noise (std, metres), from the image alone.
+
+    Second differences along rows, r = d_j - (d_{j-1} + d_{j+1}) / 2 over valid triples, have
+    variance 1.5 sigma^2 under independent noise and are ~0 on noise-free surfaces (a level
+    camera sees a floor row at one depth; planes are linear in 1/z); their median absolute
+    value (x 1.4826, the Gaussian MAD factor) ignores the few triples across depth edges.
+    """
+    d = np.asarray(depth, np.float64)
+    if d.ndim != 2 or d.shape[1] < 3:
+        return 0.0
+    a, b, c = d[:, :-2], d[:, 1:-1], d[:, 2:]
+    ok = (a > 0) & (b > 0) & (c > 0)
+    if not ok.any():
+        return 0.0
+    r = np.abs(b - 0.5 * (a + c))[ok]
+    return float(1.4826 * np.median(r) / np.sqrt(1.5))
+
+
 def backproject(rgb, depth, intr: Intrinsics, pose: Pose, mask, *, opacity=0.5, stride: int = 1) -> Gaussians:
     """One candidate Gaussian per pixel (or per ``stride`` x ``stride`` block), active where ``mask``.
 
@@ -367,7 +386,11 @@ class OnlineMapper:
 
     def _spacing_mask(self, frame: Frame, mask) -> jax.Array:
         """(H, W) bool, True at the seeding pixels (every ``densify_stride``-th) that the spacing
-        rule (``MapperConfig.min_spacing``) densifies and ``mask`` does not already."""
+        rule (``MapperConfig.min_spacing``) densifies and ``mask`` does not already.
+
+        The threshold is also at least 3x the frame's depth noise (:func:`depth_noise_std`): a
+        noisy measurement lies off the surface, far from every centre, and depth noise of
+        variance 0.1 would otherwise seed a Gaussian at nearly every pixel of every frame."""
         s, intr = self.cfg.densify_stride, self.intr
         depth = np.asarray(frame.depth)
         sub = depth[::s, ::s]
@@ -376,11 +399,12 @@ class OnlineMapper:
         if len(ii) == 0:
             return jnp.asarray(full)
         z = sub[ii, jj]
+        f = 0.5 * (intr.fx + intr.fy)
+        thresholds = np.maximum(self.cfg.min_spacing, self.cfg.spacing_factor * s * z / f)
+        thresholds = np.maximum(thresholds, 3.0 * depth_noise_std(depth))
         u, v = jj * s + 0.5, ii * s + 0.5
         cam = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], -1)
         world = cam @ np.asarray(frame.pose.R, np.float64).T + np.asarray(frame.pose.t, np.float64)
-        f = 0.5 * (intr.fx + intr.fy)
-        thresholds = np.maximum(self.cfg.min_spacing, self.cfg.spacing_factor * s * z / f)
         active = np.asarray(self.gaussians.active) > 0.5
         far = sparse_mask(np.asarray(self.gaussians.means)[active], world, thresholds)
         full[ii[far] * s, jj[far] * s] = True

@@ -103,6 +103,30 @@ def test_spacing_rule_fills_a_surface_the_map_holds_too_sparsely():
         np.testing.assert_allclose(np.sort(new, 0), np.sort(expected, 0), atol=1e-5)
     # Off, and a threshold beyond the widest gap (8.5 cm) add nothing; smaller ones fill gaps.
     assert counts[0] == counts[1] == counts[4] == 0 and 0 < counts[2] < counts[3]
+    # Depth noise of variance 0.1 (the paper's ablation) lifts the threshold to 3x the noise:
+    # without that, nearly every noisy point is farther than 3 cm from every centre.
+    cfg = mapping.MapperConfig(iterations=0, densify_stride=2, min_spacing=0.03, spacing_factor=0.1)
+    noisy = np.maximum(1.0 + np.sqrt(0.1) * np.random.default_rng(0).normal(size=(30, 40)), 0.05).astype(np.float32)
+    m = mapping.OnlineMapper(intr, cfg)
+    m.gaussians = m.gaussians.append(wall)
+    m.opt_state = m.optimizer.init(m.gaussians)
+    frame = mapping.Frame(jnp.asarray(rgb), jnp.asarray(noisy), pose)
+    splatam = int(np.asarray(mapping.densify_mask(m.render(pose), frame.depth, cfg))[::2, ::2].sum())
+    assert m._densify(frame) - splatam <= 0.05 * 300  # of the 20 x 15 seeding pixels
+
+
+def test_depth_noise_estimate():
+    rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[0:120, 0:160]
+    # A tilted plane (depth = 1 / linear in pixels), a floor row-constant, and a depth edge.
+    plane = 1.0 / (0.4 + 0.002 * xx + 0.001 * yy)
+    plane[:, 80:] += 1.5
+    plane[:10, :10] = 0.0  # no measurement
+    assert mapping.depth_noise_std(plane) < 1e-4
+    for sigma in (0.01, 0.1, np.sqrt(0.1)):
+        est = mapping.depth_noise_std(plane + rng.normal(0, sigma, plane.shape) * (plane > 0))
+        assert est == pytest.approx(sigma, rel=0.1)
+    assert mapping.depth_noise_std(np.zeros((4, 4))) == 0.0
 
 
 def test_prune_removes_faint_and_oversized():
