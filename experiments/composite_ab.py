@@ -11,7 +11,8 @@ older ``_composite.py``, e.g.
 Implementations run interleaved (view by view, repetition by repetition) so that the machine's
 drift hits them alike; reported are the per-view medians (summed over the views), the minima
 and the process CPU time.  ``--chunks 16 32`` times each implementation at several chunk
-lengths (Gaussians composited per loop step).  The gradients of every implementation are checked against the first.
+lengths (Gaussians composited per loop step).  The gradients of every implementation are
+checked against the first.
 Writes experiments/results/composite_ab[_TAG].json.
 """
 

@@ -365,10 +365,10 @@ class OnlineMapper:
     def _densify(self, frame: Frame) -> int:
         out = self.render(frame.pose)
         mask = densify_mask(out, frame.depth, self.cfg)
-        if self.cfg.min_spacing > 0:
-            mask = mask | self._spacing_mask(frame, mask)
         new = backproject(frame.rgb, frame.depth, self.intr, frame.pose, mask, opacity=self.cfg.new_opacity,
                           stride=self.cfg.densify_stride)
+        if self.cfg.min_spacing > 0:
+            new = dataclasses.replace(new, active=jnp.maximum(new.active, self._too_sparse(new, frame)))
         k = int(np.asarray(new.active).sum())
         if k == 0:
             return 0
@@ -384,31 +384,26 @@ class OnlineMapper:
         # over the window (_pair_budgets, this view included) does it, with headroom.
         return k
 
-    def _spacing_mask(self, frame: Frame, mask) -> jax.Array:
-        """(H, W) bool, True at the seeding pixels (every ``densify_stride``-th) that the spacing
-        rule (``MapperConfig.min_spacing``) densifies and ``mask`` does not already.
+    def _too_sparse(self, new: Gaussians, frame: Frame) -> jax.Array:
+        """(S,) float32 over the seeding pixels of :func:`backproject` (``new``, one candidate
+        per pixel of the stride grid): 1 where the spacing rule (``MapperConfig.min_spacing``)
+        densifies and SplaTAM's rules (``new.active``) do not already.  The candidate's radius
+        is stride x depth / f, so the threshold is max(min_spacing, spacing_factor x radius).
 
         The threshold is also at least 3x the frame's depth noise (:func:`depth_noise_std`): a
         noisy measurement lies off the surface, far from every centre, and depth noise of
         variance 0.1 would otherwise seed a Gaussian at nearly every pixel of every frame."""
-        s, intr = self.cfg.densify_stride, self.intr
-        depth = np.asarray(frame.depth)
-        sub = depth[::s, ::s]
-        ii, jj = np.nonzero((sub > 0) & ~np.asarray(mask)[::s, ::s])
-        full = np.zeros(depth.shape, bool)
-        if len(ii) == 0:
-            return jnp.asarray(full)
-        z = sub[ii, jj]
-        f = 0.5 * (intr.fx + intr.fy)
-        thresholds = np.maximum(self.cfg.min_spacing, self.cfg.spacing_factor * s * z / f)
-        thresholds = np.maximum(thresholds, 3.0 * depth_noise_std(depth))
-        u, v = jj * s + 0.5, ii * s + 0.5
-        cam = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], -1)
-        world = cam @ np.asarray(frame.pose.R, np.float64).T + np.asarray(frame.pose.t, np.float64)
+        s = self.cfg.densify_stride
+        valid = np.asarray(frame.depth)[::s, ::s].reshape(-1) > 0
+        todo = np.flatnonzero(valid & (np.asarray(new.active) <= 0.5))
+        far = np.zeros(valid.shape, np.float32)
+        if len(todo) == 0:
+            return jnp.asarray(far)
+        thresholds = np.maximum(self.cfg.min_spacing, self.cfg.spacing_factor * np.asarray(new.radii)[todo])
+        thresholds = np.maximum(thresholds, 3.0 * depth_noise_std(frame.depth))
         active = np.asarray(self.gaussians.active) > 0.5
-        far = sparse_mask(np.asarray(self.gaussians.means)[active], world, thresholds)
-        full[ii[far] * s, jj[far] * s] = True
-        return jnp.asarray(full)
+        far[todo] = sparse_mask(np.asarray(self.gaussians.means)[active], np.asarray(new.means)[todo], thresholds)
+        return jnp.asarray(far)
 
     def _prune(self) -> int:
         kill = prune_mask(self.gaussians, self.cfg)
