@@ -43,6 +43,8 @@ METHODS = {
     # ExploreConfig.known_space: drive only where the camera has looked.
     "rtguide_per_step_known": dict(policy="rtguide", uncertainty_rule="per_step", known_space=True),
     "gt_known": dict(policy="gt", known_space=True),
+    # ExploreConfig.guidance_links="straight": the paper's viewpoint links only (no grid distances).
+    "rtguide_per_step_straight": dict(policy="rtguide", uncertainty_rule="per_step", guidance_links="straight"),
 }
 
 

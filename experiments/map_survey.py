@@ -93,7 +93,7 @@ def run_scene(name, intr, iterations, args):
         path = path[: args.max_frames]
     mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(
         iterations=iterations, densify_stride=args.densify_stride, min_spacing=args.min_spacing,
-        spacing_factor=args.spacing_factor))
+        spacing_factor=args.spacing_factor, tile_size=args.tile_size))
     times = []
     for x, y, th in tqdm(path, desc=f"{name} {iterations} it", leave=False):
         pose = rg.camera_pose(x, y, th, 0.5)
@@ -125,6 +125,7 @@ def main():
     ap.add_argument("--min-spacing", type=float, default=mapping.MapperConfig.min_spacing,
                     help="spacing rule of the densification in metres (0: SplaTAM's rules only)")
     ap.add_argument("--spacing-factor", type=float, default=mapping.MapperConfig.spacing_factor)
+    ap.add_argument("--tile-size", type=int, default=mapping.MapperConfig.tile_size, help="MapperConfig.tile_size")
     ap.add_argument("--max-frames", type=int, default=0, help="cut each survey (0: whole)")
     ap.add_argument("--quick", action="store_true", help="one scene, 10 iterations, 12 frames")
     ap.add_argument("--tag", default="", help="suffix for the result files")

@@ -46,6 +46,7 @@ def main():
     ap.add_argument("--cull", action="store_true", help="MapperConfig.cull")
     ap.add_argument("--min-spacing", type=float, default=mapping.MapperConfig.min_spacing)
     ap.add_argument("--spacing-factor", type=float, default=mapping.MapperConfig.spacing_factor)
+    ap.add_argument("--tile-size", type=int, default=mapping.MapperConfig.tile_size, help="MapperConfig.tile_size")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
@@ -60,7 +61,8 @@ def main():
     m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride,
                                                               per_view_pairs=args.per_view_pairs, cull=args.cull,
                                                               min_spacing=args.min_spacing,
-                                                              spacing_factor=args.spacing_factor))
+                                                              spacing_factor=args.spacing_factor,
+                                                              tile_size=args.tile_size))
     times = {"densify": [], "iterations": [], "window": [], "prune": [], "total": []}
     step_times = []
 
@@ -93,7 +95,7 @@ def main():
         times["iterations"].append(sum(step_times[n0:]))
     per_frame = {k: float(np.median(v[args.skip:])) for k, v in times.items()}
     # value_and_grad of the loss on the last views against the pair-buffer size.
-    cfg = mapping.MapperConfig()
+    cfg = m.cfg
     views = [mapping.Frame(jnp.asarray(r), jnp.asarray(d), p) for r, d, p in frames[-8:]]
     by_pairs = {}
     for lg in args.pairs:
@@ -136,10 +138,11 @@ def iteration_parts(m, intr, last):
     w, h = intr.width, intr.height
     fns = {
         "project": jax.jit(lambda g, fr: project(g, intr, fr.pose).means2d),
-        "project_and_bin": jax.jit(lambda g, fr: bin_gaussians(project(g, intr, fr.pose), w, h, tile_size=8,
+        "project_and_bin": jax.jit(lambda g, fr: bin_gaussians(project(g, intr, fr.pose), w, h, tile_size=cfg.tile_size,
                                                                tile_capacity=cfg.tile_capacity, max_pairs=mp).ids),
-        "render_forward": jax.jit(lambda g, fr: render.render(g, intr, fr.pose, tile_capacity=cfg.tile_capacity,
-                                                              max_pairs=mp).color),
+        "render_forward": jax.jit(lambda g, fr: render.render(g, intr, fr.pose, tile_size=cfg.tile_size,
+                                                              tile_capacity=cfg.tile_capacity, max_pairs=mp,
+                                                              chunk=cfg.chunk).color),
         "loss_forward": jax.jit(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp)),
         "loss_value_and_grad": jax.jit(jax.value_and_grad(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp))),
         "train_step": lambda g, fr: m._step(g, m.opt_state, fr, None, max_pairs=mp),

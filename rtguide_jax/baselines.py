@@ -69,9 +69,10 @@ class FrontierMap:
         nb[1:] |= unknown[:-1]; nb[:-1] |= unknown[1:]; nb[:, 1:] |= unknown[:, :-1]; nb[:, :-1] |= unknown[:, 1:]
         return free & nb
 
-    def passable(self):
-        """Known-free cells farther than ``robot_radius`` from every occupied cell."""
-        free = self.grid == FREE
+    def passable(self, unknown: bool = False):
+        """Known-free cells (and unknown ones, with ``unknown``) farther than ``robot_radius``
+        from every occupied cell."""
+        free = (self.grid == FREE) | ((self.grid == UNKNOWN) if unknown else False)
         r = int(np.ceil(self.robot_radius / self.res))
         if r <= 0:
             return free
@@ -83,14 +84,15 @@ class FrontierMap:
         clearance = ndimage.distance_transform_edt(~occ) * self.res  # metres to the nearest occupied cell
         return free & (clearance > self.robot_radius)
 
-    def distances(self, xy):
+    def distances(self, xy, unknown: bool = False):
         """Shortest travel distance (metres, 8-connected: steps of res and res * sqrt 2) over
-        passable cells from ``xy``; inf where unreachable (Dijkstra of SciPy's csgraph)."""
+        passable cells from ``xy`` (unknown cells too, with ``unknown``); inf where unreachable
+        (Dijkstra of SciPy's csgraph)."""
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import dijkstra
 
         start = tuple(self.cell(xy))
-        passable = self.passable()
+        passable = self.passable(unknown)
         passable[start] = True
         ids = np.arange(passable.size).reshape(self.shape)
         rows, cols, w = [], [], []

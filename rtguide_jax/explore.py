@@ -68,6 +68,16 @@ class ExploreConfig:
     # treats unseen space as free, so without it a turn into unseen space can meet an obstacle
     # the map does not hold (Explorer.contacts, in_planning_map False).
     known_space: bool = False
+    # How viewpoints join the guidance tree.  "straight" (the paper): a collision-free straight
+    # link to one of the nearest odometry nodes, so a viewpoint behind a doorway the robot has
+    # not driven through is unreachable.  "grid" (default): besides, each viewpoint's travel
+    # distance over a 5 cm floor grid (baselines.FrontierMap built from the depth images) on
+    # which the seen obstacles, inflated by the robot radius, block and unseen space is free as
+    # in the Gaussian map; the shorter of the two counts and the guidance path follows the grid.  With "straight" RT-GuIDE never left its start room on
+    # apartment0 (the 150 s quick start): every viewpoint of the neighbouring rooms was cut off
+    # (experiments/results/region_ranking_quickstart.json, README "Status").
+    guidance_links: str = "grid"
+    viewpoint_min_fraction: float = 1.0  # graph.sample_viewpoints: distances in [f R, R] (1: the paper's R)
     test_views: int = 20
     coverage_samples: int = 20000
     accuracy_samples: int = metrics.ACCURACY_SAMPLES  # dense surface sample for accuracy_cm
@@ -85,6 +95,8 @@ class Explorer:
     def __init__(self, scene, cfg: ExploreConfig = ExploreConfig(), *, seed: int = 0, start=None):
         if cfg.policy not in ("rtguide", "gt", "frontier", "fisherrf"):
             raise ValueError(f"unknown policy {cfg.policy!r}")
+        if cfg.guidance_links not in ("straight", "grid"):
+            raise ValueError(f"unknown guidance_links {cfg.guidance_links!r}; use straight or grid")
         if cfg.uncertainty_rule not in ("displacement", "touched", "per_step"):
             raise ValueError(f"unknown uncertainty rule {cfg.uncertainty_rule!r}; "
                              "use displacement, touched or per_step")
@@ -121,7 +133,8 @@ class Explorer:
             self._frontier = self._new_frontier_map()
         # The floor grid of known_space (the frontier map itself where a baseline keeps one).
         self._seen = self._frontier if self._frontier is not None else (
-            self._new_frontier_map() if cfg.known_space else None)
+            self._new_frontier_map() if cfg.known_space or (cfg.policy == "rtguide" and cfg.guidance_links == "grid")
+            else None)
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
                                                cfg.planner.omega_max)
         self._coverage_pts = None
@@ -284,7 +297,7 @@ class Explorer:
         self.last_regions = reg
         vps, om = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, self.intr, size=self.cfg.region_size,
                                           n_per_region=self.cfg.viewpoints_per_region, top_regions=self.cfg.top_regions,
-                                          rng=self.rng)
+                                          rng=self.rng, min_fraction=self.cfg.viewpoint_min_fraction)
         if len(vps) == 0:
             return None, []
         lo, hi = self.scene.bounds
@@ -294,11 +307,36 @@ class Explorer:
         vps, om = vps[free], om[free]
         if len(vps) == 0:
             return None, []
-        best, path, _ = self.graph.plan(self.state[:2], vps, om, self._segment_free(idx), scale=self.cfg.distance_scale)
+        best, path, scores = self.graph.plan(self.state[:2], vps, om, self._segment_free(idx),
+                                             scale=self.cfg.distance_scale)
+        along = path
+        if self.cfg.guidance_links == "grid":
+            best, path, on_grid = self._grid_links(vps, om, best, path, scores)
+            if on_grid:  # a grid path may wind back near the robot behind a wall: cut it by arc length
+                pts = np.asarray(path, np.float64)
+                arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+                along = pts[arc <= self.cfg.planner.horizon]
+            else:
+                along = path
         if best < 0:
             return None, []
-        goal = search.goal_on_path(np.asarray(path), self.state[:2], self.cfg.planner.horizon)
+        goal = search.goal_on_path(np.asarray(along), self.state[:2], self.cfg.planner.horizon)
         return goal, path
+
+    def _grid_links(self, vps, om, best, path, scores):
+        """Viewpoints scored by the shorter of their tree distance and their travel distance over
+        the seen floor grid; returns the best viewpoint and its guidance path."""
+        fm = self._seen
+        # Unknown cells count as traversable, as the Gaussian map's free space does (the A* then
+        # plans against the map); cells near a seen obstacle (robot radius) do not.
+        dist = fm.distances(self.state[:2], unknown=True)
+        ij = fm.cell(vps[:, :2])
+        grid = graph.cost_benefit(om, dist[ij[:, 0], ij[:, 1]], scale=self.cfg.distance_scale)
+        k = int(np.argmax(grid))
+        if grid[k] <= 0 or (best >= 0 and grid[k] <= scores[best]):
+            return best, path, False  # the tree's path is as good (or nothing is reachable)
+        cells = fm.path(dist, vps[k, :2])
+        return k, [tuple(self.state[:2])] + [tuple(c) for c in cells] + [tuple(vps[k, :2])], True
 
     def plan(self):
         idx = self._index()

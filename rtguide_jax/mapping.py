@@ -69,6 +69,7 @@ class MapperConfig:
     # the gradient on the room0 survey's views is 17% faster (727 vs 873 ms over 8 views; 4: 983,
     # 32: 1365; experiments/results/composite_ab_chunks2.json): less work past saturated pixels.
     chunk: int = 8
+    tile_size: int = 8  # tile edge of the iterations' renders (the renderer's default)
     # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
     # for what moves during the round) touches the view, gathered into a power-of-two buffer:
     # the same image and gradients (the others contribute nothing), less sorting and projecting,
@@ -150,8 +151,8 @@ def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig
 
 
 def _loss_and_render(g, intr, frame, cfg, max_pairs):
-    out = _render.render(g, intr, frame.pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs,
-                         chunk=cfg.chunk)
+    out = _render.render(g, intr, frame.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
+                         max_pairs=max_pairs, chunk=cfg.chunk)
     valid = frame.depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
@@ -328,7 +329,7 @@ class OnlineMapper:
         t = jnp.stack([f.pose.t for f in window])
         need = np.ceil(self.cfg.pair_headroom * np.asarray(self._count(self.gaussians, R, t))).astype(np.int64)
         if self.cfg.per_view_pairs:
-            floor = 64 * self._num_tiles()
+            floor = 64 * self._num_tiles(self.cfg.tile_size)
             return [1 << int(max(floor, int(c)) - 1).bit_length() for c in need]
         if int(need.max()) > self.max_pairs:
             self.max_pairs = 1 << int(need.max() - 1).bit_length()
@@ -349,7 +350,7 @@ class OnlineMapper:
         """Renders the map, growing the candidate-pair buffer until nothing is left unexamined."""
         while True:
             # Start small (most of a growing map is out of view) and grow on demand.
-            budget = max(self.max_pairs, 64 * self._num_tiles())
+            budget = max(self.max_pairs, 64 * self._num_tiles(self.cfg.tile_size))
             self.max_pairs = budget
             out = self._render_jit(self.gaussians, pose, max_pairs=budget)
             missing = int(out.candidates_unexamined)
@@ -478,9 +479,10 @@ def _step_config(cfg: MapperConfig) -> MapperConfig:
 def _kernels(intr: Intrinsics, cfg: MapperConfig):
     optimizer = make_optimizer(cfg)
     step = jax.jit(functools.partial(_train_step, intr=intr, cfg=cfg, optimizer=optimizer), static_argnames="max_pairs")
-    count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr), in_axes=(None, 0, 0)))
+    count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr, tile_size=cfg.tile_size), in_axes=(None, 0, 0)))
     render = jax.jit(
-        lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs),
+        lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
+                                                  max_pairs=max_pairs),
         static_argnames="max_pairs")
     return optimizer, step, count, render
 

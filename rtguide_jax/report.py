@@ -72,9 +72,9 @@ def plot_topdown(path, explorer):
     reg = explorer.last_regions
     if reg is not None:
         lo, _ = explorer.scene.bounds
-        size = reg.size
+        cx, cy = reg.cell[0], reg.cell[1]
         om = np.asarray(reg.omega).reshape(reg.dims).max(axis=2)
-        ax.imshow(om.T, origin="lower", extent=(lo[0], lo[0] + size * reg.dims[0], lo[1], lo[1] + size * reg.dims[1]),
+        ax.imshow(om.T, origin="lower", extent=(lo[0], lo[0] + cx * reg.dims[0], lo[1], lo[1] + cy * reg.dims[1]),
                   cmap="Oranges", alpha=0.35)
     keep = m[:, 2] > 0.1
     sc = ax.scatter(m[keep, 0], m[keep, 1], c=np.log10(u[keep] + 1e-6), s=0.3, cmap="viridis")

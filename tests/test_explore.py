@@ -303,3 +303,74 @@ def test_gt_survey_records_when_its_path_is_done(tmp_path):
     again = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
     again.load_state_dict(arrays, meta)
     assert again.survey_done_at == 30.0
+
+
+def _grid_dijkstra(passable, start, res):
+    """Brute-force 8-connected shortest distances (heapq), metres; inf where unreachable."""
+    import heapq
+
+    dist = np.full(passable.shape, np.inf)
+    dist[start] = 0.0
+    heap = [(0.0, start)]
+    while heap:
+        d, (i, j) = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di or dj) and 0 <= a < passable.shape[0] and 0 <= b < passable.shape[1] and passable[a, b]:
+                    nd = d + res * float(np.hypot(di, dj))
+                    if nd < dist[a, b] - 1e-12:
+                        dist[a, b] = nd
+                        heapq.heappush(heap, (nd, (a, b)))
+    return dist
+
+
+def test_grid_links_reach_viewpoints_behind_a_doorway():
+    """guidance_links="grid": a viewpoint the tree cannot reach (behind a wall, through a door)
+    is scored by its travel distance over the seen floor grid (brute-force Dijkstra), the best
+    score wins, and the guidance path runs cell to cell through passable cells to it."""
+    from types import SimpleNamespace
+
+    from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN, FrontierMap
+    from rtguide_jax.plan import graph
+
+    fm = FrontierMap((np.zeros(3), np.array([3.0, 3.0, 2.6])), resolution=0.05, robot_radius=0.2)
+    fm.grid[:] = FREE
+    fm.grid[30, :] = OCCUPIED  # a wall at x = 1.5 m (the grid is indexed x, y) ...
+    fm.grid[30, 25:45] = FREE  # ... with a 1 m door at y = 1.25-2.25
+    fm.grid[41:, :] = UNKNOWN  # and unseen space beyond x = 2.05 m, traversable as in the Gaussian map
+    stub = SimpleNamespace(_seen=fm, state=np.array([0.5, 0.5, 0.0]), cfg=explore.ExploreConfig(distance_scale=4.0))
+    vps = np.array([[2.5, 0.5, 0.0], [0.8, 0.6, 0.0], [2.5, 2.8, 0.0]])
+    om = np.array([3e-4, 1e-4, 2e-4])
+    tree = np.array([0.0, 1e-4 * np.exp(-0.32 / 4), 0.0])  # the tree reaches only the near one
+    best, path, on_grid = explore.Explorer._grid_links(stub, vps, om, 1, [(0.5, 0.5), (0.8, 0.6)], tree)
+    # Passable by brute force: not occupied and farther than the robot radius from every occupied cell.
+    ii, jj = np.indices(fm.shape)
+    occ = np.argwhere(fm.grid == OCCUPIED)
+    near = np.min(np.hypot(ii[..., None] - occ[:, 0], jj[..., None] - occ[:, 1]), -1) * fm.res
+    passable = (fm.grid != OCCUPIED) & (near > 0.2)
+    dist = _grid_dijkstra(passable, tuple(fm.cell(stub.state[:2])), fm.res)
+    ij = fm.cell(vps[:, :2])
+    d = np.minimum(dist[ij[:, 0], ij[:, 1]], np.where(tree > 0, -4.0 * np.log(np.maximum(tree, 1e-300) / om), np.inf))
+    want = graph.cost_benefit(om, d, scale=4.0)
+    assert on_grid and best == int(np.argmax(want)) == 0
+    pts = np.asarray(path)
+    np.testing.assert_allclose(pts[0], stub.state[:2])
+    np.testing.assert_allclose(pts[-1], vps[0, :2])
+    cells = fm.cell(pts[1:-1])
+    assert np.all(np.abs(np.diff(cells, axis=0)).max(1) <= 1)  # neighbouring cells
+    assert passable[cells[:, 0], cells[:, 1]].all()
+    assert (fm.grid[cells[:, 0], cells[:, 1]] == UNKNOWN).any()  # through unseen space
+    assert np.any((pts[:, 0] > 1.45) & (pts[:, 0] < 1.6) & (pts[:, 1] > 1.25) & (pts[:, 1] < 2.25))  # the door
+    arc = np.sum(np.linalg.norm(np.diff(pts[1:-1], axis=0), axis=1))
+    assert arc == pytest.approx(dist[ij[0, 0], ij[0, 1]], abs=1e-6)
+    # The tree's viewpoint wins where it scores best: nothing changes.
+    tree2 = np.array([0.0, 1.0, 0.0])
+    assert explore.Explorer._grid_links(stub, vps, om, 1, ["tree"], tree2) == (1, ["tree"], False)
+
+
+def test_unknown_guidance_links_fail_clearly():
+    with pytest.raises(ValueError, match="guidance_links"):
+        explore.Explorer(sim.make_scene("box_room"), dataclasses.replace(SMALL, guidance_links="rrt"))

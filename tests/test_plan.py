@@ -290,10 +290,52 @@ def test_region_utilities_equal_numpy():
     u = rng.exponential(1.0, 500)
     mask = rng.uniform(size=500) > 0.2
     reg = regions.region_utilities(means, jnp.asarray(u, jnp.float32), mask, (np.zeros(3), np.array([7, 5, 2.6])), size=2.5)
-    assert reg.dims == (3, 2, 2)
-    idx = np.minimum((means // 2.5).astype(int), np.array(reg.dims) - 1)
-    flat = (idx[:, 0] * 2 + idx[:, 1]) * 2 + idx[:, 2]
-    for r in range(12):
+    # Even partition: round(7 / 2.5) = 3, round(5 / 2.5) = 2, round(2.6 / 2.5) = 1 equal cells.
+    assert reg.dims == (3, 2, 1)
+    np.testing.assert_allclose(reg.cell, [7 / 3, 2.5, 2.6])
+    idx = np.minimum((means // np.array([7 / 3, 2.5, 2.6])).astype(int), np.array(reg.dims) - 1)
+    flat = idx[:, 0] * 2 + idx[:, 1]
+    for r in range(6):
         sel = mask & (flat == r)
         assert float(reg.omega[r]) == pytest.approx(u[sel].mean() if sel.any() else 0.0, rel=1e-5)
         assert int(reg.counts[r]) == sel.sum()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.3, 12.0), min_size=3, max_size=3), st.floats(1.0, 3.0))
+def test_region_grid_is_an_even_partition(extent, size):
+    """Equal cells per axis, none a sliver: within [0.75, 1.5) x size where the box is >= size."""
+    lo = np.array([0.05, -1.0, 0.0])
+    hi = lo + np.asarray(extent)
+    dims, centres, cell = regions.region_grid(lo, hi, size)
+    np.testing.assert_allclose(cell * np.asarray(dims), hi - lo, rtol=1e-9)
+    for e, c in zip(extent, cell):
+        if e >= size:
+            assert 0.75 * size - 1e-9 <= c < 1.5 * size + 1e-9
+        else:
+            assert c == pytest.approx(e)  # one cell
+    # Every point of the box lies in the cell whose bounds hold it (brute force over the cells).
+    pts = np.random.default_rng(0).uniform(lo, hi, (200, 3))
+    idx = np.asarray(regions.region_index(jnp.asarray(pts, jnp.float32), lo, cell, dims))
+    c = centres[idx]
+    assert np.all(np.abs(pts - c) <= cell / 2 + 1e-4)
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.4])
+def test_viewpoints_lie_at_the_viewing_distance_and_face_the_centroid(fraction):
+    """sample_viewpoints: distances in [fraction R, R] (on the circle R for the paper's 1.0),
+    yaw towards the centroid, only the top regions with Gaussians, their Omega attached."""
+    intr = rg.Intrinsics.from_fov(160, 120, 90.0)
+    centroids = np.array([[1.0, 1.0, 1.0], [4.0, 2.0, 1.0], [2.0, 5.0, 1.0]])
+    omegas, counts = np.array([3.0, 2.0, 5.0]), np.array([10, 10, 0])
+    vps, om = graph.sample_viewpoints(centroids, omegas, counts, intr, size=2.5, n_per_region=50, top_regions=2,
+                                      min_fraction=fraction, rng=np.random.default_rng(1))
+    far = graph.viewing_distance(2.5, math.pi / 2, 2 * math.atan(60 / intr.fy))
+    assert len(vps) == 100 and set(om) == {3.0, 2.0}  # region 2 holds no Gaussian
+    c = np.where((om == 3.0)[:, None], centroids[0, :2], centroids[1, :2])
+    d = np.linalg.norm(vps[:, :2] - c, axis=1)
+    assert np.all(d >= fraction * far - 1e-9) and np.all(d <= far + 1e-9)
+    if fraction < 1:
+        assert d.min() < 0.6 * far  # the range is used
+    look = np.arctan2(c[:, 1] - vps[:, 1], c[:, 0] - vps[:, 0])
+    np.testing.assert_allclose(np.cos(vps[:, 2] - look), 1.0, atol=1e-9)

@@ -98,3 +98,28 @@ def test_free_space_and_samples_are_consistent():
 def test_unknown_scene_fails_clearly():
     with pytest.raises(KeyError, match="unknown scene"):
         sim.make_scene("nope")
+
+
+def _free_pieces(scene, radius=0.25):
+    """Connected pieces of the free space of a robot of ``radius`` (flood fill of is_free, 2.5 cm grid)."""
+    from scipy import ndimage
+
+    lo, hi = scene.bounds
+    xs, ys = np.arange(lo[0], hi[0], 0.025), np.arange(lo[1], hi[1], 0.025)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    free = np.asarray(scene.is_free(np.c_[X.ravel(), Y.ravel()], radius)).reshape(X.shape)
+    return ndimage.label(free)[1]
+
+
+@pytest.mark.parametrize("name", [n for n in sim.SCENES if n.startswith("apartment")])
+def test_every_room_of_an_apartment_is_reachable(name):
+    """The free space of a robot of radius 0.25 m is one connected piece: no furniture seals a
+    doorway, so an explorer can reach every room."""
+    assert _free_pieces(sim.make_scene(name)) == 1
+
+
+def test_without_the_doorway_rule_a_room_is_sealed_off():
+    """apartment0 as generated before the doorway clearance rule: a cabinet in front of the start
+    room's only door cuts the free space into three pieces (what the rule prevents)."""
+    geo = sim.procedural.make_apartment(**sim.SCENES["apartment0"], door_clearance=(-10.0, -10.0))
+    assert _free_pieces(sim.ProceduralScene(geo)) == 3

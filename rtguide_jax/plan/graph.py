@@ -128,18 +128,27 @@ def _free(segment_free, a, b) -> np.ndarray:
 
 
 def sample_viewpoints(centroids, omegas, counts, intr, *, size: float, n_per_region: int = 8, top_regions: int = 4,
-                      rng=None, camera_height: float = 0.5):
-    """Viewpoints (x, y, yaw) on a circle around the top-Omega regions' centroids, facing them."""
+                      rng=None, camera_height: float = 0.5, min_fraction: float = 1.0):
+    """Viewpoints (x, y, yaw) around the top-Omega regions' centroids, facing them.
+
+    The paper puts them at the shortest distance R that fits the region in the field of view
+    (``min_fraction`` = 1: on that circle).  ``min_fraction`` < 1 draws each distance uniformly
+    in [min_fraction R, R]: closer viewpoints inside the region itself, e.g. in the doorway of a
+    region that straddles two rooms, whose circle at R lies in the room already mapped on one
+    side and behind walls on the other (apartment0: the robot never left its start room).
+    """
     rng = rng or np.random.default_rng(0)
     omegas = np.asarray(omegas)
     order = [int(k) for k in np.argsort(-omegas) if omegas[k] > 0 and np.asarray(counts)[k] > 0][:top_regions]
     hfov = 2 * math.atan(0.5 * intr.width / intr.fx)
     vfov = 2 * math.atan(0.5 * intr.height / intr.fy)
-    radius = viewing_distance(size, hfov, vfov)
+    far = viewing_distance(size, hfov, vfov)
     vps, om = [], []
     for k in order:
         c = np.asarray(centroids)[k]
-        for a in rng.uniform(0, 2 * math.pi, n_per_region):
+        angles = rng.uniform(0, 2 * math.pi, n_per_region)
+        radii = far * (rng.uniform(min_fraction, 1.0, n_per_region) if min_fraction < 1.0 else np.ones(n_per_region))
+        for a, radius in zip(angles, radii):
             x, y = c[0] + radius * math.cos(a), c[1] + radius * math.sin(a)
             vps.append((x, y, math.atan2(c[1] - y, c[0] - x)))
             om.append(float(omegas[k]))

@@ -275,8 +275,16 @@ class ProceduralScene:
 # --------------------------------------------------------------- generators
 
 def make_apartment(seed: int = 0, *, rooms=(2, 2), room_size=(3.0, 5.0), height=2.6, wall=0.1,
-                   door=1.0, furniture_per_room=(1, 3)) -> Geometry:
-    """A grid of rooms with doorways through every shared wall of a spanning tree and furniture."""
+                   door=1.0, furniture_per_room=(1, 3), door_clearance=(0.3, 1.0)) -> Geometry:
+    """A grid of rooms with doorways through every shared wall and furniture.
+
+    No furniture goes into a doorway's clearance zone (``door_clearance`` = (metres beside the
+    gap, metres into each room)): a piece drawn there is drawn again (up to 50 times, then left
+    out), so the free space stays one connected piece for a robot of radius 0.25 m (tested).
+    Before this rule apartment0's start room was sealed off by a cabinet in front of its only
+    door (free space in three separate pieces), apartment2 and apartment4 likewise.  Draws that
+    meet no doorway are unchanged, so scenes without doors (the single rooms) are as before.
+    """
     rng = np.random.default_rng(seed)
     nx, ny = rooms
     xs = np.concatenate([[0.0], np.cumsum(rng.uniform(*room_size, nx))])
@@ -285,14 +293,19 @@ def make_apartment(seed: int = 0, *, rooms=(2, 2), room_size=(3.0, 5.0), height=
     h = height
     half = wall / 2
 
+    side_gap, depth_gap = door_clearance
+    zones = []  # (x0, y0, x1, y1) rectangles kept free of furniture in front of every doorway
+
     def wall_x(x, y0, y1, gaps):
         """Wall along y at x, from y0 to y1, with door gaps [(c - door/2, c + door/2)]."""
+        zones.extend((x - depth_gap, c - door / 2 - side_gap, x + depth_gap, c + door / 2 + side_gap) for c in gaps)
         cuts = [y0] + [v for c in sorted(gaps) for v in (c - door / 2, c + door / 2)] + [y1]
         for a, b in zip(cuts[::2], cuts[1::2]):
             if b - a > 1e-3:
                 lo_list.append([x - half, a, 0.0]); hi_list.append([x + half, b, h])
 
     def wall_y(y, x0, x1, gaps):
+        zones.extend((c - door / 2 - side_gap, y - depth_gap, c + door / 2 + side_gap, y + depth_gap) for c in gaps)
         cuts = [x0] + [v for c in sorted(gaps) for v in (c - door / 2, c + door / 2)] + [x1]
         for a, b in zip(cuts[::2], cuts[1::2]):
             if b - a > 1e-3:
@@ -315,26 +328,17 @@ def make_apartment(seed: int = 0, *, rooms=(2, 2), room_size=(3.0, 5.0), height=
         for j in range(ny):
             x0, x1, y0, y1 = xs[i] + half, xs[i + 1] - half, ys[j] + half, ys[j + 1] - half
             for _ in range(rng.integers(furniture_per_room[0], furniture_per_room[1] + 1)):
-                # Against a wall, clear of the room centre so the rooms stay traversable.
-                w, d = rng.uniform(0.4, 1.2), rng.uniform(0.35, 0.7)
-                fh = rng.uniform(0.4, 1.6)
-                side = rng.integers(4)
-                if rng.uniform() < 0.3:
-                    r = rng.uniform(0.15, 0.35)
-                    cx = rng.uniform(x0 + 0.8, x1 - 0.8)
-                    cy = rng.uniform(y0 + 0.8, y1 - 0.8)
-                    if abs(cx - (x0 + x1) / 2) < 0.9 and abs(cy - (y0 + y1) / 2) < 0.9:
-                        cx = x0 + 0.6 + r
-                    cyl.append([cx, cy, r, fh])
-                    continue
-                if side < 2:
-                    cx = rng.uniform(x0 + 1.2 + w / 2, max(x0 + 1.2 + w / 2, x1 - 1.2 - w / 2))
-                    cy = y0 + d / 2 + 0.02 if side == 0 else y1 - d / 2 - 0.02
-                    lo_list.append([cx - w / 2, cy - d / 2, 0.0]); hi_list.append([cx + w / 2, cy + d / 2, fh])
+                for _attempt in range(50):
+                    piece = _furniture(rng, x0, x1, y0, y1)
+                    if not any(_overlaps(piece[1], z) for z in zones):
+                        break
                 else:
-                    cy = rng.uniform(y0 + 1.2 + w / 2, max(y0 + 1.2 + w / 2, y1 - 1.2 - w / 2))
-                    cx = x0 + d / 2 + 0.02 if side == 2 else x1 - d / 2 - 0.02
-                    lo_list.append([cx - d / 2, cy - w / 2, 0.0]); hi_list.append([cx + d / 2, cy + w / 2, fh])
+                    continue  # no place clear of the doorways: leave the piece out
+                kind, rect, extra = piece
+                if kind == "cyl":
+                    cyl.append(extra)
+                else:
+                    lo_list.append([rect[0], rect[1], 0.0]); hi_list.append([rect[2], rect[3], extra])
     box_lo, box_hi = np.array(lo_list), np.array(hi_list)
     wall_colors = np.tile(rng.uniform(0.55, 0.95, (1, 3)), (n_walls, 1))
     furn_colors = rng.uniform(0.15, 0.95, (len(lo_list) - n_walls, 3))
@@ -346,6 +350,34 @@ def make_apartment(seed: int = 0, *, rooms=(2, 2), room_size=(3.0, 5.0), height=
         floor_color=rng.uniform(0.4, 0.7, 3), ceiling_color=np.array([0.9, 0.9, 0.88]),
         phases=rng.uniform(0, 2 * np.pi, 8),
     )
+
+
+def _furniture(rng, x0, x1, y0, y1):
+    """One random piece in the room [x0, x1] x [y0, y1]: ("cyl", footprint box, [cx, cy, r, h]) or
+    ("box", footprint (x0, y0, x1, y1), height).  Boxes stand against a wall, cylinders clear of
+    the room centre, so the rooms stay traversable."""
+    w, d = rng.uniform(0.4, 1.2), rng.uniform(0.35, 0.7)
+    fh = rng.uniform(0.4, 1.6)
+    side = rng.integers(4)
+    if rng.uniform() < 0.3:
+        r = rng.uniform(0.15, 0.35)
+        cx = rng.uniform(x0 + 0.8, x1 - 0.8)
+        cy = rng.uniform(y0 + 0.8, y1 - 0.8)
+        if abs(cx - (x0 + x1) / 2) < 0.9 and abs(cy - (y0 + y1) / 2) < 0.9:
+            cx = x0 + 0.6 + r
+        return "cyl", (cx - r, cy - r, cx + r, cy + r), [cx, cy, r, fh]
+    if side < 2:
+        cx = rng.uniform(x0 + 1.2 + w / 2, max(x0 + 1.2 + w / 2, x1 - 1.2 - w / 2))
+        cy = y0 + d / 2 + 0.02 if side == 0 else y1 - d / 2 - 0.02
+        return "box", (cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2), fh
+    cy = rng.uniform(y0 + 1.2 + w / 2, max(y0 + 1.2 + w / 2, y1 - 1.2 - w / 2))
+    cx = x0 + d / 2 + 0.02 if side == 2 else x1 - d / 2 - 0.02
+    return "box", (cx - d / 2, cy - w / 2, cx + d / 2, cy + w / 2), fh
+
+
+def _overlaps(a, b) -> bool:
+    """Whether rectangles (x0, y0, x1, y1) a and b overlap."""
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
 def make_box_room(size=(4.0, 3.0), height=2.5, wall=0.1, seed=0) -> Geometry:
