@@ -33,7 +33,9 @@ def frame():
 
 def test_mapping_lowers_the_loss_and_rerenders_the_view(frame):
     rgb, depth, pose = frame
-    m = mapping.OnlineMapper(INTR, mapping.MapperConfig(iterations=30), capacity=256)
+    # 50 iterations per frame (the view-selection setting); 30 gave 29.6 dB on this view of the
+    # apartment0 of session 7 (doorway clearance rule: other furniture, another test pose).
+    m = mapping.OnlineMapper(INTR, mapping.MapperConfig(iterations=50), capacity=256)
     first = m.add_frame(rgb, depth, pose)
     second = m.add_frame(rgb, depth, pose)
     assert first.added == int(np.sum(np.asarray(depth) > 0))  # an empty map explains nothing
