@@ -86,6 +86,19 @@ def coverage_diagnosis(g, surface) -> dict:
             "median_radius_cm": float(np.median(radii) * 100)}
 
 
+def _field(text):
+    """'lr_colors=0.005' -> ('lr_colors', 0.005), typed as MapperConfig's default of that field."""
+    import argparse
+    import dataclasses
+
+    key, _, value = text.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(mapping.MapperConfig)}
+    if key not in fields or not value:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE with a MapperConfig field, got {text!r}")
+    default = getattr(mapping.MapperConfig, key)
+    return key, (value.lower() in ("1", "true", "yes") if isinstance(default, bool) else type(default)(value))
+
+
 def run_scene(name, intr, iterations, args):
     scene = sim.make_scene(name)
     path = survey_poses(scene, args.spacing, args.yaws)
@@ -93,7 +106,7 @@ def run_scene(name, intr, iterations, args):
         path = path[: args.max_frames]
     mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(
         iterations=iterations, densify_stride=args.densify_stride, min_spacing=args.min_spacing,
-        spacing_factor=args.spacing_factor, tile_size=args.tile_size))
+        spacing_factor=args.spacing_factor, tile_size=args.tile_size, **dict(args.set)))
     times = []
     for x, y, th in tqdm(path, desc=f"{name} {iterations} it", leave=False):
         pose = rg.camera_pose(x, y, th, 0.5)
@@ -126,6 +139,8 @@ def main():
                     help="spacing rule of the densification in metres (0: SplaTAM's rules only)")
     ap.add_argument("--spacing-factor", type=float, default=mapping.MapperConfig.spacing_factor)
     ap.add_argument("--tile-size", type=int, default=mapping.MapperConfig.tile_size, help="MapperConfig.tile_size")
+    ap.add_argument("--set", nargs="+", default=[], type=_field, metavar="FIELD=VALUE",
+                    help="other MapperConfig fields, e.g. --set lr_colors=0.005 lr_means=2e-4")
     ap.add_argument("--max-frames", type=int, default=0, help="cut each survey (0: whole)")
     ap.add_argument("--quick", action="store_true", help="one scene, 10 iterations, 12 frames")
     ap.add_argument("--tag", default="", help="suffix for the result files")

@@ -1,6 +1,5 @@
 """The frontier baseline's grid against brute force: BFS, inflation, paths, clusters, ray casting."""
 
-import heapq
 import math
 
 import numpy as np
@@ -8,6 +7,7 @@ import pytest
 
 import rtguide_jax as rg
 from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN, FrontierMap
+from reference import brute_dijkstra
 
 
 def random_map(seed, radius):
@@ -28,28 +28,6 @@ def brute_passable(fm):
         d = np.min(np.hypot(occ[:, 0] - i, occ[:, 1] - j)) * fm.res if len(occ) else np.inf
         out[i, j] = d > fm.robot_radius
     return out
-
-
-def brute_dijkstra(passable, start, res):
-    """Textbook Dijkstra on the 8-connected grid (steps res and res * sqrt 2)."""
-    dist = np.full(passable.shape, np.inf)
-    passable = passable.copy()
-    passable[start] = True
-    dist[start] = 0.0
-    heap = [(0.0, start)]
-    while heap:
-        d, (i, j) = heapq.heappop(heap)
-        if d > dist[i, j]:
-            continue
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                a, b = i + di, j + dj
-                if (di or dj) and 0 <= a < passable.shape[0] and 0 <= b < passable.shape[1] and passable[a, b]:
-                    nd = d + res * math.hypot(di, dj)
-                    if nd < dist[a, b] - 1e-12:
-                        dist[a, b] = nd
-                        heapq.heappush(heap, (nd, (a, b)))
-    return dist
 
 
 @pytest.mark.parametrize("seed, radius", [(0, 0.0), (1, 0.1), (2, 0.15)])

@@ -12,6 +12,7 @@ import pytest
 
 import rtguide_jax as rg
 from rtguide_jax import cli, explore, io as rio, sim
+from reference import brute_dijkstra
 
 # Expansions, not wall time, bound the planner here, so runs are deterministic.
 SMALL = explore.ExploreConfig(width=48, height=36, test_views=3, coverage_samples=2000, accuracy_samples=50_000,
@@ -305,28 +306,6 @@ def test_gt_survey_records_when_its_path_is_done(tmp_path):
     assert again.survey_done_at == 30.0
 
 
-def _grid_dijkstra(passable, start, res):
-    """Brute-force 8-connected shortest distances (heapq), metres; inf where unreachable."""
-    import heapq
-
-    dist = np.full(passable.shape, np.inf)
-    dist[start] = 0.0
-    heap = [(0.0, start)]
-    while heap:
-        d, (i, j) = heapq.heappop(heap)
-        if d > dist[i, j]:
-            continue
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                a, b = i + di, j + dj
-                if (di or dj) and 0 <= a < passable.shape[0] and 0 <= b < passable.shape[1] and passable[a, b]:
-                    nd = d + res * float(np.hypot(di, dj))
-                    if nd < dist[a, b] - 1e-12:
-                        dist[a, b] = nd
-                        heapq.heappush(heap, (nd, (a, b)))
-    return dist
-
-
 def test_grid_links_reach_viewpoints_behind_a_doorway():
     """guidance_links="grid": a viewpoint the tree cannot reach (behind a wall, through a door)
     is scored by its travel distance over the seen floor grid (brute-force Dijkstra), the best
@@ -351,7 +330,7 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     occ = np.argwhere(fm.grid == OCCUPIED)
     near = np.min(np.hypot(ii[..., None] - occ[:, 0], jj[..., None] - occ[:, 1]), -1) * fm.res
     passable = (fm.grid != OCCUPIED) & (near > 0.2)
-    dist = _grid_dijkstra(passable, tuple(fm.cell(stub.state[:2])), fm.res)
+    dist = brute_dijkstra(passable, tuple(fm.cell(stub.state[:2])), fm.res)
     ij = fm.cell(vps[:, :2])
     d = np.minimum(dist[ij[:, 0], ij[:, 1]], np.where(tree > 0, -4.0 * np.log(np.maximum(tree, 1e-300) / om), np.inf))
     want = graph.cost_benefit(om, d, scale=4.0)
