@@ -36,7 +36,11 @@ from rtguide_jax.types import Gaussians, Intrinsics, Pose
 @dataclasses.dataclass(frozen=True)
 class MapperConfig:
     iterations: int = 10  # per frame: 10 for real time, 50 for view-selection experiments
-    # SplaTAM's TUM learning rates (means, colours, log radii, opacity logits).
+    # SplaTAM's TUM learning rates (means, colours, log radii, opacity logits).  Tuning on the
+    # room2 survey (10 iterations; experiments/results/map_survey_lr*_room2.json), PSNR / coverage
+    # at 5 cm: defaults 24.60 / 0.948; lr_means 1.5e-4 25.09 / 0.933; 2e-4 25.44 / 0.919 (with
+    # min_spacing 3.5 cm 25.46 / 0.925); lr_colors 5e-3 24.29 / 0.949.  Faster means sharpen the
+    # images but let the geometry drift (accuracy 1.8 -> 2.2-2.5 cm), so the defaults stay.
     lr_means: float = 1e-4
     lr_colors: float = 2.5e-3
     lr_log_radii: float = 1e-3
