@@ -24,7 +24,9 @@ Methods (Table I: the heuristic against the exact metrics; Table II: the heurist
 Variants of the bookkeeping (info.update_uncertainty), not in the paper's tables:
 ``rtguide_fresh`` (a newborn's birth round is not recorded), ``rtguide_reset`` (Adam re-initialised
 every frame, as SplaTAM), ``rtguide_touched`` (only Gaussians a gradient reached record a new u)
-and ``rtguide_per_step`` (touched, and u is the displacement per touched iteration).
+and ``rtguide_per_step`` (touched, and u is the displacement per touched iteration); on top of
+the per-step rule, ``rtguide_per_step_fresh`` (birth round not recorded) and
+``rtguide_per_step_occluded`` (occlusion-aware v(x, g), ``info.Occlusion()``).
 
 Beside each step of ``exact_trace`` the heuristic is evaluated on the same candidates, and the
 Spearman rank correlation between the two is recorded.  The time per step is the metric's
@@ -70,6 +72,12 @@ METHODS = {
                             label="RT-GuIDE (moved = got a gradient)"),
     "rtguide_per_step": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True, per_step=True,
                              label="RT-GuIDE (displacement per gradient step)"),
+    "rtguide_per_step_fresh": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True,
+                                   per_step=True, fresh="mean",
+                                   label="RT-GuIDE (per gradient step, birth round not recorded)"),
+    "rtguide_per_step_occluded": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True,
+                                      per_step=True, occlusion=True,
+                                      label="RT-GuIDE (per gradient step, occlusion-aware v)"),
     # The exact metric with Var from the per-step u (the explorer's default bookkeeping); its
     # Spearman column compares it with rtguide_per_step's xi on the same candidates.
     "exact_trace_per_step": dict(metric="exact", kind="l2", noise=0.0, touched=True, per_step=True,
@@ -181,7 +189,8 @@ def run(scene_name, method, args, intr, info_intr, mesh):
         g = mapper.gaussians
         t0 = time.perf_counter()
         if spec["metric"] == "heuristic":
-            scores = info.view_utility(g, unc.value, intr, poses, mode=spec["mode"])
+            scores = info.view_utility(g, unc.value, intr, poses, mode=spec["mode"],
+                                       occlusion=info.Occlusion() if spec.get("occlusion") else None)
         elif spec["metric"] == "exact":
             scores = parallel.information_scores(g, info.variance_from_uncertainty(g, unc.value), info_intr, poses,
                                                  mesh=mesh, metric="trace")
