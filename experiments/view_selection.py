@@ -86,6 +86,8 @@ METHODS = {
 TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
 TABLE_I_PER_STEP = ["rtguide_per_step", "exact_trace_per_step", "fisherrf", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
+VARIANTS = ["rtguide_per_step", "rtguide_per_step_fresh", "rtguide_per_step_occluded", "rtguide_fresh",
+            "rtguide_reset", "rtguide_touched", "random"]
 GRID = 0.5
 YAWS = 8
 ROBOT_RADIUS = 0.25
@@ -266,6 +268,8 @@ def write(out_dir, tag, payload):
           table(rows, TABLE_I_PER_STEP, common(TABLE_I_PER_STEP)), "",
           "## Table II: ablation of the heuristic (means over scenes)", "",
           table(rows, TABLE_II, common(TABLE_II)), "",
+          "## Variants of the bookkeeping and visibility (means over scenes)", "",
+          table(rows, VARIANTS, common(VARIANTS)), "",
           "## Spearman rank correlation, heuristic xi vs exact trace, over each step's candidates", "",
           "| scene | bookkeeping | steps | mean rho | median rho |", "|---|---|---|---|---|"]
     for r in rows:
