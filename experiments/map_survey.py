@@ -92,8 +92,7 @@ def _field(text):
     import dataclasses
 
     key, _, value = text.partition("=")
-    fields = {f.name: f for f in dataclasses.fields(mapping.MapperConfig)}
-    if key not in fields or not value:
+    if key not in {f.name for f in dataclasses.fields(mapping.MapperConfig)} or not value:
         raise argparse.ArgumentTypeError(f"expected FIELD=VALUE with a MapperConfig field, got {text!r}")
     default = getattr(mapping.MapperConfig, key)
     return key, (value.lower() in ("1", "true", "yes") if isinstance(default, bool) else type(default)(value))
@@ -104,9 +103,10 @@ def run_scene(name, intr, iterations, args):
     path = survey_poses(scene, args.spacing, args.yaws)
     if args.max_frames:
         path = path[: args.max_frames]
-    mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(
-        iterations=iterations, densify_stride=args.densify_stride, min_spacing=args.min_spacing,
-        spacing_factor=args.spacing_factor, tile_size=args.tile_size, **dict(args.set)))
+    fields = dict(iterations=iterations, densify_stride=args.densify_stride, min_spacing=args.min_spacing,
+                  spacing_factor=args.spacing_factor, tile_size=args.tile_size)
+    fields.update(args.set)  # --set overrides the named flags too
+    mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(**fields))
     times = []
     for x, y, th in tqdm(path, desc=f"{name} {iterations} it", leave=False):
         pose = rg.camera_pose(x, y, th, 0.5)

@@ -3,8 +3,9 @@
 Loads the checkpoint of an ``rtguide explore`` run, recomputes the regions' utilities Omega (the
 paper's mean uncertainty per 2.5 m cuboid, ground band left out) and ranks them by the guidance
 score Omega e^(-d / distance_scale) from the robot's last position, with each region's Gaussian
-count.  Used to see why RT-GuIDE stays in its start room on apartment0 (the best regions were
-small, far-seen ones of that room).
+count.  Made to see why RT-GuIDE stayed in its start room on apartment0 (session 6: the best
+regions were 0.1 m ceiling slivers of that room; the room itself turned out to be sealed off by
+furniture, fixed in the scene generator).
 
 Usage:  python experiments/region_ranking.py RUN_DIR [--scene apartment0] [--top 10]
 Writes experiments/results/region_ranking[_TAG].json.

@@ -72,7 +72,7 @@ class FrontierMap:
     def passable(self, unknown: bool = False):
         """Known-free cells (and unknown ones, with ``unknown``) farther than ``robot_radius``
         from every occupied cell."""
-        free = (self.grid == FREE) | ((self.grid == UNKNOWN) if unknown else False)
+        free = self.grid != OCCUPIED if unknown else self.grid == FREE
         r = int(np.ceil(self.robot_radius / self.res))
         if r <= 0:
             return free

@@ -73,9 +73,9 @@ class ExploreConfig:
     # not driven through is unreachable.  "grid" (default): besides, each viewpoint's travel
     # distance over a 5 cm floor grid (baselines.FrontierMap built from the depth images) on
     # which the seen obstacles, inflated by the robot radius, block and unseen space is free as
-    # in the Gaussian map; the shorter of the two counts and the guidance path follows the grid.  With "straight" RT-GuIDE never left its start room on
-    # apartment0 (the 150 s quick start): every viewpoint of the neighbouring rooms was cut off
-    # (experiments/results/region_ranking_quickstart.json, README "Status").
+    # in the Gaussian map; the shorter of the two counts and the guidance path follows the grid.
+    # apartment0, 150 s: 22.91 dB / coverage 0.77 against 22.25 / 0.71 with "straight", ~0.25 s
+    # more planning per step (experiments/results/closed_loop_apartment0_150.md).
     guidance_links: str = "grid"
     viewpoint_min_fraction: float = 1.0  # graph.sample_viewpoints: distances in [f R, R] (1: the paper's R)
     test_views: int = 20
@@ -316,8 +316,6 @@ class Explorer:
                 pts = np.asarray(path, np.float64)
                 arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
                 along = pts[arc <= self.cfg.planner.horizon]
-            else:
-                along = path
         if best < 0:
             return None, []
         goal = search.goal_on_path(np.asarray(along), self.state[:2], self.cfg.planner.horizon)
@@ -325,7 +323,7 @@ class Explorer:
 
     def _grid_links(self, vps, om, best, path, scores):
         """Viewpoints scored by the shorter of their tree distance and their travel distance over
-        the seen floor grid; returns the best viewpoint and its guidance path."""
+        the floor grid; returns (best viewpoint, guidance path, whether the path is the grid's)."""
         fm = self._seen
         # Unknown cells count as traversable, as the Gaussian map's free space does (the A* then
         # plans against the map); cells near a seen obstacle (robot radius) do not.

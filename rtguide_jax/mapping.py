@@ -333,7 +333,7 @@ class OnlineMapper:
         t = jnp.stack([f.pose.t for f in window])
         need = np.ceil(self.cfg.pair_headroom * np.asarray(self._count(self.gaussians, R, t))).astype(np.int64)
         if self.cfg.per_view_pairs:
-            floor = 64 * self._num_tiles(self.cfg.tile_size)
+            floor = 64 * self._num_tiles()
             return [1 << int(max(floor, int(c)) - 1).bit_length() for c in need]
         if int(need.max()) > self.max_pairs:
             self.max_pairs = 1 << int(need.max() - 1).bit_length()
@@ -354,7 +354,7 @@ class OnlineMapper:
         """Renders the map, growing the candidate-pair buffer until nothing is left unexamined."""
         while True:
             # Start small (most of a growing map is out of view) and grow on demand.
-            budget = max(self.max_pairs, 64 * self._num_tiles(self.cfg.tile_size))
+            budget = max(self.max_pairs, 64 * self._num_tiles())
             self.max_pairs = budget
             out = self._render_jit(self.gaussians, pose, max_pairs=budget)
             missing = int(out.candidates_unexamined)
@@ -363,8 +363,9 @@ class OnlineMapper:
             # Powers of two: the kernels compile a handful of times per exploration.
             self.max_pairs = 1 << (budget + missing - 1).bit_length()
 
-    def _num_tiles(self, tile_size: int = 8) -> int:
-        return (-(-self.intr.width // tile_size)) * (-(-self.intr.height // tile_size))
+    def _num_tiles(self) -> int:
+        ts = self.cfg.tile_size
+        return (-(-self.intr.width // ts)) * (-(-self.intr.height // ts))
 
     # ------------------------------------------------------------------
     def _densify(self, frame: Frame) -> int:

@@ -133,9 +133,9 @@ def sample_viewpoints(centroids, omegas, counts, intr, *, size: float, n_per_reg
 
     The paper puts them at the shortest distance R that fits the region in the field of view
     (``min_fraction`` = 1: on that circle).  ``min_fraction`` < 1 draws each distance uniformly
-    in [min_fraction R, R]: closer viewpoints inside the region itself, e.g. in the doorway of a
-    region that straddles two rooms, whose circle at R lies in the room already mapped on one
-    side and behind walls on the other (apartment0: the robot never left its start room).
+    in [min_fraction R, R]: closer viewpoints inside the region itself (e.g. a region that
+    straddles two rooms, whose circle at R lies in one room and behind walls on the other side).
+    Not measured as a default.
     """
     rng = rng or np.random.default_rng(0)
     omegas = np.asarray(omegas)
