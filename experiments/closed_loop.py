@@ -28,7 +28,8 @@ from rtguide_jax import explore, report, sim
 COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
            ("coverage", "coverage"), ("collisions", "collisions"),
            ("collisions_unmapped", "unmapped"), ("compute_per_step_s", "s/step"),
-           ("plan_per_step_s", "plan s/step"), ("map_per_frame_s", "map s/frame"), ("frames_per_step", "frames/step")]
+           ("plan_per_step_s", "plan s/step"), ("map_per_frame_s", "map s/frame"), ("frames_per_step", "frames/step"),
+           ("compute_per_sim_s", "s/sim s")]
 
 
 # Methods: the explorer's policies, and RT-GuIDE with the uncertainty-rule variants of
@@ -45,6 +46,10 @@ METHODS = {
     "gt_known": dict(policy="gt", known_space=True),
     # ExploreConfig.guidance_links="straight": the paper's viewpoint links only (no grid distances).
     "rtguide_per_step_straight": dict(policy="rtguide", uncertainty_rule="per_step", guidance_links="straight"),
+    # ExploreConfig.segments_per_step: 1 (the default since session 8) replans after every 1 s
+    # segment, planning and mapping both at 1 Hz as the paper's robot; 3 was the default before.
+    "rtguide_per_step_1hz": dict(policy="rtguide", uncertainty_rule="per_step", segments_per_step=1),
+    "rtguide_per_step_3seg": dict(policy="rtguide", uncertainty_rule="per_step", segments_per_step=3),
 }
 
 
@@ -91,6 +96,8 @@ def main():
                        map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
                                              max(1, np.sum([h["frames"] for h in ex.history]))),
                        frames_per_step=float(np.mean([h["frames"] for h in ex.history])),
+                       # wall time of the whole loop per simulated second (1 or less: real time)
+                       compute_per_sim_s=float(np.sum([h["wall_s"] for h in ex.history]) / max(ex.sim_time, 1e-9)),
                        survey_done_at_s=ex.survey_done_at, contacts=ex.contacts)
             rows.append(res)
             run_dir = os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
@@ -118,7 +125,7 @@ def write_table(rows, args):
             lines.append(f"| **mean** | **{m}** | " + " | ".join(f"{np.mean([r.get(k, np.nan) for r in rs]):.3f}" for k, _ in COLUMNS) + " |")
     with open(os.path.join(args.out, f"closed_loop{args.tag}.md"), "w") as f:
         f.write(f"Closed loop, budget {args.budget:g} simulated s, seed {args.seed}; s/step is the median wall time "
-                f"of a step (plan + mapping of its frames), plan s/step the planner's part, map s/frame the "
+                f"of a step (plan + mapping of its frames), s/sim s the loop's wall time per simulated second, plan s/step the planner's part, map s/frame the "
                 f"mapper's time per frame; collisions counts primitives stopped by a contact, unmapped those whose "
                 f"obstacle was not in the planner's map\n\n" + "\n".join(lines) + "\n" + survey_note(rows, args))
     print("\n".join(lines))

@@ -84,7 +84,7 @@ METHODS = {
                                  label="exact trace (u per gradient step)"),
 }
 TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
-TABLE_I_PER_STEP = ["rtguide_per_step", "exact_trace_per_step", "fisherrf", "random"]
+TABLE_I_PER_STEP = ["rtguide_per_step", "rtguide_per_step_occluded", "exact_trace_per_step", "fisherrf", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
 VARIANTS = ["rtguide_per_step", "rtguide_per_step_fresh", "rtguide_per_step_occluded", "rtguide_fresh",
             "rtguide_reset", "rtguide_touched", "random"]
@@ -178,7 +178,8 @@ def run(scene_name, method, args, intr, info_intr, mesh):
             h_train = info.add_views(h_train, mapper.gaussians, info_intr, pose)
 
     observe(view)
-    times, rhos, path = [], [], [view]
+    times, path = [], [view]
+    rhos, heur_times = {"paper": [], "occluded": []}, {"paper": [], "occluded": []}
     visited = {view}
     for _ in tqdm(range(args.steps), desc=f"{scene_name} {method}", leave=False):
         near = grid.neighbours(view)
@@ -203,10 +204,16 @@ def run(scene_name, method, args, intr, info_intr, mesh):
             scores = rng.uniform(size=poses.R.shape[0])
         scores = np.asarray(scores)[: len(cands)]
         times.append(time.perf_counter() - t0)
-        if spec["metric"] == "exact":
-            xi = np.asarray(info.view_utility(g, unc.value, intr, poses))[: len(cands)]
-            if np.ptp(xi) > 0 and np.ptp(scores) > 0:
-                rhos.append(float(stats.spearmanr(xi, scores).statistic))
+        if spec["metric"] in ("exact", "fisher"):
+            # The heuristic on the same candidates and map, timed beside the exact metric (the
+            # speed ratio of one run on one machine), and its rank agreement with the metric;
+            # both with the paper's v and with the occlusion-aware one.
+            for key, occ in (("paper", None), ("occluded", info.Occlusion())):
+                t1 = time.perf_counter()
+                xi = np.asarray(info.view_utility(g, unc.value, intr, poses, occlusion=occ))[: len(cands)]
+                heur_times[key].append(time.perf_counter() - t1)
+                if spec["metric"] == "exact" and np.ptp(xi) > 0 and np.ptp(scores) > 0:
+                    rhos[key].append(float(stats.spearmanr(xi, scores).statistic))
         best = np.flatnonzero(scores >= scores.max() - 1e-12 * max(abs(scores.max()), 1.0))
         view = cands[int(rng.choice(best))]  # ties broken at random
         visited.add(view)
@@ -226,9 +233,16 @@ def run(scene_name, method, args, intr, info_intr, mesh):
                n_gaussians=int(np.asarray(mapper.gaussians.num_active())),
                metric_time_per_step_s=float(np.median(steady)) if steady else float("nan"),
                candidates_per_step=float(np.mean([len(grid.neighbours(v)) for v in path[:-1]])) if len(path) > 1 else 0,
-               spearman_mean=float(np.mean(rhos)) if rhos else None,
-               spearman_median=float(np.median(rhos)) if rhos else None,
-               spearman_steps=len(rhos), path=[list(map(int, v)) for v in path])
+               spearman_mean=float(np.mean(rhos["paper"])) if rhos["paper"] else None,
+               spearman_median=float(np.median(rhos["paper"])) if rhos["paper"] else None,
+               spearman_steps=len(rhos["paper"]),
+               spearman_occluded_mean=float(np.mean(rhos["occluded"])) if rhos["occluded"] else None,
+               spearman_occluded_median=float(np.median(rhos["occluded"])) if rhos["occluded"] else None,
+               path=[list(map(int, v)) for v in path])
+    for key, ts in heur_times.items():  # the heuristic timed in this run (exact and Fisher runs)
+        ts = ts[2:] if len(ts) > 4 else ts
+        if ts:
+            res[f"heuristic_{key}_time_per_step_s"] = float(np.median(ts))
     return res
 
 
@@ -277,6 +291,19 @@ def write(out_dir, tag, payload):
             book = "per gradient step" if METHODS[r["method"]].get("per_step") else "paper"
             md.append(f"| {r['scene']} | {book} | {r['spearman_steps']} | {r['spearman_mean']:.3f} | "
                       f"{r['spearman_median']:.3f} |")
+            if r.get("spearman_occluded_mean") is not None:
+                md.append(f"| {r['scene']} | {book}, occlusion-aware v | {r['spearman_steps']} | "
+                          f"{r['spearman_occluded_mean']:.3f} | {r['spearman_occluded_median']:.3f} |")
+    timed = [r for r in rows if r.get("heuristic_paper_time_per_step_s")]
+    if timed:
+        md += ["", "## Speed in the same run: the metric against the heuristic on the same candidates", "",
+               "| scene | metric | metric s/step | heuristic s/step (paper v) | ratio | "
+               "heuristic s/step (occlusion-aware v) | ratio |", "|---|---|---|---|---|---|---|"]
+        for r in timed:
+            e, hp, ho = (r["metric_time_per_step_s"], r["heuristic_paper_time_per_step_s"],
+                         r.get("heuristic_occluded_time_per_step_s", float("nan")))
+            md.append(f"| {r['scene']} | {METHODS[r['method']]['label']} | {e:.3f} | {hp:.4f} | {e / hp:.0f}x | "
+                      f"{ho:.4f} | {e / ho:.0f}x |")
     md += ["", "## Per scene", "", "| scene | method | PSNR | SSIM | LPIPS | RMSE | metric s/step | Gaussians |",
            "|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -292,8 +319,10 @@ def write(out_dir, tag, payload):
 
 def targets(rows):
     t = {}
-    for heur, exact in (("rtguide", "exact_trace"), ("rtguide_per_step", "exact_trace_per_step")):
-        tag = "" if heur == "rtguide" else " (per-step bookkeeping)"
+    for heur, exact, tag in (("rtguide", "exact_trace", ""),
+                             ("rtguide_per_step", "exact_trace_per_step", " (per-step bookkeeping)"),
+                             ("rtguide_per_step_occluded", "exact_trace_per_step",
+                              " (per-step bookkeeping, occlusion-aware v)")):
         # Every comparison over the scenes all its methods ran on.
         group = (heur, exact, "fisherrf", "random", "rtguide_sum")
         have = [m for m in group if any(r["method"] == m for r in rows)]
@@ -311,6 +340,15 @@ def targets(rows):
         h, e, f = (mean(m, "metric_time_per_step_s") for m in (heur, exact, "fisherrf"))
         if h and e and f:
             t[f"heuristic >= 100x faster than exact trace and FisherRF{tag}"] = f"{e / h:.0f}x, {f / h:.0f}x"
+        # The same ratio timed within each exact / Fisher run, on its candidates (one machine state).
+        key = f"heuristic_{'occluded' if METHODS[heur].get('occlusion') else 'paper'}_time_per_step_s"
+        inrun = {m: [r["metric_time_per_step_s"] / r[key] for r in rows
+                     if r["method"] == m and r["scene"] in scenes and r.get(key)] for m in (exact, "fisherrf")}
+        if inrun[exact] and inrun["fisherrf"]:
+            lo = min(np.median(inrun[exact]), np.median(inrun["fisherrf"]))
+            t[f"heuristic >= 100x faster, timed in the same runs{tag}"] = (
+                f"{np.median(inrun[exact]):.0f}x, {np.median(inrun['fisherrf']):.0f}x (median over scenes; "
+                f"{'met' if lo >= 100 else 'NOT met'})")
         if p[heur] is not None and p[exact] is not None and p["fisherrf"] is not None:
             best = max(p[exact], p["fisherrf"])
             t[f"within 1.5 dB of the better exact metric{tag}"] = (

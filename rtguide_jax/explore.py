@@ -1,8 +1,9 @@
 """Closed-loop active mapping (paper Fig. 2), in simulation: the receding-horizon loop.
 
 observe -> map (10 iterations) -> uncertainty -> regions -> guidance path -> primitive A*
--> execute the chosen trajectory on the simulated unicycle (one RGB-D frame per 1 s segment,
-each mapped) -> repeat until the simulated-time budget is spent.
+-> execute the first 1 s segment of the chosen trajectory on the simulated unicycle (one RGB-D
+frame, mapped; ``ExploreConfig.segments_per_step``) -> repeat until the simulated-time budget is
+spent.
 
 The stateful shell :class:`Explorer` owns the robot, the mapper, the bookkeeping and the
 guidance graph; it prints nothing (the CLI draws the progress bar through ``callback``).
@@ -25,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rtguide_jax import info, mapping, metrics, sim
-from rtguide_jax.baselines import FREE, UNKNOWN
+from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN
 from rtguide_jax.plan import collision, graph, primitives, regions, search
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
@@ -44,7 +45,11 @@ class ExploreConfig:
     viewpoints_per_region: int = 8
     top_regions: int = 4
     distance_scale: float = 4.0  # metres: cost-benefit Omega / e^(d / scale)
-    segments_per_step: int = 3  # receding horizon: segments executed before replanning
+    # Receding horizon: 1 s segments executed before replanning.  1: planning and mapping both at
+    # 1 Hz, as the paper's robot ("Implementation Details"), one frame per step.  Measured on
+    # room0-2 at 300 s (experiments/results/closed_loop_1hz_s8.md): 1.29-1.34 s of compute per step
+    # against 2.15-3.24 s with 3, PSNR 28.08 / 28.49 / 26.40 against 28.33 / 28.47 / 26.04.
+    segments_per_step: int = 1
     lambda_xi: float = 1.0
     ground_band: float = 0.1
     uncertainty: str = "l2"
@@ -127,6 +132,7 @@ class Explorer:
         self.last_index = None
         self._survey = None
         self.survey_done_at = None  # gt: simulated time when the last survey point was reached
+        self._gt_grid = None  # gt: the true free floor (_survey_grid)
         self._frontier = None
         self._frontier_done: list = []  # frontier targets reached (no longer goals)
         if cfg.policy in ("frontier", "fisherrf"):
@@ -363,19 +369,59 @@ class Explorer:
 
     # ------------------------------------------------------------ baselines
     def _survey_goal(self):
+        """GT: a uniform survey of the free space, planned on the ground truth (the paper's GT
+        knows the scene): lawnmower points 1.25 m apart where the robot fits, those reachable
+        from the start over the true free floor (:meth:`_survey_grid`), visited nearest first by
+        travel distance; the primitives follow the grid path to the current point (its furthest
+        point within ``frontier_horizon``), so a point behind a wall is reached through the door."""
+        grid = self._survey_grid()
+        dist = grid.distances(self.state[:2])
         if self._survey is None:
             lo, hi = self.scene.bounds
             xs = np.arange(lo[0] + 0.75, hi[0], 1.25)
             ys = np.arange(lo[1] + 0.75, hi[1], 1.25)
             pts = [(x, y) for i, x in enumerate(xs) for y in (ys if i % 2 == 0 else ys[::-1])]
             pts = np.asarray(pts)
-            self._survey = list(pts[self.scene.is_free(pts, self.cfg.robot_radius + 0.1)])
+            pts = pts[self.scene.is_free(pts, self.cfg.robot_radius + 0.1)]
+            ij = grid.cell(pts)
+            self._survey = list(pts[np.isfinite(dist[ij[:, 0], ij[:, 1]])])
+            self._nearest_survey_first(grid, dist)
         while self._survey and (np.linalg.norm(np.asarray(self._survey[0]) - self.state[:2]) < 0.5 or self.stuck >= 3):
             self._survey.pop(0)  # reached, or unreachable after three failed plans
             self.stuck = 0
+            self._nearest_survey_first(grid, dist)
             if not self._survey and self.survey_done_at is None:
                 self.survey_done_at = self.sim_time  # the GT survey's duration (issue 6's budget unit)
-        return np.asarray(self._survey[0]) if self._survey else None
+        if not self._survey:
+            return None
+        return self._along(grid.path(dist, self._survey[0]), self._survey[0])
+
+    def _nearest_survey_first(self, grid, dist):
+        """Moves the survey point nearest by travel distance to the front (the next target)."""
+        if len(self._survey) > 1:
+            ij = grid.cell(np.asarray(self._survey))
+            k = int(np.argmin(dist[ij[:, 0], ij[:, 1]]))
+            self._survey.insert(0, self._survey.pop(k))
+
+    def _survey_grid(self):
+        """The true free floor on a 5 cm grid (cells where the robot's disc plus 5 cm fits), for GT."""
+        if self._gt_grid is None:
+            from rtguide_jax.baselines import FrontierMap
+
+            fm = FrontierMap(self.scene.bounds, resolution=0.05, robot_radius=0.0)
+            centres = fm.origin + (np.indices(fm.shape).reshape(2, -1).T + 0.5) * fm.res
+            free = self.scene.is_free(centres, self.cfg.robot_radius + 0.05).reshape(fm.shape)
+            fm.grid[...] = np.where(free, FREE, OCCUPIED)
+            self._gt_grid = fm
+        return self._gt_grid
+
+    def _along(self, path, target):
+        """The goal the primitives aim at on a grid path: its furthest point within
+        ``frontier_horizon`` of arc length (the target itself when the path is empty)."""
+        if len(path) == 0:
+            return np.asarray(target)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        return path[int(np.flatnonzero(arc <= self.cfg.frontier_horizon).max())]
 
     def _new_frontier_map(self):
         from rtguide_jax.baselines import FrontierMap
@@ -396,11 +442,7 @@ class Explorer:
 
         def follow(target):
             # The primitives follow the grid path: their goal is its furthest point within R_H.
-            path = fm.path(dist, target)
-            if len(path) == 0:
-                return np.asarray(target)
-            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-            return path[int(np.flatnonzero(arc <= self.cfg.frontier_horizon).max())]
+            return self._along(fm.path(dist, target), target)
 
         if self.cfg.policy == "frontier":
             # Nearest-first by travel distance on the grid (classic frontier exploration).

@@ -294,7 +294,8 @@ def test_gt_survey_records_when_its_path_is_done(tmp_path):
     far = np.asarray(ex._survey[-1])
     ex._survey = [ex.state[:2] + 0.1, far]  # the first point is reached, the second not yet
     ex.sim_time = 12.5
-    assert np.allclose(ex._survey_goal(), far) and ex.survey_done_at is None
+    ex._survey_goal()
+    assert np.allclose(ex._survey[0], far) and ex.survey_done_at is None
     ex.state[:2] = far
     ex.sim_time = 30.0
     assert ex._survey_goal() is None and ex.survey_done_at == 30.0
@@ -304,6 +305,43 @@ def test_gt_survey_records_when_its_path_is_done(tmp_path):
     again = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
     again.load_state_dict(arrays, meta)
     assert again.survey_done_at == 30.0
+
+
+def test_gt_survey_is_planned_on_the_true_free_floor():
+    """GT's survey points are the lawnmower points the robot fits at that are connected to the
+    start over the true free floor (a flood fill as reference), visited nearest first by travel
+    distance, and the goal handed to the primitives lies on the free floor within the horizon,
+    through the doors of the apartment (some points are behind walls)."""
+    from scipy import ndimage
+
+    from rtguide_jax.baselines import FREE
+
+    scene = sim.make_scene("apartment0")
+    ex = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
+    goal = ex._survey_goal()
+    grid = ex._survey_grid()
+    centres = grid.origin + (np.indices(grid.shape).reshape(2, -1).T + 0.5) * grid.res
+    free = scene.is_free(centres, SMALL.robot_radius + 0.05).reshape(grid.shape)
+    assert np.array_equal(grid.grid == FREE, free)
+    labels, _ = ndimage.label(free, structure=np.ones((3, 3)))
+    home = labels[tuple(grid.cell(ex.state[:2]))]
+    lo, hi = scene.bounds
+    xs, ys = np.arange(lo[0] + 0.75, hi[0], 1.25), np.arange(lo[1] + 0.75, hi[1], 1.25)
+    lawn = np.array([(x, y) for x in xs for y in ys])
+    lawn = lawn[scene.is_free(lawn, SMALL.robot_radius + 0.1)]
+    ij = grid.cell(lawn)
+    want = {tuple(np.round(p, 6)) for p in lawn[labels[ij[:, 0], ij[:, 1]] == home]}
+    survey = np.asarray(ex._survey)
+    assert {tuple(np.round(p, 6)) for p in survey} == want and len(want) > 10
+    dist = grid.distances(ex.state[:2])
+    sij = grid.cell(survey)
+    assert dist[tuple(sij[0])] == dist[sij[:, 0], sij[:, 1]].min()
+    assert free[tuple(grid.cell(goal))]
+    assert np.linalg.norm(goal - ex.state[:2]) <= SMALL.frontier_horizon + grid.res
+    # Some survey point is behind a wall: the straight segment to it leaves the free floor.
+    f = np.linspace(0, 1, 200)[:, None]
+    blocked = [not free[tuple(grid.cell(ex.state[:2] + f * (p - ex.state[:2])).T)].all() for p in survey]
+    assert any(blocked)
 
 
 def test_grid_links_reach_viewpoints_behind_a_doorway():
