@@ -50,6 +50,9 @@ METHODS = {
     # segment, planning and mapping both at 1 Hz as the paper's robot; 3 was the default before.
     "rtguide_per_step_1hz": dict(policy="rtguide", uncertainty_rule="per_step", segments_per_step=1),
     "rtguide_per_step_3seg": dict(policy="rtguide", uncertainty_rule="per_step", segments_per_step=3),
+    # MapperConfig.per_view_pairs: each window view's own pair buffer (no shared, only-growing one).
+    "rtguide_per_step_pv": dict(policy="rtguide", uncertainty_rule="per_step", mapper_options=(("per_view_pairs", True),)),
+    "rtguide_per_step_cull": dict(policy="rtguide", uncertainty_rule="per_step", mapper_options=(("cull", True),)),
 }
 
 
@@ -96,6 +99,9 @@ def main():
                        map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
                                              max(1, np.sum([h["frames"] for h in ex.history]))),
                        frames_per_step=float(np.mean([h["frames"] for h in ex.history])),
+                       # the iterations' pair buffer: median and largest over the steps
+                       pairs_median=float(np.median([h.get("max_pairs", 0) for h in ex.history])),
+                       pairs_max=int(np.max([h.get("max_pairs", 0) for h in ex.history])),
                        # wall time of the whole loop per simulated second (1 or less: real time)
                        compute_per_sim_s=float(np.sum([h["wall_s"] for h in ex.history]) / max(ex.sim_time, 1e-9)),
                        survey_done_at_s=ex.survey_done_at, contacts=ex.contacts)

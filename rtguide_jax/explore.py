@@ -41,6 +41,8 @@ class ExploreConfig:
     robot_radius: float = 0.2  # footprint radius for the ground-truth collision check
     iterations: int = 10
     densify_stride: int = 2
+    # Further MapperConfig fields, as (name, value) pairs, e.g. (("per_view_pairs", True),).
+    mapper_options: tuple = ()
     region_size: float = 2.5
     viewpoints_per_region: int = 8
     top_regions: int = 4
@@ -105,12 +107,17 @@ class Explorer:
         if cfg.uncertainty_rule not in ("displacement", "touched", "per_step"):
             raise ValueError(f"unknown uncertainty rule {cfg.uncertainty_rule!r}; "
                              "use displacement, touched or per_step")
+        fields = {f.name for f in dataclasses.fields(mapping.MapperConfig)}
+        unknown = [k for k, _ in cfg.mapper_options if k not in fields]
+        if unknown:
+            raise ValueError(f"unknown mapper option(s) {unknown}; MapperConfig has {sorted(fields)}")
         self.scene = scene
         self.cfg = cfg
         self.seed = seed
         self.intr = Intrinsics.from_fov(cfg.width, cfg.height, cfg.hfov)
         self.mapper = mapping.OnlineMapper(
-            self.intr, mapping.MapperConfig(iterations=cfg.iterations, densify_stride=cfg.densify_stride), seed=seed)
+            self.intr, mapping.MapperConfig(iterations=cfg.iterations, densify_stride=cfg.densify_stride,
+                                            **dict(cfg.mapper_options)), seed=seed)
         self.uncertainty = info.init_uncertainty(self.mapper.gaussians.capacity)
         self.graph = graph.GuidanceGraph(spacing=0.5)
         self.rng = np.random.default_rng(seed)
@@ -540,6 +547,7 @@ class Explorer:
         self.step_count += 1
         row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
                "plan_s": plan_s, "map_s": self._map_s, "frames": self._frames,
+               "max_pairs": self.mapper.last_pairs,
                "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "segments": executed,
                "status": None if res is None else res.status, "collisions": self.collisions}
         self.history.append(row)

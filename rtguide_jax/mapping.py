@@ -295,6 +295,7 @@ class OnlineMapper:
         self.rng = np.random.default_rng(seed)
         self.frames_seen = 0
         self.max_pairs = 0  # candidate-pair buffer of the renderer; grown by render() and each round
+        self.last_pairs = 0  # the largest pair buffer of the last round's iterations
 
     # ------------------------------------------------------------------
     def add_frame(self, rgb, depth, pose: Pose) -> MapUpdate:
@@ -306,6 +307,7 @@ class OnlineMapper:
         losses = []
         slots = [self._view_slots(f.pose) for f in window]
         budgets = self._pair_budgets(window)
+        self.last_pairs = max(budgets)
         if self.cfg.reset_optimizer:
             self.opt_state = self.optimizer.init(self.gaussians)
         unexamined = []

@@ -282,6 +282,10 @@ def test_unknown_policy_or_uncertainty_rule_fails_clearly():
         explore.Explorer(scene, dataclasses.replace(SMALL, policy="greedy"))
     with pytest.raises(ValueError, match="uncertainty rule"):
         explore.Explorer(scene, dataclasses.replace(SMALL, uncertainty_rule="gradient"))
+    with pytest.raises(ValueError, match="mapper option"):
+        explore.Explorer(scene, dataclasses.replace(SMALL, mapper_options=(("lr_mean", 1e-3),)))
+    ex = explore.Explorer(scene, dataclasses.replace(SMALL, mapper_options=(("per_view_pairs", True),)))
+    assert ex.mapper.cfg.per_view_pairs and ex.mapper.cfg.iterations == SMALL.iterations
 
 
 def test_gt_survey_records_when_its_path_is_done(tmp_path):
