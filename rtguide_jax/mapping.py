@@ -90,7 +90,10 @@ class MapperConfig:
     # True: each window view gets its own buffer (the next power of two above pair_headroom x its
     # count; more compiled train steps, smaller sorts for the sparse views).  Measured within the
     # noise of the shared buffer: 1.83 vs 1.93 s/frame on apartment0 survey frames 40-60 back to
-    # back (profile_mapper_per_view / _window.json), so it stays off.
+    # back (profile_mapper_per_view / _window.json), so it stays off.  In closed loop on apartment0
+    # (300 s, session 8, closed_loop_pv_s8.md) it was slower, 2.00 against 1.63 s per frame (more
+    # compiled sizes), and the largest window buffer stayed at 2^18 pairs all run long: the shared
+    # buffer's growth is not what makes the apartment's frames dearer than the rooms' (1.1 s).
     per_view_pairs: bool = False
 
 
