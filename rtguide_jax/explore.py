@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rtguide_jax import info, mapping, metrics, sim
-from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN
+from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN, FrontierMap
 from rtguide_jax.plan import collision, graph, primitives, regions, search
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
@@ -327,8 +327,7 @@ class Explorer:
             best, path, on_grid = self._grid_links(vps, om, best, path, scores)
             if on_grid:  # a grid path may wind back near the robot behind a wall: cut it by arc length
                 pts = np.asarray(path, np.float64)
-                arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-                along = pts[arc <= self.cfg.planner.horizon]
+                along = pts[_arc_length(pts) <= self.cfg.planner.horizon]
         if best < 0:
             return None, []
         goal = search.goal_on_path(np.asarray(along), self.state[:2], self.cfg.planner.horizon)
@@ -413,8 +412,6 @@ class Explorer:
     def _survey_grid(self):
         """The true free floor on a 5 cm grid (cells where the robot's disc plus 5 cm fits), for GT."""
         if self._gt_grid is None:
-            from rtguide_jax.baselines import FrontierMap
-
             fm = FrontierMap(self.scene.bounds, resolution=0.05, robot_radius=0.0)
             centres = fm.origin + (np.indices(fm.shape).reshape(2, -1).T + 0.5) * fm.res
             free = self.scene.is_free(centres, self.cfg.robot_radius + 0.05).reshape(fm.shape)
@@ -427,12 +424,9 @@ class Explorer:
         ``frontier_horizon`` of arc length (the target itself when the path is empty)."""
         if len(path) == 0:
             return np.asarray(target)
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-        return path[int(np.flatnonzero(arc <= self.cfg.frontier_horizon).max())]
+        return path[int(np.flatnonzero(_arc_length(path) <= self.cfg.frontier_horizon).max())]
 
     def _new_frontier_map(self):
-        from rtguide_jax.baselines import FrontierMap
-
         return FrontierMap(self.scene.bounds, resolution=0.05, max_range=5.0, robot_radius=self.cfg.planner.robot_radius)
 
     def _frontier_goal(self, idx):
@@ -670,6 +664,11 @@ class Explorer:
             from rtguide_jax.types import Gaussians
 
             self._h_train = Gaussians(**{f: jnp.asarray(arrays["h_train_" + f]) for f in info._FIELDS + ("active",)})
+
+
+def _arc_length(path) -> np.ndarray:
+    """(K,) arc length along a (K, 2) polyline from its first point."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
 
 
 def _disk(r: int) -> np.ndarray:
