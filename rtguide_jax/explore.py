@@ -122,7 +122,7 @@ class Explorer:
         self.graph = graph.GuidanceGraph(spacing=0.5)
         self.rng = np.random.default_rng(seed)
         if start is None:
-            xy = scene.sample_free(1, np.random.default_rng(seed), cfg.robot_radius + 0.3)[0]
+            xy = scene.sample_free(1, np.random.default_rng(seed), cfg.robot_radius, clearance=0.3)[0]
             start = (float(xy[0]), float(xy[1]), float(np.random.default_rng(seed + 7).uniform(-math.pi, math.pi)))
         self.state = np.asarray(start, np.float64)
         self.sim_time = 0.0

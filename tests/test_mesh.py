@@ -94,3 +94,31 @@ def test_every_point_of_the_apartment_floor_is_floor():
     pts = t[:, 0] + a * (t[:, 1] - t[:, 0]) + b * (t[:, 2] - t[:, 0])
     assert scene.on_floor(pts[:, :2]).all()
     assert scene.on_floor(np.array([[0.5, 6.02], [0.54, 7.65], [0.52, 6.46]])).all()  # former holes
+
+
+def test_mesh_sampling_stays_on_the_walkable_floor(tmp_path):
+    """A mesh of a room cut in two by a full wall (as the assetcoop apartment's closed western
+    rooms): test views and starts come from the larger piece only."""
+    geo = sim.make_box_room(size=(4.0, 3.0), height=2.5)
+    lo = np.vstack([geo.box_lo, [[-0.05, -0.05, -0.1], [-0.05, -0.05, 2.5]], [[2.5, -0.05, 0.0]]])
+    hi = np.vstack([geo.box_hi, [[4.05, 3.05, 0.0], [4.05, 3.05, 2.6]], [[2.6, 3.05, 2.5]]])
+    path = str(tmp_path / "split_room.egg")
+    mesh.write_egg(path, lo, hi)
+    m = mesh.MeshScene(path)
+    small = np.array([[3.3, 1.5], [3.1, 0.6]])
+    assert m.is_free(small, 0.25).all() and not m.reachable(small, 0.25).any()
+    assert m.reachable(np.array([[1.2, 1.5]]), 0.25).all()
+    xy = np.asarray(m.test_poses(40, seed=0).t)[:, :2]
+    assert np.all(xy[:, 0] < 2.25) and m.is_free(xy, 0.25).all()
+
+
+def test_apartment_views_and_start_are_in_the_reachable_wing():
+    """The assetcoop apartment's two western rooms (x < -4.5 m) are free floor that no doorway
+    joins to the rest: no test view and no start lies there."""
+    pytest.importorskip("assetcoop")
+    scene = sim.make_scene("apartment")
+    xy = np.asarray(scene.test_poses(100, seed=10_000).t)[:, :2]
+    assert np.all(xy[:, 0] > -4.5)
+    west = scene.sample_free(5, np.random.default_rng(2), 0.2, clearance=0.3)
+    assert np.all(west[:, 0] > -4.5)
+    assert scene.is_free(np.array([[-8.0, 4.0]]), 0.25).all() and not scene.reachable(np.array([[-8.0, 4.0]]), 0.25).any()

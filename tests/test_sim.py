@@ -123,3 +123,30 @@ def test_without_the_doorway_rule_a_room_is_sealed_off():
     room's only door cuts the free space into three pieces (what the rule prevents)."""
     geo = sim.procedural.make_apartment(**sim.SCENES["apartment0"], door_clearance=(-10.0, -10.0))
     assert _free_pieces(sim.ProceduralScene(geo)) == 3
+
+
+def _split_room():
+    """A 4 x 3 m box room cut by a full-height wall at x = 2.5-2.6: two pieces of free floor,
+    2.5 m and 1.4 m wide, that no path joins."""
+    geo = sim.make_box_room(size=(4.0, 3.0))
+    return sim.Geometry(**{**geo.__dict__, "box_lo": np.vstack([geo.box_lo, [[2.5, -0.05, 0.0]]]),
+                           "box_hi": np.vstack([geo.box_hi, [[2.6, 3.05, 2.5]]]),
+                           "box_color": np.vstack([geo.box_color, [[0.5, 0.5, 0.5]]])})
+
+
+def test_sampling_stays_on_the_walkable_floor():
+    """Starts and test views come from the largest connected piece of free floor only: the
+    other piece is free (is_free) but not reachable, so nothing samples it."""
+    scene = sim.ProceduralScene(_split_room())
+    assert _free_pieces(scene) == 2  # the reference flood fill sees the two pieces
+    big, small = np.array([[1.2, 1.5], [0.6, 0.5]]), np.array([[3.3, 1.5], [3.1, 0.6]])
+    assert scene.is_free(small, 0.25).all() and not scene.reachable(small, 0.25).any()
+    assert scene.reachable(big, 0.25).all()
+    assert not scene.reachable(np.array([[2.55, 1.5], [9.0, 1.0]]), 0.25).any()  # in the wall, outside
+    xy = scene.sample_free(300, np.random.default_rng(0), 0.25)
+    assert xy.shape == (300, 2) and np.all(xy[:, 0] < 2.5 - 0.25) and scene.is_free(xy, 0.25).all()
+    # Both sides were drawn before the filter: the small piece gets a third of free draws.
+    assert xy[:, 0].max() > 2.0 and xy[:, 0].min() < 0.5
+    assert np.all(np.asarray(scene.test_poses(50, seed=3).t)[:, 0] < 2.25)
+    roomy = scene.sample_free(100, np.random.default_rng(1), 0.2, clearance=0.3)
+    assert scene.is_free(roomy, 0.5).all() and np.all(roomy[:, 0] < 2.5)

@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from rtguide_jax.sim._floor import on_walkable
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _BASE = None
@@ -261,12 +262,20 @@ class MeshScene:
         d, _ = self._tree.query(xy)
         return inside & (d > robot_radius)
 
-    def sample_free(self, n: int, rng, robot_radius: float = 0.25):
+    def reachable(self, xy, robot_radius: float):
+        """(M, 2) -> (M,) bool: free and on the walkable floor, the largest connected piece of
+        free floor (``sim._floor``).  The assetcoop apartment's two western rooms have no
+        doorway from it: free, but no robot gets there."""
+        return on_walkable(self, xy, robot_radius)
+
+    def sample_free(self, n: int, rng, robot_radius: float = 0.25, *, clearance: float = 0.0):
+        """(n, 2) positions drawn uniformly over the floor a robot of ``robot_radius`` reaches
+        (:meth:`reachable`), each with ``clearance`` more room around it than the robot needs."""
         lo, hi = self._bounds
         out, total = [], 0
         for _ in range(1000):
             xy = rng.uniform(lo[:2], hi[:2], (8 * n + 32, 2))
-            xy = xy[self.is_free(xy, robot_radius)]
+            xy = xy[self.reachable(xy, robot_radius) & self.is_free(xy, robot_radius + clearance)]
             out.append(xy)
             total += len(xy)
             if total >= n:

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rtguide_jax.sim._floor import on_walkable
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _INF = 1e9
@@ -182,12 +183,19 @@ class ProceduralScene:
             cyl_hit = np.zeros(len(xy), bool)
         return inside & ~box_hit & ~cyl_hit
 
-    def sample_free(self, n: int, rng, robot_radius: float = 0.25):
+    def reachable(self, xy, robot_radius: float):
+        """(M, 2) -> (M,) bool: free and on the walkable floor (the largest connected piece of
+        free floor, ``sim._floor``); a pocket that furniture walls off is free but not reachable."""
+        return on_walkable(self, xy, robot_radius)
+
+    def sample_free(self, n: int, rng, robot_radius: float = 0.25, *, clearance: float = 0.0):
+        """(n, 2) positions drawn uniformly over the floor a robot of ``robot_radius`` reaches
+        (:meth:`reachable`), each with ``clearance`` more room around it than the robot needs."""
         g = self.geometry
         out = []
         while sum(len(o) for o in out) < n:
             xy = rng.uniform(g.interior_lo, g.interior_hi, (4 * n + 16, 2))
-            out.append(xy[self.is_free(xy, robot_radius)])
+            out.append(xy[self.reachable(xy, robot_radius) & self.is_free(xy, robot_radius + clearance)])
         return np.concatenate(out)[:n]
 
     def test_poses(self, n: int, seed: int = 0, robot_radius: float = 0.25):
