@@ -38,7 +38,7 @@ def survey_poses(scene, spacing: float, yaws: int, robot_radius: float = 0.25):
         for y in col:
             pts.append((x, y))
     pts = np.array(pts)
-    pts = pts[scene.is_free(pts, robot_radius)]
+    pts = pts[scene.reachable(pts, robot_radius)]  # the walkable floor: a robot's survey goes nowhere else
     poses = []
     for k, (x, y) in enumerate(pts):
         for j in range(yaws):

@@ -77,7 +77,10 @@ class MapperConfig:
     # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
     # for what moves during the round) touches the view, gathered into a power-of-two buffer:
     # the same image and gradients (the others contribute nothing), less sorting and projecting,
-    # but one more compiled train step per buffer size.  Off until its speed is measured alone.
+    # but one more compiled train step per buffer size.  Off: in closed loop on apartment0 (300 s,
+    # session 9, closed_loop_cull_s9.md) mapping took 1.75 s per frame with it against 1.63 s
+    # without (session 8): the gather / scatter and the extra compiles eat what the smaller
+    # projection and depth sort save (the pair sort, sized by max_pairs, stays as large).
     cull: bool = False
     cull_margin: float = 8.0
     # SplaTAM re-initialises Adam before every frame's mapping; False keeps the moments across
