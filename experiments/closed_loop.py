@@ -23,7 +23,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from rtguide_jax import explore, report, sim
+from rtguide_jax import explore, info, report, sim
 
 COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
            ("coverage", "coverage"), ("collisions", "collisions"),
@@ -53,6 +53,9 @@ METHODS = {
     # MapperConfig.per_view_pairs: each window view's own pair buffer (no shared, only-growing one).
     "rtguide_per_step_pv": dict(policy="rtguide", uncertainty_rule="per_step", mapper_options=(("per_view_pairs", True),)),
     "rtguide_per_step_cull": dict(policy="rtguide", uncertainty_rule="per_step", mapper_options=(("cull", True),)),
+    # ExploreConfig.occlusion: the occlusion-aware v(x, g) (a z-buffer of the centres) in the
+    # region utilities, as in view_selection.py's rtguide_per_step_occluded.
+    "rtguide_per_step_occ": dict(policy="rtguide", uncertainty_rule="per_step", occlusion=info.Occlusion()),
 }
 
 
