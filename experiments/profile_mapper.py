@@ -113,17 +113,83 @@ def main():
         print(f"max_pairs 2^{lg}: value_and_grad on 8 views {total:.3f} s", flush=True)
     parts = iteration_parts(m, intr, frames[-1])
     print("one iteration by part (ms, median over the window):", json.dumps(parts), flush=True)
+    walk = walk_profile(m, intr, frames[-8:])
+    print("where the compositing walk goes (means over the last 8 views):", json.dumps(walk), flush=True)
     out = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
                        "backend": jax.default_backend()},
            "settings": {k: v for k, v in vars(args).items() if k != "out"},
            "code": os.path.dirname(rg.__file__),
            "gaussians": int(np.asarray(m.gaussians.num_active())), "mapper_max_pairs": int(m.max_pairs),
            "per_frame_median_s": per_frame, "value_and_grad_8_views_s_by_max_pairs": by_pairs,
-           "iteration_parts_ms": parts}
+           "iteration_parts_ms": parts, "walk": walk}
     print(json.dumps(out["per_frame_median_s"]), "mapper max_pairs", m.max_pairs)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, f"profile_mapper{args.tag}.json"), "w") as f:
         json.dump(out, f, indent=2)
+
+
+def walk_profile(m, intr, frames, chunk: int = 8, groups: int = 16):
+    """Where the compositing loop's work goes, replayed on the host for the views ``frames``.
+
+    Per tile the composite walks its depth-sorted list in chunks until every pixel of the tile's
+    group is saturated (T < 1e-4) or the group's longest list ends.  Reported (means over views):
+    pixels saturated by the end of their list, the tile list length, chunks walked per group
+    (``_grouped_loop``'s 16 groups of tiles sorted by list length) against the chunks the
+    longest list alone would need, and the share of walked (pixel, Gaussian) pairs that come
+    after the pixel's transmittance fell below 0.01 (contributions that change it by < 1%) or
+    that a saturated pixel skips.
+    """
+    from rtguide_jax.render._binning import bin_gaussians
+    from rtguide_jax.render._composite import tile_pixels
+    from rtguide_jax.render._project import ALPHA_MAX, ALPHA_MIN, T_MIN, project
+
+    cfg = m.cfg
+    out = {"saturated_pixels": [], "list_length_mean": [], "list_length_max": [], "chunks_walked_per_group": [],
+           "chunks_of_longest_list": [], "walked_after_T_below_0.01": [], "walked_after_saturation": []}
+    pix = np.asarray(tile_pixels(intr.width, intr.height, cfg.tile_size))  # (T, P, 2)
+    for rgb, depth, pose in frames:
+        proj = project(m.gaussians, intr, pose)
+        tl = bin_gaussians(proj, intr.width, intr.height, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
+                           max_pairs=max(m.max_pairs, 1 << 16))
+        ids, counts = np.asarray(tl.ids), np.minimum(np.asarray(tl.counts), cfg.tile_capacity)
+        m2, r2, al = np.asarray(proj.means2d), np.asarray(proj.radii2d), np.asarray(proj.alphas)
+        n = len(al)
+        sat, steps_needed, dim_share, sat_share = [], [], [], []
+        for t in range(ids.shape[0]):
+            k = int(counts[t])
+            if k == 0:
+                sat.append(np.zeros(pix.shape[1], bool))
+                steps_needed.append(0)
+                continue
+            g = ids[t, :k]
+            g = g[g < n]
+            d = pix[t][:, None, :] - m2[g][None]  # (P, k, 2)
+            q = 0.5 * np.sum((d / r2[g][None]) ** 2, -1)
+            raw = al[g][None] * np.exp(-q)
+            a = np.where(raw >= ALPHA_MIN, np.minimum(raw, ALPHA_MAX), 0.0)
+            T = np.cumprod(1.0 - a, axis=1)  # after each contribution
+            done = T < T_MIN
+            first = np.where(done.any(1), done.argmax(1), k)  # position where the pixel stops
+            sat.append(done.any(1))
+            # The tile walks until its last pixel stops (a group until its last tile does).
+            walked = int(first.max()) + 1 if done.all() else k
+            steps_needed.append(-(-walked // chunk))
+            dim = np.sum(T[:, :walked] < 0.01, 1)
+            dim_share.append((dim.sum(), walked * len(first)))
+            sat_share.append((np.sum(np.maximum(walked - first - 1, 0)), walked * len(first)))
+        steps_needed = np.asarray(steps_needed)
+        order = np.argsort(-steps_needed)
+        size = -(-len(order) // groups)
+        per_group = [steps_needed[order[i:i + size]].max() for i in range(0, len(order), size)]
+        out["saturated_pixels"].append(float(np.mean(np.concatenate(sat))))
+        out["list_length_mean"].append(float(counts.mean()))
+        out["list_length_max"].append(float(counts.max()))
+        out["chunks_walked_per_group"].append(float(np.mean(per_group)))
+        out["chunks_of_longest_list"].append(float(-(-counts.max() // chunk)))
+        tot = sum(b for _, b in dim_share)
+        out["walked_after_T_below_0.01"].append(float(sum(a for a, _ in dim_share) / max(tot, 1)))
+        out["walked_after_saturation"].append(float(sum(a for a, _ in sat_share) / max(tot, 1)))
+    return {k: round(float(np.mean(v)), 4) for k, v in out.items()}
 
 
 def iteration_parts(m, intr, last):
