@@ -34,7 +34,7 @@ KEYS = (("psnr", "PSNR [dB]", "%.2f"), ("ssim", "SSIM", "%.3f"), ("lpips", "LPIP
 
 def load(paths):
     """Rows of every input, each tagged with its seed; the settings must agree except the seed."""
-    rows, settings = [], None
+    rows, settings = {}, None  # (scene, method, seed) -> row
     for p in paths:
         with open(p) as f:
             d = json.load(f)
@@ -45,13 +45,11 @@ def load(paths):
             raise SystemExit(f"{p}: settings {s} differ from the first input's {settings}")
         for r in d["rows"]:
             r = {**r, "seed": d["settings"]["seed"], "source": os.path.basename(p)}
-            twin = next((q for q in rows if (q["scene"], q["method"], q["seed"]) == (r["scene"], r["method"], r["seed"])), None)
-            if twin is None:
-                rows.append(r)
-            elif abs(twin["psnr"] - r["psnr"]) > 1e-6:  # a rerun must reproduce, else which one counts?
+            twin = rows.setdefault((r["scene"], r["method"], r["seed"]), r)
+            if abs(twin["psnr"] - r["psnr"]) > 1e-6:  # a rerun must reproduce, else which one counts?
                 raise SystemExit(f"{r['scene']} {r['method']} seed {r['seed']}: {twin['source']} and {r['source']} "
                                  f"disagree ({twin['psnr']:.4f} vs {r['psnr']:.4f} dB)")
-    return rows, settings
+    return list(rows.values()), settings
 
 
 def mean_se(x):

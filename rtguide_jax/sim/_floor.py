@@ -36,12 +36,24 @@ def walkable_grid(scene, robot_radius: float, resolution: float = RESOLUTION):
     return cache[key]
 
 
-def on_walkable(scene, xy, robot_radius: float) -> np.ndarray:
-    """(M, 2) floor positions -> (M,) bool: free for the robot and in the walkable piece."""
+def in_walkable_piece(scene, xy, robot_radius: float) -> np.ndarray:
+    """(M, 2) floor positions -> (M,) bool: in a cell of the walkable piece (no free-space test)."""
     xy = np.atleast_2d(np.asarray(xy, np.float64))
     origin, res, main = walkable_grid(scene, robot_radius)
     idx = np.floor((xy - origin) / res).astype(np.int64)
     ok = np.all((idx >= 0) & (idx < np.array(main.shape)), axis=1)
     out = np.zeros(len(xy), bool)
     out[ok] = main[idx[ok, 0], idx[ok, 1]]
-    return out & np.asarray(scene.is_free(xy, robot_radius), bool)
+    return out
+
+
+def on_walkable(scene, xy, robot_radius: float) -> np.ndarray:
+    """(M, 2) floor positions -> (M,) bool: free for the robot and in the walkable piece."""
+    return in_walkable_piece(scene, xy, robot_radius) & np.asarray(scene.is_free(xy, robot_radius), bool)
+
+
+def sample_mask(scene, xy, robot_radius: float, clearance: float) -> np.ndarray:
+    """(M,) bool for ``Scene.sample_free``: in the walkable piece of a robot of ``robot_radius``
+    and free for a disc ``clearance`` wider.  One free-space test: a disc free at the wider
+    radius is free at the robot's (``is_free`` only grows stricter with the radius)."""
+    return in_walkable_piece(scene, xy, robot_radius) & np.asarray(scene.is_free(xy, robot_radius + clearance), bool)

@@ -18,7 +18,7 @@ import os
 
 import numpy as np
 
-from rtguide_jax.sim._floor import on_walkable
+from rtguide_jax.sim._floor import on_walkable, sample_mask
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _BASE = None
@@ -275,7 +275,7 @@ class MeshScene:
         out, total = [], 0
         for _ in range(1000):
             xy = rng.uniform(lo[:2], hi[:2], (8 * n + 32, 2))
-            xy = xy[self.reachable(xy, robot_radius) & self.is_free(xy, robot_radius + clearance)]
+            xy = xy[sample_mask(self, xy, robot_radius, clearance)]
             out.append(xy)
             total += len(xy)
             if total >= n:

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rtguide_jax.sim._floor import on_walkable
+from rtguide_jax.sim._floor import on_walkable, sample_mask
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _INF = 1e9
@@ -195,7 +195,7 @@ class ProceduralScene:
         out = []
         while sum(len(o) for o in out) < n:
             xy = rng.uniform(g.interior_lo, g.interior_hi, (4 * n + 16, 2))
-            out.append(xy[self.reachable(xy, robot_radius) & self.is_free(xy, robot_radius + clearance)])
+            out.append(xy[sample_mask(self, xy, robot_radius, clearance)])
         return np.concatenate(out)[:n]
 
     def test_poses(self, n: int, seed: int = 0, robot_radius: float = 0.25):
