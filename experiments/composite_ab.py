@@ -11,7 +11,8 @@ older ``_composite.py``, e.g.
 Implementations run interleaved (view by view, repetition by repetition) so that the machine's
 drift hits them alike; reported are the per-view medians (summed over the views), the minima
 and the process CPU time.  ``--chunks 16 32`` times each implementation at several chunk
-lengths (Gaussians composited per loop step).  The gradients of every implementation are
+lengths (Gaussians composited per loop step), ``--t-stops 0 0.01`` at several early-stop
+transmittances (the renderer's ``t_stop``).  The gradients of every implementation are
 checked against the first.
 Writes experiments/results/composite_ab[_TAG].json.
 """
@@ -56,13 +57,16 @@ def main():
     ap.add_argument("--frames", type=int, default=50)
     ap.add_argument("--reps", type=int, default=11)
     ap.add_argument("--chunks", nargs="+", type=int, default=[16], help="chunk lengths to time each implementation at")
+    ap.add_argument("--t-stops", nargs="+", type=float, default=[0.0],
+                    help="early-stop transmittances (render t_stop) to time each implementation at")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     files = ["current"] + list(args.impls)
-    pairs = [(f, c) for f in files for c in args.chunks]
-    names = [f if len(args.chunks) == 1 else f"{f} chunk {c}" for f, c in pairs]
-    mods = [(load(f), c) for f, c in pairs]
+    pairs = [(f, c, t) for f in files for c in args.chunks for t in args.t_stops]
+    names = [f + ("" if len(args.chunks) == 1 else f" chunk {c}") + ("" if len(args.t_stops) == 1 else f" t_stop {t:g}")
+             for f, c, t in pairs]
+    mods = [(load(f), c, t) for f, c, t in pairs]
     intr = rg.Intrinsics.from_fov(160, 120, 90.0)
     scene = sim.make_scene(args.scene)
     m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=10, densify_stride=2))
@@ -80,10 +84,11 @@ def main():
         params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
         views.append((params, tl.ids, jnp.minimum(jnp.max(tl.counts), 1024), int(tl.pairs)))
     fns = []
-    for mod, chunk in mods:
-        def f(p, ids, longest, mod=mod, chunk=chunk):
+    for mod, chunk, t_stop in mods:
+        def f(p, ids, longest, mod=mod, chunk=chunk, t_stop=t_stop):
             n_steps = (longest + chunk - 1) // chunk
-            col, dep, sil = mod.composite(*p, ids, n_steps, chunk, pixels)
+            extra = (t_stop,) if t_stop > 0 else ()  # older implementations have no early stop
+            col, dep, sil = mod.composite(*p, ids, n_steps, chunk, pixels, *extra)
             return jnp.sum(col * jnp.arange(1.0, 4.0)) + jnp.sum(dep) + 0.5 * jnp.sum(sil)
         fns.append((jax.jit(f), jax.jit(jax.grad(f))))
     grad_rel_diff = {}

@@ -74,6 +74,10 @@ class MapperConfig:
     # 32: 1365; experiments/results/composite_ab_chunks2.json): less work past saturated pixels.
     chunk: int = 8
     tile_size: int = 8  # tile edge of the iterations' renders (the renderer's default)
+    # Early end of the iterations' renders (render's t_stop): a pixel stops once its
+    # transmittance is below this, leaving out contributions that weigh less than t_stop in
+    # total.  0: 3DGS's rule alone.  The renders that densify and evaluate keep 3DGS's rule.
+    t_stop: float = 0.0
     # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
     # for what moves during the round) touches the view, gathered into a power-of-two buffer:
     # the same image and gradients (the others contribute nothing), less sorting and projecting,
@@ -162,7 +166,7 @@ def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig
 
 def _loss_and_render(g, intr, frame, cfg, max_pairs):
     out = _render.render(g, intr, frame.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
-                         max_pairs=max_pairs, chunk=cfg.chunk)
+                         max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop)
     valid = frame.depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid

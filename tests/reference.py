@@ -12,11 +12,12 @@ def sigmoid(x):
     return 1.0 / (1.0 + np.exp(-x))
 
 
-def render_dense(means, colors, log_radii, logit_opacities, active, intr, R, t, near=0.01):
+def render_dense(means, colors, log_radii, logit_opacities, active, intr, R, t, near=0.01, t_stop=0.0):
     """Every Gaussian at every pixel, sequential front-to-back blend in float64.
 
     Follows DESIGN.md literally: project, sort by depth, a = min(0.99, alpha exp(-q)),
-    skip a < 1/255, stop before T would drop below 1e-4.
+    skip a < 1/255, stop before T would drop below 1e-4, and (``t_stop`` > 0) stop after
+    the contribution that brings T below ``t_stop``.
     """
     means = np.asarray(means, np.float64)
     colors = np.asarray(colors, np.float64)
@@ -57,6 +58,7 @@ def render_dense(means, colors, log_radii, logit_opacities, active, intr, R, t, 
         depth += w * d[k]
         sil += w
         T = np.where(use, test_T, T)
+        done |= T < t_stop
     return color, depth, sil
 
 

@@ -39,8 +39,9 @@ def random_rotation(rng):
     )
 
 
-def dense(g, intr, pose):
-    return render_dense(g.means, g.colors, g.log_radii, g.logit_opacities, g.active, intr, pose.R, pose.t)
+def dense(g, intr, pose, t_stop=0.0):
+    return render_dense(g.means, g.colors, g.log_radii, g.logit_opacities, g.active, intr, pose.R, pose.t,
+                        t_stop=t_stop)
 
 
 def assert_matches_dense(out, ref, atol=1e-5):
@@ -77,6 +78,23 @@ def test_rotated_camera_matches_dense(jit):
     del rng
 
 
+@pytest.mark.parametrize("t_stop", [1e-3, 1e-2, 0.1])
+def test_early_stop_matches_dense(t_stop):
+    """The early end of the mapper's training renders is the dense blend with that rule, and
+    what it leaves out of a pixel weighs less than t_stop."""
+    g = random_scene(7, 200)
+    intr = rg.Intrinsics.from_fov(32, 24, 80.0)
+    out = rg.render.render(g, intr, IDENTITY, t_stop=t_stop, tile_capacity=256, max_pairs=8192)
+    assert_matches_dense(out, dense(g, intr, IDENTITY, t_stop))
+    full = rg.render.render(g, intr, IDENTITY, tile_capacity=256, max_pairs=8192)
+    left_out = np.asarray(full.silhouette) - np.asarray(out.silhouette)
+    assert left_out.max() > 0.04 * t_stop  # the rule changed some pixels
+    assert left_out.min() > -1e-6 and left_out.max() < t_stop
+    assert np.abs(np.asarray(full.color) - np.asarray(out.color)).max() < t_stop
+    with pytest.raises(ValueError, match="t_stop"):
+        rg.render.render(g, intr, IDENTITY, t_stop=1.0)
+
+
 # ----------------------------------------------------------------- gradients
 
 def _weights(h, w, seed=0):
@@ -84,7 +102,8 @@ def _weights(h, w, seed=0):
     return rng.normal(size=(h, w, 3)), rng.normal(size=(h, w)), rng.normal(size=(h, w))
 
 
-def test_gradients_match_central_differences():
+@pytest.mark.parametrize("t_stop", [0.0, 0.05])
+def test_gradients_match_central_differences(t_stop):
     """Analytic (float32, custom VJP) against central differences of the float64 reference.
 
     A step of 1e-6 in float64 crosses the 1/255 and 1e-4 cut-offs at no pixel, so the
@@ -97,14 +116,15 @@ def test_gradients_match_central_differences():
     wc, wd, ws = _weights(24, 32)
 
     def loss(g):
-        o = rg.render.render(g, intr, IDENTITY)
+        o = rg.render.render(g, intr, IDENTITY, t_stop=t_stop)
         return jnp.sum(o.color * wc) + jnp.sum(o.depth * wd) + jnp.sum(o.silhouette * ws)
 
     grads = jax.grad(loss)(g)
     params = {k: np.asarray(getattr(g, k), np.float64) for k in ("means", "colors", "log_radii", "logit_opacities")}
 
     def loss_ref(p):
-        c, d, s = render_dense(p["means"], p["colors"], p["log_radii"], p["logit_opacities"], np.ones(n), intr, np.eye(3), np.zeros(3))
+        c, d, s = render_dense(p["means"], p["colors"], p["log_radii"], p["logit_opacities"], np.ones(n), intr, np.eye(3), np.zeros(3),
+                               t_stop=t_stop)
         return np.sum(c * wc) + np.sum(d * wd) + np.sum(s * ws)
 
     rng = np.random.default_rng(0)

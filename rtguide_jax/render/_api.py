@@ -57,9 +57,9 @@ def _check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
 
 
 @functools.partial(
-    jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near")
+    jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "t_stop")
 )
-def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
+def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop):
     proj = project(g, intr, pose, near=near)
     tiles = bin_gaussians(
         proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity, max_pairs=max_pairs
@@ -68,7 +68,8 @@ def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
     n_steps = (longest + chunk - 1) // chunk
     pixels = tile_pixels(intr.width, intr.height, tile_size)
     col, dep, sil = composite(
-        proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths, tiles.ids, n_steps, chunk, pixels
+        proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths, tiles.ids, n_steps, chunk, pixels,
+        t_stop,
     )
     return RenderOutput(
         color=untile(col, intr.width, intr.height, tile_size),
@@ -91,6 +92,7 @@ def render(
     max_pairs: int | None = None,
     chunk: int = 16,
     near: float = 0.01,
+    t_stop: float = 0.0,
 ) -> RenderOutput:
     """Renders colour, depth and silhouette of ``g`` seen from ``pose``.
 
@@ -108,6 +110,10 @@ def render(
         in ``candidates_unexamined``).
       chunk: Gaussians composited per loop step.
       near: near plane in metres; Gaussians closer than this are culled.
+      t_stop: early end of a pixel's walk: besides 3DGS's rule (stop before the contribution
+        that would bring T below 1e-4), a pixel stops once its transmittance has fallen below
+        ``t_stop``, after the contribution that took it there, so what it leaves out weighs
+        less than ``t_stop`` in total.  0 (the default): 3DGS's rule alone.
 
     Returns:
       RenderOutput with color (H, W, 3), depth (H, W), silhouette (H, W) and overflow counts.
@@ -117,7 +123,10 @@ def render(
         g = g.with_capacity(1)
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
     ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
-    static = dict(tile_size=int(tile_size), tile_capacity=tile_capacity, chunk=int(chunk), near=float(near))
+    static = dict(tile_size=int(tile_size), tile_capacity=tile_capacity, chunk=int(chunk), near=float(near),
+                  t_stop=float(t_stop))
+    if not 0.0 <= static["t_stop"] < 1.0:
+        raise ValueError(f"t_stop must lie in [0, 1), got {t_stop}")
     if max_pairs is not None:
         return _render(g, intr, pose, max_pairs=int(max_pairs), **static)
     # Automatic candidate buffer: start from the default, and when a concrete (not traced)

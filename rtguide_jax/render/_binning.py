@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rtguide_jax.render._project import Projected
+from rtguide_jax.render._sort import sort_unique, stable_argsort
 
 
 class TileLists(NamedTuple):
@@ -33,26 +34,8 @@ _FAR = 1e6
 
 
 def radix_argsort(keys, key_bits: int):
-    """Stable argsort of non-negative int32 ``keys`` < 2**key_bits (ties by index).
-
-    An LSD radix sort whose passes are single-operand int32 sorts of packed (digit, position)
-    keys: XLA's single-operand integer sort is several times faster on CPU than sorting a key
-    with a payload, and packing keeps every pass exact and stable.
-    """
-    n = keys.shape[0]
-    if n <= 1:
-        return jnp.arange(n, dtype=jnp.int32)
-    idx_bits = int(n - 1).bit_length()
-    digit_bits = 31 - idx_bits
-    if digit_bits <= 0:
-        return jnp.argsort(keys, stable=True).astype(jnp.int32)
-    order = jnp.arange(n, dtype=jnp.int32)
-    position = jnp.arange(n, dtype=jnp.int32)
-    for shift in range(0, max(int(key_bits), 1), digit_bits):
-        digit = (keys[order] >> shift) & ((1 << digit_bits) - 1)
-        packed = jnp.sort((digit << idx_bits) | position)
-        order = order[packed & ((1 << idx_bits) - 1)]
-    return order
+    """Stable argsort of non-negative int32 ``keys`` < 2**key_bits (ties by index); see ``_sort``."""
+    return stable_argsort(keys, key_bits)
 
 
 def depth_argsort(depths, live):
@@ -159,10 +142,10 @@ def bin_gaussians(
     key = jnp.where(ok, ty * ntx + tx, num_tiles).astype(jnp.int32)
 
     # Stable sort by tile: slots are already in depth order.  One packed int32 key
-    # (tile * max_pairs + slot) when it fits: XLA's single-operand integer sort is
-    # several times faster on CPU than a multi-operand one.
+    # (tile * max_pairs + slot, all distinct) when it fits: a single-operand integer sort is
+    # several times faster than a multi-operand one (and goes to NumPy on CPU, ``_sort``).
     if (num_tiles + 1) * max_pairs < 2**31:
-        packed = jnp.sort(key * max_pairs + slot)
+        packed = sort_unique(key * max_pairs + slot)
         gid_sorted = gid[packed % max_pairs]
     else:
         _, gid_sorted = jax.lax.sort((key, gid), num_keys=1, is_stable=True)

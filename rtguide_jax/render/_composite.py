@@ -105,7 +105,7 @@ def _blend_step(a, T, done):
     return w, use, jnp.where(use, test_T, T), done
 
 
-def _chunk_weights(a, T, done):
+def _chunk_weights(a, T, done, t_stop=0.0):
     """Vectorised blend of one chunk: alphas ``a`` (T, C, P), transmittance ``T`` and ``done`` (T, P).
 
     Returns the weights w = a T_before (T, C, P), which contributions are used, T_before, the
@@ -114,14 +114,15 @@ def _chunk_weights(a, T, done):
     P = T[:, None, :] * jnp.cumprod(1.0 - a, axis=1)
     Tb = jnp.concatenate([T[:, None, :], P[:, :-1]], 1)
     live = (a > 0.0) & ~done[:, None, :]
-    use = live & (P >= T_MIN)
+    use = live & (P >= T_MIN) & (Tb >= t_stop)
     w = jnp.where(use, a * Tb, 0.0)
     return w, use, Tb, P, live
 
 
-def _chunk_end(T, done, use, P, live):
+def _chunk_end(T, done, use, P, live, t_stop=0.0):
     """(T, P) transmittance and saturation after a chunk: T after the last used contribution."""
-    return jnp.minimum(T, jnp.min(jnp.where(use, P, 1.0), 1)), done | jnp.any(live & (P < T_MIN), 1)
+    T = jnp.minimum(T, jnp.min(jnp.where(use, P, 1.0), 1))
+    return T, done | jnp.any(live & (P < T_MIN), 1) | (T < t_stop)
 
 
 def _loop(n_steps, done_index, body, init):
@@ -193,7 +194,7 @@ def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups
     return tile, glob
 
 
-def _forward(params, ids, n_steps, pixels, chunk):
+def _forward(params, ids, n_steps, pixels, chunk, t_stop=0.0):
     num_tiles, num_pix = pixels.shape[:2]
 
     def body(step, tile, targs, glob):
@@ -201,11 +202,11 @@ def _forward(params, ids, n_steps, pixels, chunk):
         tids, tpix = targs
         _, ok, m2, r2, alpha, color, depth = _gather_chunk(tids, step * chunk, chunk, params)
         a, *_ = _chunk_alpha(tpix, ok, m2, r2, alpha)
-        w, use, Tb, P, live = _chunk_weights(a, T, done)
+        w, use, Tb, P, live = _chunk_weights(a, T, done, t_stop)
         col = col + jnp.stack([jnp.sum(w * color[:, :, k, None], 1) for k in range(3)], -1)
         dep = dep + jnp.sum(w * depth[:, :, None], 1)
         sil = sil + jnp.sum(w, 1)
-        T, done = _chunk_end(T, done, use, P, live)
+        T, done = _chunk_end(T, done, use, P, live, t_stop)
         return (T, done, col, dep, sil), glob
 
     init = (
@@ -220,8 +221,8 @@ def _forward(params, ids, n_steps, pixels, chunk):
     return col, dep, sil, T
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(7,))
-def composite(means2d, radii2d, alphas, colors, depths, ids, n_steps, chunk, pixels):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 9))
+def composite(means2d, radii2d, alphas, colors, depths, ids, n_steps, chunk, pixels, t_stop=0.0):
     """Composites per-tile lists.  Returns colour (T,P,3), depth (T,P), silhouette (T,P).
 
     Args:
@@ -229,18 +230,20 @@ def composite(means2d, radii2d, alphas, colors, depths, ids, n_steps, chunk, pix
       ids (T,K) int32: depth-sorted tile lists, N marks an empty slot (K a multiple of chunk).
       n_steps () int32: chunks to walk (ceil of the longest list / chunk).
       chunk: static chunk length.  pixels (T,P,2): pixel centres of each tile.
+      t_stop: static early end: a pixel also stops once its transmittance has fallen below
+        t_stop (after the contribution that took it there); 0 keeps 3DGS's rule alone.
     """
-    col, dep, sil, _ = _forward((means2d, radii2d, alphas, colors, depths), ids, n_steps, pixels, chunk)
+    col, dep, sil, _ = _forward((means2d, radii2d, alphas, colors, depths), ids, n_steps, pixels, chunk, t_stop)
     return col, dep, sil
 
 
-def _composite_fwd(means2d, radii2d, alphas, colors, depths, ids, n_steps, chunk, pixels):
+def _composite_fwd(means2d, radii2d, alphas, colors, depths, ids, n_steps, chunk, pixels, t_stop):
     params = (means2d, radii2d, alphas, colors, depths)
-    col, dep, sil, _ = _forward(params, ids, n_steps, pixels, chunk)
+    col, dep, sil, _ = _forward(params, ids, n_steps, pixels, chunk, t_stop)
     return (col, dep, sil), (params, ids, n_steps, pixels, col, dep, sil)
 
 
-def _composite_bwd(chunk, res, cotangents):
+def _composite_bwd(chunk, t_stop, res, cotangents):
     params, ids, n_steps, pixels, col, dep, sil = res
     g_col, g_dep, g_sil = cotangents  # (T,P,3), (T,P), (T,P)
     n = params[2].shape[0]
@@ -256,13 +259,13 @@ def _composite_bwd(chunk, res, cotangents):
         # v = d(output . cotangent) / d(weight) of each contribution, (T, C, P).
         v = (sum(g_col[:, None, :, k] * color[:, :, k, None] for k in range(3))
              + depth[:, :, None] * g_dep[:, None] + g_sil[:, None])
-        w, use, Tb, P, live = _chunk_weights(a, T, done)
+        w, use, Tb, P, live = _chunk_weights(a, T, done, t_stop)
         cum = g_pre[:, None, :] + jnp.cumsum(w * v, axis=1)
         g_pre = cum[:, -1]
         ok_a = use & (raw < ALPHA_MAX)
         # dL/da_i = T_i v_i - (sum_{j > i} w_j v_j) / (1 - a_i); clamped and skipped pass nothing.
         g_a = jnp.where(ok_a, Tb * v - (g_total[:, None, :] - cum) / (1.0 - a), 0.0)
-        T, done = _chunk_end(T, done, use, P, live)
+        T, done = _chunk_end(T, done, use, P, live, t_stop)
         g_raw = g_a * a  # d/d(log raw): a = raw where live
         inv = 1.0 / r2  # (T, C, 2)
         g_alpha = jnp.sum(g_a * gauss, -1)
