@@ -131,7 +131,9 @@ def main():
     ap.add_argument("--iterations", nargs="+", type=int, default=[10, 50])
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=120)
-    ap.add_argument("--spacing", type=float, default=1.25)
+    # 1.1 m: the survey grid on which room0-2 meet all three targets at once (session 10,
+    # map_survey_s10_sp11_rooms.json); 1.25 m misses 25 dB / 0.95 on room2, 1.0 m takes 1.06-1.14 s.
+    ap.add_argument("--spacing", type=float, default=1.1, help="survey grid spacing, metres")
     ap.add_argument("--yaws", type=int, default=8)
     ap.add_argument("--test-views", type=int, default=20)
     ap.add_argument("--densify-stride", type=int, default=2, help="1: a Gaussian per pixel (SplaTAM)")

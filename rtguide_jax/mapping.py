@@ -77,6 +77,10 @@ class MapperConfig:
     # Early end of the iterations' renders (render's t_stop): a pixel stops once its
     # transmittance is below this, leaving out contributions that weigh less than t_stop in
     # total.  0: 3DGS's rule alone.  The renders that densify and evaluate keep 3DGS's rule.
+    # Off: on apartment0 survey views the gradient took 520 ms (8 views) with 0, 519 / 510 / 496
+    # with 1e-3 / 1e-2 / 3e-2 (experiments/results/composite_ab_tstop.json).  A group of tiles
+    # walks until all its pixels stop, and in nearly every group some pixel still sees T > 0.03
+    # at the end of its list (1-3 Gaussians of a few cm per surface layer leave T ~ 0.01-0.1).
     t_stop: float = 0.0
     # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
     # for what moves during the round) touches the view, gathered into a power-of-two buffer:
