@@ -56,6 +56,8 @@ METHODS = {
     # ExploreConfig.occlusion: the occlusion-aware v(x, g) (a z-buffer of the centres) in the
     # region utilities, as in view_selection.py's rtguide_per_step_occluded.
     "rtguide_per_step_occ": dict(policy="rtguide", uncertainty_rule="per_step", occlusion=info.Occlusion()),
+    # ExploreConfig.target_hysteresis: the last target stays a candidate with its Omega x 1.5.
+    "rtguide_per_step_hyst": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5),
 }
 
 

@@ -84,6 +84,13 @@ class ExploreConfig:
     # apartment0, 150 s: 22.91 dB / coverage 0.77 against 22.25 / 0.71 with "straight", ~0.25 s
     # more planning per step (experiments/results/closed_loop_apartment0_150.md).
     guidance_links: str = "grid"
+    # Commitment to the current target (ours; the paper picks the best viewpoint afresh at every
+    # replanning): the last target viewpoint stays a candidate, scored with its region's current
+    # Omega times (1 + target_hysteresis), until the robot is within the planner's goal radius of
+    # it or its region's Omega is gone; a new viewpoint must beat it by that factor.  At 1 Hz
+    # replanning the best viewpoint can swap between rooms from one step to the next, and the
+    # robot then dithers between them (apartment0's corridor).  0: off (the paper).
+    target_hysteresis: float = 0.0
     viewpoint_min_fraction: float = 1.0  # graph.sample_viewpoints: distances in [f R, R] (1: the paper's R)
     test_views: int = 20
     coverage_samples: int = 20000
@@ -138,6 +145,7 @@ class Explorer:
         self.last_regions = None
         self.last_index = None
         self._survey = None
+        self._target = None  # (x, y, yaw, region) of the last guidance target (target_hysteresis)
         self.survey_done_at = None  # gt: simulated time when the last survey point was reached
         self._gt_grid = None  # gt: the true free floor (_survey_grid)
         self._frontier = None
@@ -308,17 +316,20 @@ class Explorer:
         mask = info.planning_mask(g, ground_band=self.cfg.ground_band)
         reg = regions.region_utilities(g.means, self.uncertainty.value, mask, self.scene.bounds, size=self.cfg.region_size)
         self.last_regions = reg
-        vps, om = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, self.intr, size=self.cfg.region_size,
-                                          n_per_region=self.cfg.viewpoints_per_region, top_regions=self.cfg.top_regions,
-                                          rng=self.rng, min_fraction=self.cfg.viewpoint_min_fraction)
+        vps, om, rid = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, self.intr,
+                                               size=self.cfg.region_size, n_per_region=self.cfg.viewpoints_per_region,
+                                               top_regions=self.cfg.top_regions, rng=self.rng,
+                                               min_fraction=self.cfg.viewpoint_min_fraction, return_regions=True)
+        vps, om, rid = self._keep_target(vps, om, rid, np.asarray(reg.omega))
         if len(vps) == 0:
             return None, []
         lo, hi = self.scene.bounds
         inside = np.all((vps[:, :2] >= lo[:2]) & (vps[:, :2] <= hi[:2]), 1)
         pts = np.c_[vps[:, :2], np.full(len(vps), self.cfg.planner.check_heights[0])].astype(np.float32)
         free = ~np.asarray(self._collides(idx)(_pad(pts)))[: len(pts)] & inside
-        vps, om = vps[free], om[free]
+        vps, om, rid = vps[free], om[free], rid[free]
         if len(vps) == 0:
+            self._target = None
             return None, []
         best, path, scores = self.graph.plan(self.state[:2], vps, om, self._segment_free(idx),
                                              scale=self.cfg.distance_scale)
@@ -329,9 +340,25 @@ class Explorer:
                 pts = np.asarray(path, np.float64)
                 along = pts[_arc_length(pts) <= self.cfg.planner.horizon]
         if best < 0:
+            self._target = None
             return None, []
+        if self.cfg.target_hysteresis > 0:
+            self._target = (float(vps[best, 0]), float(vps[best, 1]), float(vps[best, 2]), int(rid[best]))
         goal = search.goal_on_path(np.asarray(along), self.state[:2], self.cfg.planner.horizon)
         return goal, path
+
+    def _keep_target(self, vps, om, rid, omega):
+        """Appends the last target to the candidates with its hysteresis bonus (``target_hysteresis``),
+        unless it is reached or its region no longer holds any Omega."""
+        h = self.cfg.target_hysteresis
+        if h <= 0 or self._target is None:
+            return vps, om, rid
+        x, y, yaw, k = self._target
+        if math.hypot(x - self.state[0], y - self.state[1]) <= self.cfg.planner.goal_radius or omega[k] <= 0:
+            self._target = None
+            return vps, om, rid
+        return (np.vstack([vps, [[x, y, yaw]]]), np.append(om, (1.0 + h) * float(omega[k])),
+                np.append(rid, k))
 
     def _grid_links(self, vps, om, best, path, scores):
         """Viewpoints scored by the shorter of their tree distance and their travel distance over
@@ -621,6 +648,7 @@ class Explorer:
             "survey": None if self._survey is None else [list(map(float, p)) for p in self._survey],
             "survey_done_at": self.survey_done_at,
             "frontier_done": self._frontier_done,
+            "target": None if self._target is None else list(self._target),
             "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule},
         }
         return arrays, meta
@@ -653,6 +681,8 @@ class Explorer:
         self._survey = None if meta["survey"] is None else [np.asarray(p) for p in meta["survey"]]
         self.survey_done_at = meta.get("survey_done_at")
         self._frontier_done = [list(p) for p in meta.get("frontier_done", [])]
+        target = meta.get("target")
+        self._target = None if target is None else (float(target[0]), float(target[1]), float(target[2]), int(target[3]))
         if "frontier_grid" in arrays:
             self._frontier = self._new_frontier_map()
             self._frontier.grid = arrays["frontier_grid"]

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
@@ -32,14 +33,18 @@ def test_short_run_explores_without_collisions(tmp_path):
         assert key in result
 
 
-def test_resume_equals_running_through(tmp_path):
+@pytest.mark.parametrize("hysteresis", [0.0, 0.5])
+def test_resume_equals_running_through(tmp_path, hysteresis):
     scene = sim.make_scene("apartment3")
-    straight = explore.Explorer(scene, SMALL, seed=2).run(5.0)
-    first = explore.Explorer(scene, SMALL, seed=2).run(2.0)
+    cfg = dataclasses.replace(SMALL, target_hysteresis=hysteresis)
+    straight = explore.Explorer(scene, cfg, seed=2).run(5.0)
+    first = explore.Explorer(scene, cfg, seed=2).run(2.0)
     arrays, meta = first.state_dict()
+    if hysteresis:
+        assert meta["target"] is not None  # a target is held across the checkpoint
     rio.save_checkpoint(str(tmp_path / "ck"), arrays, meta)
     arrays, meta = rio.load_checkpoint(str(tmp_path / "ck"))
-    resumed = explore.Explorer(scene, SMALL, seed=2)
+    resumed = explore.Explorer(scene, cfg, seed=2)
     resumed.load_state_dict(arrays, meta)
     resumed.run(5.0)
     a = np.array([[r["x"], r["y"], r["theta"]] for r in straight.log])
@@ -352,7 +357,6 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     """guidance_links="grid": a viewpoint the tree cannot reach (behind a wall, through a door)
     is scored by its travel distance over the seen floor grid (brute-force Dijkstra), the best
     score wins, and the guidance path runs cell to cell through passable cells to it."""
-    from types import SimpleNamespace
 
     from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN, FrontierMap
     from rtguide_jax.plan import graph
@@ -395,3 +399,23 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
 def test_unknown_guidance_links_fail_clearly():
     with pytest.raises(ValueError, match="guidance_links"):
         explore.Explorer(sim.make_scene("box_room"), dataclasses.replace(SMALL, guidance_links="rrt"))
+
+
+def test_target_hysteresis_keeps_the_last_target_until_reached():
+    cfg = explore.ExploreConfig(target_hysteresis=0.25)
+    stub = SimpleNamespace(cfg=cfg, state=np.array([0.0, 0.0, 0.0]), _target=(3.0, 1.0, 0.5, 2))
+    vps, om, rid = np.array([[1.0, 1.0, 0.0]]), np.array([4.0]), np.array([0])
+    omega = np.array([4.0, 0.0, 2.0])
+    keep = explore.Explorer._keep_target
+    v2, o2, r2 = keep(stub, vps, om, rid, omega)
+    np.testing.assert_allclose(v2[-1], [3.0, 1.0, 0.5])
+    assert o2[-1] == pytest.approx(2.5) and r2[-1] == 2 and len(v2) == 2  # Omega 2 x (1 + 0.25)
+    assert stub._target is not None
+    # Reached (within the goal radius) or its region emptied: dropped, the candidates unchanged.
+    for state, om_k in (([3.0, 1.0 - 0.5 * cfg.planner.goal_radius, 0.0], 2.0), ([0.0, 0.0, 0.0], 0.0)):
+        stub.state, stub._target = np.array(state), (3.0, 1.0, 0.5, 2)
+        v3, o3, _ = keep(stub, vps, om, rid, np.array([4.0, 0.0, om_k]))
+        assert len(v3) == 1 and stub._target is None
+    # Off: nothing is added.
+    stub.cfg, stub._target, stub.state = explore.ExploreConfig(), (3.0, 1.0, 0.5, 2), np.zeros(3)
+    assert len(keep(stub, vps, om, rid, omega)[0]) == 1

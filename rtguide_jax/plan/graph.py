@@ -128,14 +128,14 @@ def _free(segment_free, a, b) -> np.ndarray:
 
 
 def sample_viewpoints(centroids, omegas, counts, intr, *, size: float, n_per_region: int = 8, top_regions: int = 4,
-                      rng=None, camera_height: float = 0.5, min_fraction: float = 1.0):
+                      rng=None, camera_height: float = 0.5, min_fraction: float = 1.0, return_regions: bool = False):
     """Viewpoints (x, y, yaw) around the top-Omega regions' centroids, facing them.
 
     The paper puts them at the shortest distance R that fits the region in the field of view
     (``min_fraction`` = 1: on that circle).  ``min_fraction`` < 1 draws each distance uniformly
     in [min_fraction R, R]: closer viewpoints inside the region itself (e.g. a region that
     straddles two rooms, whose circle at R lies in one room and behind walls on the other side).
-    Not measured as a default.
+    Not measured as a default.  ``return_regions``: also return each viewpoint's region index.
     """
     rng = rng or np.random.default_rng(0)
     omegas = np.asarray(omegas)
@@ -143,7 +143,7 @@ def sample_viewpoints(centroids, omegas, counts, intr, *, size: float, n_per_reg
     hfov = 2 * math.atan(0.5 * intr.width / intr.fx)
     vfov = 2 * math.atan(0.5 * intr.height / intr.fy)
     far = viewing_distance(size, hfov, vfov)
-    vps, om = [], []
+    vps, om, rid = [], [], []
     for k in order:
         c = np.asarray(centroids)[k]
         angles = rng.uniform(0, 2 * math.pi, n_per_region)
@@ -152,4 +152,6 @@ def sample_viewpoints(centroids, omegas, counts, intr, *, size: float, n_per_reg
             x, y = c[0] + radius * math.cos(a), c[1] + radius * math.sin(a)
             vps.append((x, y, math.atan2(c[1] - y, c[0] - x)))
             om.append(float(omegas[k]))
-    return np.asarray(vps, np.float64).reshape(-1, 3), np.asarray(om)
+            rid.append(k)
+    vps, om = np.asarray(vps, np.float64).reshape(-1, 3), np.asarray(om)
+    return (vps, om, np.asarray(rid, np.int64)) if return_regions else (vps, om)
