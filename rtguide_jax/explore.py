@@ -89,7 +89,11 @@ class ExploreConfig:
     # Omega times (1 + target_hysteresis), until the robot is within the planner's goal radius of
     # it or its region's Omega is gone; a new viewpoint must beat it by that factor.  At 1 Hz
     # replanning the best viewpoint can swap between rooms from one step to the next, and the
-    # robot then dithers between them (apartment0's corridor).  0: off (the paper).
+    # robot then dithers between them (apartment0's corridor).  0: off (the paper).  Measured with
+    # 0.5 on apartment0, 300 s (experiments/results/closed_loop_s10_apt0_hyst.md): 21.02 dB /
+    # coverage 0.695 against 24.62 / 0.877 without: the robot held a target in the north-east
+    # room it never reached within the goal radius and circled there for ~200 s.  A commitment
+    # needs a give-up rule (progress over the last steps) before it can help.
     target_hysteresis: float = 0.0
     viewpoint_min_fraction: float = 1.0  # graph.sample_viewpoints: distances in [f R, R] (1: the paper's R)
     test_views: int = 20
