@@ -240,12 +240,12 @@ def _build(centres, in_grid, origin, cell, dims):
 
 @functools.partial(jax.jit, static_argnames=("bucket",))
 def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
-    from rtguide_jax.render._binning import radix_argsort
+    from rtguide_jax.render._sort import stable_argsort
 
     n_cells = dims[0] * dims[1] * dims[2]
     ids, _ = _cell_ids(centres, origin, cell, dims)
     ids = jnp.where(in_grid, ids, n_cells)
-    order = radix_argsort(ids, int(bucket).bit_length())
+    order = stable_argsort(ids, int(bucket).bit_length())
     counts = jnp.zeros((bucket,), jnp.int32).at[ids].add(1)
     counts = jnp.where(jnp.arange(bucket) < n_cells, counts, 0)
     start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts)])

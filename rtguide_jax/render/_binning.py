@@ -33,11 +33,6 @@ _NEAR_BITS = 0x3C23D70A  # float32 bits of 0.01, below which nothing is live
 _FAR = 1e6
 
 
-def radix_argsort(keys, key_bits: int):
-    """Stable argsort of non-negative int32 ``keys`` < 2**key_bits (ties by index); see ``_sort``."""
-    return stable_argsort(keys, key_bits)
-
-
 def depth_argsort(depths, live):
     """Exact argsort of ``depths`` over ``live`` slots, ties by index, culled last.
 
@@ -48,7 +43,7 @@ def depth_argsort(depths, live):
     bits = jax.lax.bitcast_convert_type(d.astype(jnp.float32), jnp.int32) - _NEAR_BITS
     far_key = int(np.asarray(np.float32(_FAR)).view(np.int32)) - _NEAR_BITS + 1
     key = jnp.where(live, jnp.maximum(bits, 0), far_key)
-    return radix_argsort(key, int(far_key).bit_length())
+    return stable_argsort(key, int(far_key).bit_length())
 
 
 def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:

@@ -114,7 +114,9 @@ def _chunk_weights(a, T, done, t_stop=0.0):
     P = T[:, None, :] * jnp.cumprod(1.0 - a, axis=1)
     Tb = jnp.concatenate([T[:, None, :], P[:, :-1]], 1)
     live = (a > 0.0) & ~done[:, None, :]
-    use = live & (P >= T_MIN) & (Tb >= t_stop)
+    use = live & (P >= T_MIN)
+    if t_stop > 0:  # static: the default render carries no early-stop test
+        use = use & (Tb >= t_stop)
     w = jnp.where(use, a * Tb, 0.0)
     return w, use, Tb, P, live
 
@@ -122,7 +124,8 @@ def _chunk_weights(a, T, done, t_stop=0.0):
 def _chunk_end(T, done, use, P, live, t_stop=0.0):
     """(T, P) transmittance and saturation after a chunk: T after the last used contribution."""
     T = jnp.minimum(T, jnp.min(jnp.where(use, P, 1.0), 1))
-    return T, done | jnp.any(live & (P < T_MIN), 1) | (T < t_stop)
+    done = done | jnp.any(live & (P < T_MIN), 1)
+    return T, (done | (T < t_stop)) if t_stop > 0 else done
 
 
 def _loop(n_steps, done_index, body, init):
