@@ -57,7 +57,10 @@ METHODS = {
     # region utilities, as in view_selection.py's rtguide_per_step_occluded.
     "rtguide_per_step_occ": dict(policy="rtguide", uncertainty_rule="per_step", occlusion=info.Occlusion()),
     # ExploreConfig.target_hysteresis: the last target stays a candidate with its Omega x 1.5.
-    "rtguide_per_step_hyst": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5),
+    "rtguide_per_step_hyst": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
+                                  target_patience=0),
+    # The same with the give-up rule (ExploreConfig.target_patience: 10 steps without 0.3 m of progress).
+    "rtguide_per_step_commit": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5),
 }
 
 

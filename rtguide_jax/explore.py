@@ -95,6 +95,16 @@ class ExploreConfig:
     # room it never reached within the goal radius and circled there for ~200 s.  A commitment
     # needs a give-up rule (progress over the last steps) before it can help.
     target_hysteresis: float = 0.0
+    # The give-up rule of the commitment (ours; only with target_hysteresis > 0): a held target whose
+    # travel distance (over the floor grid with guidance_links="grid", else straight) has not
+    # shrunk by target_progress metres within target_patience steps is dropped, and viewpoints
+    # within target_abandon_radius of it are no candidates for the next target_abandon_steps steps
+    # (an unreachable target behind an obstacle the map holds late, or one inside the inflated
+    # margin, is otherwise circled for the rest of the budget).  target_patience 0: never give up.
+    target_patience: int = 10
+    target_progress: float = 0.3
+    target_abandon_radius: float = 1.0
+    target_abandon_steps: int = 60
     viewpoint_min_fraction: float = 1.0  # graph.sample_viewpoints: distances in [f R, R] (1: the paper's R)
     test_views: int = 20
     coverage_samples: int = 20000
@@ -149,7 +159,10 @@ class Explorer:
         self.last_regions = None
         self.last_index = None
         self._survey = None
-        self._target = None  # (x, y, yaw, region) of the last guidance target (target_hysteresis)
+        # (x, y, yaw, region, best travel distance so far, steps since it last shrank) of the
+        # last guidance target (target_hysteresis), and the given-up targets (x, y, until step).
+        self._target = None
+        self._abandoned: list = []
         self.survey_done_at = None  # gt: simulated time when the last survey point was reached
         self._gt_grid = None  # gt: the true free floor (_survey_grid)
         self._frontier = None
@@ -324,7 +337,12 @@ class Explorer:
                                                size=self.cfg.region_size, n_per_region=self.cfg.viewpoints_per_region,
                                                top_regions=self.cfg.top_regions, rng=self.rng,
                                                min_fraction=self.cfg.viewpoint_min_fraction, return_regions=True)
-        vps, om, rid = self._keep_target(vps, om, rid, np.asarray(reg.omega))
+        dist = None
+        if self.cfg.guidance_links == "grid":
+            # Unknown cells count as traversable, as the Gaussian map's free space does (the A*
+            # then plans against the map); cells near a seen obstacle (robot radius) do not.
+            dist = self._seen.distances(self.state[:2], unknown=True)
+        vps, om, rid = self._keep_target(vps, om, rid, np.asarray(reg.omega), dist)
         if len(vps) == 0:
             return None, []
         lo, hi = self.scene.bounds
@@ -339,7 +357,7 @@ class Explorer:
                                              scale=self.cfg.distance_scale)
         along = path
         if self.cfg.guidance_links == "grid":
-            best, path, on_grid = self._grid_links(vps, om, best, path, scores)
+            best, path, on_grid = self._grid_links(vps, om, best, path, scores, dist)
             if on_grid:  # a grid path may wind back near the robot behind a wall: cut it by arc length
                 pts = np.asarray(path, np.float64)
                 along = pts[_arc_length(pts) <= self.cfg.planner.horizon]
@@ -347,30 +365,55 @@ class Explorer:
             self._target = None
             return None, []
         if self.cfg.target_hysteresis > 0:
-            self._target = (float(vps[best, 0]), float(vps[best, 1]), float(vps[best, 2]), int(rid[best]))
+            new = (float(vps[best, 0]), float(vps[best, 1]), float(vps[best, 2]), int(rid[best]))
+            if self._target is None or tuple(self._target[:4]) != new:  # a new target: its progress starts now
+                self._target = new + (self._travel(new[0], new[1], dist), 0)
         goal = search.goal_on_path(np.asarray(along), self.state[:2], self.cfg.planner.horizon)
         return goal, path
 
-    def _keep_target(self, vps, om, rid, omega):
+    def _travel(self, x, y, dist=None):
+        """The robot's travel distance to (x, y): over the floor grid's distances ``dist`` where
+        given and finite there, else straight."""
+        if dist is not None:
+            i, j = self._seen.cell(np.array([[x, y]]))[0]
+            if np.isfinite(dist[i, j]):
+                return float(dist[i, j])
+        return math.hypot(x - self.state[0], y - self.state[1])
+
+    def _keep_target(self, vps, om, rid, omega, dist=None):
         """Appends the last target to the candidates with its hysteresis bonus (``target_hysteresis``),
-        unless it is reached or its region no longer holds any Omega."""
+        unless it is reached, its region no longer holds any Omega, or it is given up
+        (``target_patience``); drops the candidates near given-up targets."""
         h = self.cfg.target_hysteresis
-        if h <= 0 or self._target is None:
+        if h <= 0:
             return vps, om, rid
-        x, y, yaw, k = self._target
-        if math.hypot(x - self.state[0], y - self.state[1]) <= self.cfg.planner.goal_radius or omega[k] <= 0:
-            self._target = None
+        self._abandoned = [a for a in self._abandoned if a[2] > self.step_count]
+        if self._target is not None:
+            x, y, yaw, k, best, since = self._target
+            if math.hypot(x - self.state[0], y - self.state[1]) <= self.cfg.planner.goal_radius or omega[k] <= 0:
+                self._target = None
+            else:
+                d = self._travel(x, y, dist)
+                best, since = (d, 0) if d <= best - self.cfg.target_progress else (best, since + 1)
+                self._target = (x, y, yaw, k, best, since)
+                if self.cfg.target_patience > 0 and since >= self.cfg.target_patience:
+                    self._abandoned.append((x, y, self.step_count + self.cfg.target_abandon_steps))
+                    self._target = None
+        if self._abandoned and len(vps):
+            a = np.asarray(self._abandoned, np.float64)[:, :2]
+            far = np.min(np.linalg.norm(vps[:, None, :2] - a[None], axis=-1), 1) > self.cfg.target_abandon_radius
+            vps, om, rid = vps[far], om[far], rid[far]
+        if self._target is None:
             return vps, om, rid
+        x, y, yaw, k = self._target[:4]
         return (np.vstack([vps, [[x, y, yaw]]]), np.append(om, (1.0 + h) * float(omega[k])),
                 np.append(rid, k))
 
-    def _grid_links(self, vps, om, best, path, scores):
+    def _grid_links(self, vps, om, best, path, scores, dist):
         """Viewpoints scored by the shorter of their tree distance and their travel distance over
-        the floor grid; returns (best viewpoint, guidance path, whether the path is the grid's)."""
+        the floor grid (``dist``, from the robot); returns (best viewpoint, guidance path, whether
+        the path is the grid's)."""
         fm = self._seen
-        # Unknown cells count as traversable, as the Gaussian map's free space does (the A* then
-        # plans against the map); cells near a seen obstacle (robot radius) do not.
-        dist = fm.distances(self.state[:2], unknown=True)
         ij = fm.cell(vps[:, :2])
         grid = graph.cost_benefit(om, dist[ij[:, 0], ij[:, 1]], scale=self.cfg.distance_scale)
         k = int(np.argmax(grid))
@@ -653,6 +696,7 @@ class Explorer:
             "survey_done_at": self.survey_done_at,
             "frontier_done": self._frontier_done,
             "target": None if self._target is None else list(self._target),
+            "abandoned": [list(a) for a in self._abandoned],
             "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule},
         }
         return arrays, meta
@@ -686,7 +730,10 @@ class Explorer:
         self.survey_done_at = meta.get("survey_done_at")
         self._frontier_done = [list(p) for p in meta.get("frontier_done", [])]
         target = meta.get("target")
-        self._target = None if target is None else (float(target[0]), float(target[1]), float(target[2]), int(target[3]))
+        self._target = None if target is None else (
+            float(target[0]), float(target[1]), float(target[2]), int(target[3]),
+            float(target[4]) if len(target) > 4 else math.inf, int(target[5]) if len(target) > 5 else 0)
+        self._abandoned = [(float(a[0]), float(a[1]), int(a[2])) for a in meta.get("abandoned", [])]
         if "frontier_grid" in arrays:
             self._frontier = self._new_frontier_map()
             self._frontier.grid = arrays["frontier_grid"]

@@ -289,8 +289,11 @@ def _moments(params, ids, n_steps, pixels, chunk, outputs, width, height):
         q = jnp.stack([a * zu * inv[..., 0:1], a * zv * inv[..., 1:2], a * zu * zu * inv[..., 0:1],
                        a * zv * zv * inv[..., 1:2], gauss], -1)  # d a / d(u, v, rx, ry, alpha), (T, C, P, 5)
         s2 = jnp.sum(dyda * dyda, -1)
-        M = jnp.einsum("tcp,tcpi,tcpj->tcij", s2, q, q)
-        b = jnp.einsum("tcp,tcpi->tci", dyda[..., 3] * w, q)
+        # Written out: XLA's CPU dot is a poor kernel for these tiny batched contractions (an
+        # einsum took 1.1 ms a chunk against 0.7 ms at 48 tiles x 16 x 64 pixels).
+        sq = s2[..., None] * q
+        M = jnp.sum(sq[..., :, None] * q[..., None, :], 2)  # (T, C, 5, 5)
+        b = jnp.sum((dyda[..., 3] * w)[..., None] * q, 2)  # (T, C, 5)
         cw = jnp.sum(w * w, -1)
         target = jnp.where(ok, cid, n).reshape(-1)
         acc = tuple(x.at[target].add(y.reshape((-1,) + y.shape[2:]), mode="drop") for x, y in zip(acc, (M, b, cw)))
@@ -317,7 +320,10 @@ def _sq_norms(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near
                              jnp.where(valid, g.logit_opacities, 0.0)[:, None]], -1)  # (N, 5): colour enters linearly
     P = jax.vmap(jax.jacfwd(lambda th: _project_one(th, intr, pose, near)))(theta)  # (N, 6, 5)
     Pa, Pd = P[:, :5, :], P[:, 5, :]  # 2-D quantities a depends on; depth
-    geo = jnp.einsum("nsm,nst,ntm->nm", Pa, M, Pa) + 2.0 * Pd * jnp.einsum("ns,nsm->nm", b, Pa) + c[:, None] * Pd**2
+    # Pa^T M Pa per Gaussian (its diagonal), written out: as an einsum (a batched 5 x 5 dot) XLA's
+    # CPU backend took 48 ms at 32k Gaussians against 7 ms.
+    quad = jnp.sum(jnp.sum(Pa[:, :, None, :] * M[..., None], 1) * Pa, 1)  # (N, 5)
+    geo = quad + 2.0 * Pd * jnp.sum(b[..., None] * Pa, 1) + c[:, None] * Pd**2
     geo = jnp.where(proj.visible[:, None], geo, 0.0)
     colour = jnp.where(proj.visible, c, 0.0)
     return Gaussians(means=geo[:, :3], colors=jnp.repeat(colour[:, None], 3, 1), log_radii=geo[:, 3],

@@ -224,6 +224,18 @@ jax.tree_util.register_pytree_node(
 )
 
 
+def _times_3x3(x, m):
+    """x (..., 3) @ m (3, 3) as three broadcast multiply-adds.
+
+    XLA's CPU dot with a contraction of 3 is a poor kernel: (N, 3) @ (3, 3) took 0.9 ms at N = 32k
+    against 0.09 ms written out, and vmapped over 64 poses (a batched dot) 110 ms against 1.3 ms.
+    Any other rank of ``m`` (batched rotations) keeps ``@``.
+    """
+    if jnp.ndim(m) != 2:
+        return x @ m
+    return x[..., 0:1] * m[0] + x[..., 1:2] * m[1] + x[..., 2:3] * m[2]
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Pose:
@@ -246,12 +258,12 @@ class Pose:
             object.__setattr__(self, "t", jnp.asarray(self.t, jnp.float32))
 
     def to_camera(self, points):
-        """World points (..., 3) -> camera frame (..., 3)."""
-        return (points - self.t) @ self.R
+        """World points (..., 3) -> camera frame (..., 3): (p - t) R."""
+        return _times_3x3(points - self.t, self.R)
 
     def to_world(self, points_cam):
-        """Camera-frame points (..., 3) -> world frame (..., 3)."""
-        return points_cam @ jnp.swapaxes(self.R, -1, -2) + self.t
+        """Camera-frame points (..., 3) -> world frame (..., 3): p R^T + t."""
+        return _times_3x3(points_cam, jnp.swapaxes(self.R, -1, -2)) + self.t
 
     def compose(self, other: "Pose") -> "Pose":
         """self o other: applies ``other`` first, then ``self``."""

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -36,17 +37,19 @@ def test_short_run_explores_without_collisions(tmp_path):
 @pytest.mark.parametrize("hysteresis", [0.0, 0.5])
 def test_resume_equals_running_through(tmp_path, hysteresis):
     scene = sim.make_scene("apartment3")
-    cfg = dataclasses.replace(SMALL, target_hysteresis=hysteresis)
-    straight = explore.Explorer(scene, cfg, seed=2).run(5.0)
-    first = explore.Explorer(scene, cfg, seed=2).run(2.0)
+    # With the commitment on, a progress no step can make gives every target up after two steps:
+    # the checkpoint then holds a target and a given-up one.
+    cfg = dataclasses.replace(SMALL, target_hysteresis=hysteresis, target_patience=2, target_progress=10.0)
+    straight = explore.Explorer(scene, cfg, seed=2).run(7.0)
+    first = explore.Explorer(scene, cfg, seed=2).run(4.0)
     arrays, meta = first.state_dict()
     if hysteresis:
-        assert meta["target"] is not None  # a target is held across the checkpoint
+        assert meta["target"] is not None and meta["abandoned"]  # both cross the checkpoint
     rio.save_checkpoint(str(tmp_path / "ck"), arrays, meta)
     arrays, meta = rio.load_checkpoint(str(tmp_path / "ck"))
     resumed = explore.Explorer(scene, cfg, seed=2)
     resumed.load_state_dict(arrays, meta)
-    resumed.run(5.0)
+    resumed.run(7.0)
     a = np.array([[r["x"], r["y"], r["theta"]] for r in straight.log])
     b = np.array([[r["x"], r["y"], r["theta"]] for r in resumed.log])
     np.testing.assert_allclose(a, b, atol=1e-5)
@@ -403,19 +406,50 @@ def test_unknown_guidance_links_fail_clearly():
 
 def test_target_hysteresis_keeps_the_last_target_until_reached():
     cfg = explore.ExploreConfig(target_hysteresis=0.25)
-    stub = SimpleNamespace(cfg=cfg, state=np.array([0.0, 0.0, 0.0]), _target=(3.0, 1.0, 0.5, 2))
+    held = (3.0, 1.0, 0.5, 2, math.inf, 0)
+    stub = SimpleNamespace(cfg=cfg, state=np.array([0.0, 0.0, 0.0]), _target=held, _abandoned=[], step_count=0,
+                           _travel=lambda x, y, dist=None: math.hypot(x - stub.state[0], y - stub.state[1]))
     vps, om, rid = np.array([[1.0, 1.0, 0.0]]), np.array([4.0]), np.array([0])
     omega = np.array([4.0, 0.0, 2.0])
     keep = explore.Explorer._keep_target
     v2, o2, r2 = keep(stub, vps, om, rid, omega)
     np.testing.assert_allclose(v2[-1], [3.0, 1.0, 0.5])
     assert o2[-1] == pytest.approx(2.5) and r2[-1] == 2 and len(v2) == 2  # Omega 2 x (1 + 0.25)
-    assert stub._target is not None
+    assert stub._target is not None and stub._target[4] == pytest.approx(math.hypot(3.0, 1.0))
     # Reached (within the goal radius) or its region emptied: dropped, the candidates unchanged.
     for state, om_k in (([3.0, 1.0 - 0.5 * cfg.planner.goal_radius, 0.0], 2.0), ([0.0, 0.0, 0.0], 0.0)):
-        stub.state, stub._target = np.array(state), (3.0, 1.0, 0.5, 2)
+        stub.state, stub._target = np.array(state), held
         v3, o3, _ = keep(stub, vps, om, rid, np.array([4.0, 0.0, om_k]))
         assert len(v3) == 1 and stub._target is None
     # Off: nothing is added.
-    stub.cfg, stub._target, stub.state = explore.ExploreConfig(), (3.0, 1.0, 0.5, 2), np.zeros(3)
+    stub.cfg, stub._target, stub.state = explore.ExploreConfig(), held, np.zeros(3)
     assert len(keep(stub, vps, om, rid, omega)[0]) == 1
+
+
+def test_a_target_without_progress_is_given_up_and_its_neighbourhood_avoided():
+    cfg = explore.ExploreConfig(target_hysteresis=0.5, target_patience=3, target_progress=0.3,
+                                target_abandon_radius=1.0, target_abandon_steps=5)
+    stub = SimpleNamespace(cfg=cfg, state=np.array([0.0, 0.0, 0.0]), _target=(4.0, 0.0, 0.0, 1, math.inf, 0),
+                           _abandoned=[], step_count=0,
+                           _travel=lambda x, y, dist=None: math.hypot(x - stub.state[0], y - stub.state[1]))
+    keep = explore.Explorer._keep_target
+    vps = np.array([[4.5, 0.5, 0.0], [0.0, 3.0, 0.0]])
+    om, rid, omega = np.array([1.0, 1.0]), np.array([1, 0]), np.array([1.0, 1.0])
+    # Progress of >= 0.3 m per step keeps the target however long it takes.
+    for step in range(6):
+        stub.state, stub.step_count = np.array([0.35 * step, 0.0, 0.0]), step
+        v, _, _ = keep(stub, vps, om, rid, omega)
+        assert len(v) == 3 and stub._target[5] == 0
+    # Circling at a fixed distance: given up on the third step without progress.
+    for k in range(1, 4):
+        stub.state, stub.step_count = np.array([2.0, 0.1 * k, 0.0]), 5 + k
+        v, _, _ = keep(stub, vps, om, rid, omega)
+        if k < 3:
+            assert len(v) == 3 and stub._target[5] == k
+    assert stub._target is None and stub._abandoned == [(4.0, 0.0, 8 + 5)]
+    # The candidate within 1 m of it is dropped until the abandonment expires, the other kept.
+    np.testing.assert_allclose(v, vps[1:])
+    stub.step_count = 12
+    assert len(keep(stub, vps, om, rid, omega)[0]) == 1
+    stub.step_count = 13
+    assert len(keep(stub, vps, om, rid, omega)[0]) == 2 and not stub._abandoned

@@ -54,3 +54,26 @@ def test_look_at_puts_target_on_the_optical_axis():
     np.testing.assert_allclose(back, [0.3, 0.2, 0.1], atol=1e-5)
     ident = pose.compose(pose.inverse())
     np.testing.assert_allclose(ident.R, np.eye(3), atol=1e-5)
+
+
+@pytest.mark.parametrize("lead", [(), (7,), (2, 5)])
+def test_pose_transforms_equal_the_matrix_products(lead):
+    """to_camera / to_world (written-out multiply-adds) against NumPy's (p - t) R and p R^T + t,
+    for any leading dimensions, under vmap over poses, and with batched rotations."""
+    import jax
+
+    rng = np.random.default_rng(3)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0].astype(np.float32)
+    t = rng.normal(size=3).astype(np.float32)
+    p = rng.normal(size=lead + (3,)).astype(np.float32)
+    pose = rg.Pose(R, t)
+    np.testing.assert_allclose(pose.to_camera(jnp.asarray(p)), (p - t) @ R, atol=1e-5)
+    np.testing.assert_allclose(pose.to_world(jnp.asarray(p)), p @ R.T + t, atol=1e-5)
+    Rs = np.linalg.qr(rng.normal(size=(4, 3, 3)))[0].astype(np.float32)
+    ts = rng.normal(size=(4, 3)).astype(np.float32)
+    pts = rng.normal(size=(6, 3)).astype(np.float32)
+    got = jax.vmap(lambda R, t: rg.Pose(R, t).to_camera(jnp.asarray(pts)))(jnp.asarray(Rs), jnp.asarray(ts))
+    np.testing.assert_allclose(got, np.stack([(pts - ts[i]) @ Rs[i] for i in range(4)]), atol=1e-5)
+    # Batched rotations (R (4, 3, 3), points (4, 6, 3)) keep the matrix product.
+    batched = rg.Pose(jnp.asarray(Rs), jnp.asarray(ts[:, None, :])).to_camera(jnp.asarray(np.stack([pts] * 4)))
+    np.testing.assert_allclose(batched, np.stack([(pts - ts[i]) @ Rs[i] for i in range(4)]), atol=1e-5)
