@@ -1,0 +1,158 @@
+"""Time per step of the view-utility metrics on one map, in one run: the heuristic (paper's v and
+occlusion-aware) against the exact trace and FisherRF, on the same candidates (issue 4's speed
+target, >= 100x), with nothing else measured beside them.
+
+The map is built as in ``view_selection.py`` (0.5 m grid x 8 yaws, 50 mapping iterations per
+view, the per-step bookkeeping), walking ``--steps`` random steps; then the candidates of the
+last viewpoint (its unvisited neighbours, padded as in the protocol) are scored ``--reps`` times
+by each metric after a warm-up, medians reported.  ``view_selection.py`` times the same metrics
+inside its runs, where the map changes every step and other runs may share the CPU; this script
+gives the ratio on a quiet machine.
+
+A/B in the same run: ``Pose.to_camera`` / ``to_world`` as written-out multiply-adds (the code)
+against the matrix product ``(p - t) @ R`` they replaced (session 11), for the heuristic and the
+exact trace.
+
+    python experiments/info_timing.py --scenes room0 room1 --steps 30 --tag _s11
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from view_selection import Grid, pad_poses  # noqa: E402
+
+import rtguide_jax as rg  # noqa: E402
+from rtguide_jax import info, mapping, parallel, sim, types  # noqa: E402
+
+
+def build_map(scene_name, args, intr, info_intr):
+    scene = sim.make_scene(scene_name)
+    grid = Grid(scene)
+    view = grid.start(args.seed)
+    mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations), seed=args.seed)
+    unc = info.init_uncertainty(mapper.gaussians.capacity)
+    rng = np.random.default_rng(args.seed + 1)
+    h_train, visited = None, {view}
+    for step in range(args.steps + 1):
+        pose = grid.poses([view])
+        pose = rg.Pose(pose.R[0], pose.t[0])
+        rgb, depth = scene.render(intr, pose)
+        upd = mapper.add_frame(rgb, depth, pose)
+        unc = info.update_uncertainty(unc, upd.means_before, upd.means_after, upd.active, touched=upd.touched,
+                                      per_step=True)
+        h_train = info.add_views(h_train, mapper.gaussians, info_intr, pose)
+        if step == args.steps:
+            break
+        near = [c for c in grid.neighbours(view) if c not in visited] or grid.neighbours(view)
+        view = near[int(rng.integers(len(near)))]
+        visited.add(view)
+    cands = [c for c in grid.neighbours(view) if c not in visited] or grid.neighbours(view)
+    return mapper.gaussians, unc.value, info.conform(h_train, mapper.gaussians), pad_poses(grid.poses(cands)), len(cands)
+
+
+def median_time(fn, reps):
+    jax.block_until_ready(fn())  # warm-up (compilation)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def metrics_times(g, u, h, poses, intr, info_intr, mesh, reps, exact=True):
+    var = info.variance_from_uncertainty(g, u)
+    out = {"heuristic_paper_s": median_time(lambda: info.view_utility(g, u, intr, poses), reps),
+           "heuristic_occluded_s": median_time(lambda: info.view_utility(g, u, intr, poses,
+                                                                         occlusion=info.Occlusion()), reps)}
+    if exact:
+        out["exact_trace_s"] = median_time(
+            lambda: parallel.information_scores(g, var, info_intr, poses, mesh=mesh, metric="trace"), reps)
+        out["fisherrf_s"] = median_time(
+            lambda: parallel.information_scores(g, h, info_intr, poses, mesh=mesh, metric="fisher"), reps)
+    return out
+
+
+def matmul_times(x, m):
+    """The transform as it was before session 11 (a matrix product)."""
+    return x @ m
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenes", nargs="+", default=["room0", "room1", "room2", "room3", "room4"])
+    ap.add_argument("--steps", type=int, default=30, help="random steps that build the map")
+    ap.add_argument("--iterations", type=int, default=50)
+    ap.add_argument("--width", type=int, default=96)
+    ap.add_argument("--height", type=int, default=72)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-ab", action="store_true", help="skip the matrix-product A/B")
+    ap.add_argument("--tag", default="")
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = ap.parse_args()
+    intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
+    info_intr = rg.Intrinsics.from_fov(64, 48, 90.0)
+    mesh = parallel.make_mesh()
+    rows = []
+    for name in args.scenes:
+        g, u, h, poses, n = build_map(name, args, intr, info_intr)
+        row = {"scene": name, "n_gaussians": int(np.asarray(g.num_active())), "capacity": g.capacity,
+               "candidates": n, "padded": int(poses.R.shape[0])}
+        row.update(metrics_times(g, u, h, poses, intr, info_intr, mesh, args.reps))
+        for metric in ("exact_trace_s", "fisherrf_s"):
+            for heur in ("heuristic_paper_s", "heuristic_occluded_s"):
+                row[f"ratio_{metric[:-2]}_{heur[10:-2]}"] = row[metric] / row[heur]
+        if not args.no_ab:
+            fast = types._times_3x3
+            try:
+                types._times_3x3 = matmul_times
+                jax.clear_caches()
+                before = metrics_times(g, u, h, poses, intr, info_intr, mesh, args.reps)
+            finally:
+                types._times_3x3 = fast
+                jax.clear_caches()
+            row.update({"matmul_" + k: v for k, v in before.items()})
+        rows.append(row)
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+               "backend": jax.default_backend()}
+    os.makedirs(args.out, exist_ok=True)
+    base = os.path.join(args.out, f"info_timing{args.tag}")
+    with open(base + ".json", "w") as f:
+        json.dump({"machine": machine, "settings": {k: v for k, v in vars(args).items() if k != "out"},
+                   "rows": rows}, f, indent=2)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    keys = [("heuristic_paper_s", "heuristic (paper v)"), ("heuristic_occluded_s", "heuristic (occlusion-aware)"),
+            ("exact_trace_s", "exact trace"), ("fisherrf_s", "FisherRF")]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(len(rows))
+    for i, (k, label) in enumerate(keys):
+        ax.bar(x + (i - 1.5) * 0.2, [r[k] for r in rows], 0.2, label=label)
+    ax.set_yscale("log")
+    ax.set_xticks(x, [f"{r['scene']}\n{r['n_gaussians'] // 1000}k G, {r['candidates']} cand." for r in rows])
+    ax.set_ylabel("s per step (median)")
+    ax.set_title("Metric time per step on the same candidates")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(base + ".png", dpi=120)
+
+
+if __name__ == "__main__":
+    main()
