@@ -59,9 +59,15 @@ METHODS = {
     # ExploreConfig.target_hysteresis: the last target stays a candidate with its Omega x 1.5.
     "rtguide_per_step_hyst": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
                                   target_patience=0),
-    # The same with the give-up rule (ExploreConfig.target_patience: 10 steps without 0.3 m of progress).
+    # The same with the give-up rule (ExploreConfig.target_patience: 10 steps without 0.3 m of
+    # progress); the explorer's default since session 11.
     "rtguide_per_step_commit": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5),
 }
+# Every other RT-GuIDE method keeps the paper's fresh target choice at each replanning, as when
+# it was measured (ExploreConfig.target_hysteresis was 0 by default until session 11).
+for _spec in METHODS.values():
+    if _spec.get("policy") == "rtguide":
+        _spec.setdefault("target_hysteresis", 0.0)
 
 
 def main():

@@ -117,6 +117,8 @@ def _load_scene(args):
 def cmd_explore(args) -> int:
     if args.budget is not None and not args.budget > 0:
         return _fail("--budget must be a positive number of simulated seconds")
+    if args.commitment is not None and not (math.isfinite(args.commitment) and args.commitment >= 0):
+        return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
     out = args.resume or args.out
     err = _writable(out)
     if err:
@@ -137,7 +139,10 @@ def cmd_explore(args) -> int:
         err = _writable(os.path.dirname(os.path.abspath(args.rerun)))
         if err:
             return _fail(err)
-    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, uncertainty_rule=args.uncertainty_rule)
+    if args.commitment is None:
+        args.commitment = ex_mod.ExploreConfig.target_hysteresis
+    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, uncertainty_rule=args.uncertainty_rule,
+                               target_hysteresis=float(args.commitment))
     explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
     budget = args.budget if args.budget is not None else DEFAULT_BUDGET
     ckpt_dir = os.path.join(out, "checkpoint")
@@ -145,10 +150,12 @@ def cmd_explore(args) -> int:
         arrays, meta = rio.load_checkpoint(ckpt_dir)
         if meta.get("config", {}).get("seed") != args.seed:
             return _fail(f"checkpoint was made with --seed {meta.get('config', {}).get('seed')}, not {args.seed}")
-        for key, flag in (("policy", "--policy"), ("uncertainty_rule", "--uncertainty-rule")):
+        for key, flag, ours in (("policy", "--policy", args.policy),
+                                ("uncertainty_rule", "--uncertainty-rule", args.uncertainty_rule),
+                                ("target_hysteresis", "--commitment", args.commitment)):
             made = meta.get("config", {}).get(key)
-            if made is not None and made != getattr(args, key):
-                return _fail(f"checkpoint was made with {flag} {made}, not {getattr(args, key)}")
+            if made is not None and made != ours:
+                return _fail(f"checkpoint was made with {flag} {made}, not {ours}")
         explorer.load_state_dict(arrays, meta)
         budget = meta.get("budget", budget) if args.budget is None else budget
     sinks = []
@@ -301,6 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--uncertainty-rule", default="per_step", choices=["per_step", "displacement", "touched"],
                    help="RT-GuIDE's uncertainty bookkeeping: per_step (default: displacement per gradient step), "
                         "displacement (the paper's), touched")
+    e.add_argument("--commitment", type=float, default=None, metavar="H",
+                   help="keep the last guidance target unless a new one is (1 + H) times better, giving it up "
+                        "after 10 steps without progress (ExploreConfig.target_hysteresis, its default when "
+                        "not given; 0: the paper's fresh choice at every replanning)")
     e.add_argument("--out", default="out")
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")

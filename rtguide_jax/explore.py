@@ -87,14 +87,17 @@ class ExploreConfig:
     # Commitment to the current target (ours; the paper picks the best viewpoint afresh at every
     # replanning): the last target viewpoint stays a candidate, scored with its region's current
     # Omega times (1 + target_hysteresis), until the robot is within the planner's goal radius of
-    # it or its region's Omega is gone; a new viewpoint must beat it by that factor.  At 1 Hz
-    # replanning the best viewpoint can swap between rooms from one step to the next, and the
-    # robot then dithers between them (apartment0's corridor).  0: off (the paper).  Measured with
-    # 0.5 on apartment0, 300 s (experiments/results/closed_loop_s10_apt0_hyst.md): 21.02 dB /
-    # coverage 0.695 against 24.62 / 0.877 without: the robot held a target in the north-east
-    # room it never reached within the goal radius and circled there for ~200 s.  A commitment
-    # needs a give-up rule (progress over the last steps) before it can help.
-    target_hysteresis: float = 0.0
+    # it, its region's Omega is gone, or it is given up (below); a new viewpoint must beat it by
+    # that factor.  At 1 Hz replanning the best viewpoint can swap between rooms from one step to
+    # the next, and the robot then dithers between them (apartment0's corridor).  0: off (the
+    # paper).  Measured at 300 s (experiments/results/closed_loop_s11_apt0_commit.md,
+    # closed_loop_s11_rooms_commit.md; the same runs without: closed_loop_s10_apt0.md,
+    # closed_loop_1hz_s8.md): apartment0 26.31 dB / coverage 0.906 against 24.62 / 0.877, room0
+    # 28.51 / 0.918 against 28.08 / 0.912, room1 29.03 / 0.945 against 28.49 / 0.903.  Without the
+    # give-up rule (target_patience 0) it was far worse on apartment0 (21.02 / 0.695,
+    # closed_loop_s10_apt0_hyst.md): the robot held a target in the north-east room it never
+    # reached within the goal radius and circled there for ~200 s.
+    target_hysteresis: float = 0.5
     # The give-up rule of the commitment (ours; only with target_hysteresis > 0): a held target whose
     # travel distance (over the floor grid with guidance_links="grid", else straight) has not
     # shrunk by target_progress metres within target_patience steps is dropped, and viewpoints
@@ -697,7 +700,8 @@ class Explorer:
             "frontier_done": self._frontier_done,
             "target": None if self._target is None else list(self._target),
             "abandoned": [list(a) for a in self._abandoned],
-            "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule},
+            "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule,
+                       "target_hysteresis": self.cfg.target_hysteresis},
         }
         return arrays, meta
 

@@ -107,6 +107,8 @@ def test_bad_ply_files_fail_before_allocating(tmp_path):
     (["explore", "--scene-file", "/does/not/exist.bam"], "scene file not found"),
     (["explore", "--budget", "0"], "--budget"),
     (["explore", "--budget", "-3"], "--budget"),
+    (["explore", "--commitment", "-1"], "--commitment"),
+    (["explore", "--commitment", "nan"], "--commitment"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     out = tmp_path / "o"
@@ -131,11 +133,13 @@ def test_cli_resume_with_other_settings_fails_and_keeps_the_checkpoint(tmp_path,
     from rtguide_jax import io as rio
 
     ckpt = tmp_path / "run" / "checkpoint"
-    meta = {"step": 3, "config": {"seed": 0, "policy": "rtguide", "uncertainty_rule": "displacement"}}
+    meta = {"step": 3, "config": {"seed": 0, "policy": "rtguide", "uncertainty_rule": "displacement",
+                                  "target_hysteresis": 0.5}}
     rio.save_checkpoint(str(ckpt), {"x": np.zeros(3)}, meta)
     before = sorted(p.name for p in ckpt.iterdir())
     for extra, message in ((["--uncertainty-rule", "per_step"], "--uncertainty-rule displacement"),
-                           (["--uncertainty-rule", "displacement", "--policy", "frontier"], "--policy rtguide")):
+                           (["--uncertainty-rule", "displacement", "--policy", "frontier"], "--policy rtguide"),
+                           (["--uncertainty-rule", "displacement", "--commitment", "0"], "--commitment 0.5")):
         code = cli.main(["explore", "--resume", str(tmp_path / "run"), "--quiet"] + extra)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0]
@@ -373,7 +377,8 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     vps = np.array([[2.5, 0.5, 0.0], [0.8, 0.6, 0.0], [2.5, 2.8, 0.0]])
     om = np.array([3e-4, 1e-4, 2e-4])
     tree = np.array([0.0, 1e-4 * np.exp(-0.32 / 4), 0.0])  # the tree reaches only the near one
-    best, path, on_grid = explore.Explorer._grid_links(stub, vps, om, 1, [(0.5, 0.5), (0.8, 0.6)], tree)
+    best, path, on_grid = explore.Explorer._grid_links(stub, vps, om, 1, [(0.5, 0.5), (0.8, 0.6)], tree,
+                                                       fm.distances(stub.state[:2], unknown=True))
     # Passable by brute force: not occupied and farther than the robot radius from every occupied cell.
     ii, jj = np.indices(fm.shape)
     occ = np.argwhere(fm.grid == OCCUPIED)
@@ -396,7 +401,8 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     assert arc == pytest.approx(dist[ij[0, 0], ij[0, 1]], abs=1e-6)
     # The tree's viewpoint wins where it scores best: nothing changes.
     tree2 = np.array([0.0, 1.0, 0.0])
-    assert explore.Explorer._grid_links(stub, vps, om, 1, ["tree"], tree2) == (1, ["tree"], False)
+    assert explore.Explorer._grid_links(stub, vps, om, 1, ["tree"], tree2,
+                                        fm.distances(stub.state[:2], unknown=True)) == (1, ["tree"], False)
 
 
 def test_unknown_guidance_links_fail_clearly():
@@ -422,7 +428,7 @@ def test_target_hysteresis_keeps_the_last_target_until_reached():
         v3, o3, _ = keep(stub, vps, om, rid, np.array([4.0, 0.0, om_k]))
         assert len(v3) == 1 and stub._target is None
     # Off: nothing is added.
-    stub.cfg, stub._target, stub.state = explore.ExploreConfig(), held, np.zeros(3)
+    stub.cfg, stub._target, stub.state = explore.ExploreConfig(target_hysteresis=0.0), held, np.zeros(3)
     assert len(keep(stub, vps, om, rid, omega)[0]) == 1
 
 
