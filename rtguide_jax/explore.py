@@ -92,7 +92,8 @@ class ExploreConfig:
     # the next, and the robot then dithers between them (apartment0's corridor).  0: off (the
     # paper).  Measured at 300 s (experiments/results/closed_loop_s11_apt0_commit.md,
     # closed_loop_s11_rooms_commit.md; the same runs without: closed_loop_s10_apt0.md,
-    # closed_loop_1hz_s8.md): apartment0 26.31 dB / coverage 0.906 against 24.62 / 0.877, room0
+    # closed_loop_1hz_s8.md): apartment0 26.31 dB / coverage 0.906 against 24.62 / 0.877 (on the idle
+    # machine, closed_loop_s11_apt0_commit_alone.md: 24.25 / 0.910, 1.57 s per step), room0
     # 28.51 / 0.918 against 28.08 / 0.912, room1 29.03 / 0.945 against 28.49 / 0.903.  Without the
     # give-up rule (target_patience 0) it was far worse on apartment0 (21.02 / 0.695,
     # closed_loop_s10_apt0_hyst.md): the robot held a target in the north-east room it never
