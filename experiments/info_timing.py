@@ -70,16 +70,15 @@ def median_time(fn, reps):
     return float(np.median(ts))
 
 
-def metrics_times(g, u, h, poses, intr, info_intr, mesh, reps, exact=True):
+def metrics_times(g, u, h, poses, intr, info_intr, mesh, reps):
     var = info.variance_from_uncertainty(g, u)
     out = {"heuristic_paper_s": median_time(lambda: info.view_utility(g, u, intr, poses), reps),
            "heuristic_occluded_s": median_time(lambda: info.view_utility(g, u, intr, poses,
                                                                          occlusion=info.Occlusion()), reps)}
-    if exact:
-        out["exact_trace_s"] = median_time(
-            lambda: parallel.information_scores(g, var, info_intr, poses, mesh=mesh, metric="trace"), reps)
-        out["fisherrf_s"] = median_time(
-            lambda: parallel.information_scores(g, h, info_intr, poses, mesh=mesh, metric="fisher"), reps)
+    out["exact_trace_s"] = median_time(
+        lambda: parallel.information_scores(g, var, info_intr, poses, mesh=mesh, metric="trace"), reps)
+    out["fisherrf_s"] = median_time(
+        lambda: parallel.information_scores(g, h, info_intr, poses, mesh=mesh, metric="fisher"), reps)
     return out
 
 
