@@ -30,6 +30,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 import rtguide_jax as rg  # noqa: E402
+import timing  # noqa: E402  (beside this script)
 from reference import render_dense  # noqa: E402
 from rtguide_jax.render._binning import tile_grid  # noqa: E402
 from rtguide_jax.render._composite import tile_pixels, untile  # noqa: E402
@@ -104,12 +105,7 @@ def make_topk_renderer(intr, tile_size, capacity):
 # ------------------------------------------------------------------ timing
 
 def median_time(fn, *args, reps=5):
-    jax.block_until_ready(fn(*args))  # warm-up (compile)
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
+    times = timing.run_times(lambda: fn(*args), reps)  # after one warm-up (compile)
     return float(np.median(times)), float(np.min(times)), float(np.max(times))
 
 

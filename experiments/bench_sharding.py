@@ -36,26 +36,19 @@ if ARGS is not None and "xla_force_host_platform_device_count" not in os.environ
 
 import json  # noqa: E402
 import platform  # noqa: E402
-import time  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
+import timing  # noqa: E402
 import rtguide_jax as rg  # noqa: E402
 from rtguide_jax import info, parallel  # noqa: E402
 from rtguide_jax.plan import collision  # noqa: E402
 
 
 def median_time(fn, repeats):
-    jax.block_until_ready(fn())  # compile + warm-up
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return timing.median_time(fn, repeats, warmup=2)  # compile + one more warm-up
 
 
 def room_map(n, rng):

@@ -23,12 +23,12 @@ import json
 import os
 import platform
 import sys
-import time
 
 import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
+from timing import median_time  # noqa: E402
 from view_selection import Grid, pad_poses  # noqa: E402
 
 import rtguide_jax as rg  # noqa: E402
@@ -58,16 +58,6 @@ def build_map(scene_name, args, intr, info_intr):
         visited.add(view)
     cands = [c for c in grid.neighbours(view) if c not in visited] or grid.neighbours(view)
     return mapper.gaussians, unc.value, info.conform(h_train, mapper.gaussians), pad_poses(grid.poses(cands)), len(cands)
-
-
-def median_time(fn, reps):
-    jax.block_until_ready(fn())  # warm-up (compilation)
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def metrics_times(g, u, h, poses, intr, info_intr, mesh, reps):

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rtguide_jax as rg
+import timing  # beside this script
 from rtguide_jax.plan import collision, primitives, search
 
 ROBOT_RADIUS = 0.25
@@ -80,12 +81,7 @@ def numpy_loop(points, means, reach_sq, keep):
 
 
 def timed(fn, reps):
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
+    ts = timing.run_times(fn, reps)
     return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "max_s": float(np.max(ts))}
 
 

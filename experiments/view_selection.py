@@ -78,6 +78,21 @@ METHODS = {
     "rtguide_per_step_occluded": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True,
                                       per_step=True, occlusion=True,
                                       label="RT-GuIDE (per gradient step, occlusion-aware v)"),
+    # Table II's ablation on the explorer's bookkeeping (u per gradient step, occlusion-aware v):
+    # the same variants as the paper's rows above, so the heuristic that Table I compares is the
+    # one ablated.
+    "rtguide_per_step_occluded_sum": dict(metric="heuristic", mode="sum", kind="l2", noise=0.0, touched=True,
+                                          per_step=True, occlusion=True,
+                                          label="RT-GuIDE-sum (per gradient step, occlusion-aware v)"),
+    "rtguide_per_step_occluded_sq": dict(metric="heuristic", mode="count", kind="sq", noise=0.0, touched=True,
+                                         per_step=True, occlusion=True,
+                                         label="RT-GuIDE-sq (per gradient step, occlusion-aware v)"),
+    "rtguide_per_step_occluded_noise": dict(metric="heuristic", mode="count", kind="l2", noise=0.1, touched=True,
+                                            per_step=True, occlusion=True,
+                                            label="RT-GuIDE (noise 0.1, per gradient step, occlusion-aware v)"),
+    "rtguide_per_step_occluded_sq_noise": dict(metric="heuristic", mode="count", kind="sq", noise=0.1,
+                                               touched=True, per_step=True, occlusion=True,
+                                               label="RT-GuIDE-sq (noise 0.1, per gradient step, occlusion-aware v)"),
     # The exact metric with Var from the per-step u (the explorer's default bookkeeping); its
     # Spearman column compares it with rtguide_per_step's xi on the same candidates.
     "exact_trace_per_step": dict(metric="exact", kind="l2", noise=0.0, touched=True, per_step=True,
@@ -86,6 +101,10 @@ METHODS = {
 TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
 TABLE_I_PER_STEP = ["rtguide_per_step", "rtguide_per_step_occluded", "exact_trace_per_step", "fisherrf", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
+TABLE_II_PER_STEP = ["rtguide_per_step_occluded", "rtguide_per_step_occluded_sum", "rtguide_per_step_occluded_sq",
+                     "rtguide_per_step_occluded_noise", "rtguide_per_step_occluded_sq_noise"]
+# The -sum row each heuristic is held against (the same bookkeeping and visibility).
+SUM_OF = {"rtguide": "rtguide_sum", "rtguide_per_step_occluded": "rtguide_per_step_occluded_sum"}
 VARIANTS = ["rtguide_per_step", "rtguide_per_step_fresh", "rtguide_per_step_occluded", "rtguide_fresh",
             "rtguide_reset", "rtguide_touched", "random"]
 GRID = 0.5
@@ -282,6 +301,8 @@ def write(out_dir, tag, payload):
           table(rows, TABLE_I_PER_STEP, common(TABLE_I_PER_STEP)), "",
           "## Table II: ablation of the heuristic (means over scenes)", "",
           table(rows, TABLE_II, common(TABLE_II)), "",
+          "## Table II on the explorer's bookkeeping (u per gradient step, occlusion-aware v; means over scenes)",
+          "", table(rows, TABLE_II_PER_STEP, common(TABLE_II_PER_STEP)), "",
           "## Variants of the bookkeeping and visibility (means over scenes)", "",
           table(rows, VARIANTS, common(VARIANTS)), "",
           "## Spearman rank correlation, heuristic xi vs exact trace, over each step's candidates", "",
@@ -324,7 +345,8 @@ def targets(rows):
                              ("rtguide_per_step_occluded", "exact_trace_per_step",
                               " (per-step bookkeeping, occlusion-aware v)")):
         # Every comparison over the scenes all its methods ran on.
-        group = (heur, exact, "fisherrf", "random", "rtguide_sum")
+        sum_m = SUM_OF.get(heur)
+        group = (heur, exact, "fisherrf", "random") + ((sum_m,) if sum_m else ())
         have = [m for m in group if any(r["method"] == m for r in rows)]
         scenes = {r["scene"] for r in rows if r["method"] == heur}
         for m in have:
@@ -353,7 +375,7 @@ def targets(rows):
             best = max(p[exact], p["fisherrf"])
             t[f"within 1.5 dB of the better exact metric{tag}"] = (
                 f"{p[heur] - best:+.2f} dB ({'met' if p[heur] >= best - 1.5 else 'NOT met'})")
-        for other in ("random", "rtguide_sum"):
+        for other in ("random",) + ((sum_m,) if sum_m else ()):
             if p[heur] is not None and p[other] is not None:
                 t[f"above {other}{tag}"] = f"{p[heur] - p[other]:+.2f} dB ({'met' if p[heur] > p[other] else 'NOT met'})"
     return t
@@ -407,6 +429,9 @@ def main():
     ap.add_argument("--quick", action="store_true", help="smoke run: one scene, 4 steps, 10 iterations, 48x36")
     ap.add_argument("--fresh", action="store_true", help="ignore finished runs in the JSON")
     ap.add_argument("--tag", default="")
+    ap.add_argument("--merge", nargs="+", default=[], metavar="TAG",
+                    help="first take the finished rows of these tags' JSONs (same settings; the first "
+                         "row of a (scene, method) wins), e.g. to pool runs made in parallel")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     if args.quick:
@@ -420,12 +445,20 @@ def main():
     path = os.path.join(args.out, f"view_selection{args.tag}.json")
     settings = {k: v for k, v in vars(args).items() if k not in ("out", "fresh")}
     rows = []
+    keep = ("steps", "iterations", "width", "height", "seed", "densify_stride", "test_views")
     if os.path.exists(path) and not args.fresh:
         with open(path) as f:
             old = json.load(f)
-        keep = ("steps", "iterations", "width", "height", "seed", "densify_stride", "test_views")
         if all(old["settings"].get(k) == settings[k] for k in keep):
             rows = old["rows"]
+    for other in args.merge:
+        with open(os.path.join(args.out, f"view_selection{other}.json")) as f:
+            old = json.load(f)
+        diff = [k for k in keep if old["settings"].get(k) != settings[k]]
+        if diff:
+            raise SystemExit(f"--merge {other}: its settings differ in {', '.join(diff)}")
+        rows += [r for r in old["rows"] if not any(q["scene"] == r["scene"] and q["method"] == r["method"]
+                                                    for q in rows)]
     machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
                "backend": jax.default_backend()}
     for scene_name in args.scenes:
