@@ -6,6 +6,7 @@ Drivers own loops, seeds, files and progress output; the library prints nothing.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import os
@@ -222,10 +223,21 @@ def cmd_evaluate(args) -> int:
         g = rio.read_ply(path)
     except ValueError as e:
         return _fail(str(e))
-    result = report.evaluate_map(g, scene, seed=saved.get("seed", 0))
+    path_xy, traj = None, os.path.join(args.dir, "trajectory.csv")
+    if os.path.isfile(traj):  # the misses by distance to the path, and their plot
+        with open(traj, newline="") as f:
+            path_xy = [(float(r["x"]), float(r["y"])) for r in csv.DictReader(f)]
+    result = report.evaluate_map(g, scene, seed=saved.get("seed", 0), path_xy=path_xy,
+                                 misses_png=os.path.join(args.dir, "misses.png") if path_xy else None)
     with open(os.path.join(args.dir, "evaluation.json"), "w") as f:
         json.dump(result, f, indent=2)
-    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items() if k != "misses"}))
+    if "misses" in result:  # where the coverage is lost, in one line (the rows are in evaluation.json)
+        far = sum(r["share_of_misses"] for r in result["misses"]["by_path_distance"] if r["from_m"] >= 3.0)
+        sparse = result["misses"]["by_gap"][0]["share_of_misses"]
+        print(f"missed surface samples: {result['misses']['missed']} of {result['misses']['samples']}; "
+              f"{far:.0%} of them >= 3 m from the robot's path, {sparse:.0%} within 10 cm of a Gaussian "
+              f"(mapped too sparsely); plot: {os.path.join(args.dir, 'misses.png')}")
     return 0
 
 
@@ -332,7 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--time-limit", type=float, default=30.0, help="seconds of search")
     pl.add_argument("--out", default=None, help="folder for plan.json and plan.png")
     pl.set_defaults(func=cmd_plan)
-    v = sub.add_parser("evaluate", help="recompute the metrics of a saved map (DIR/map.ply)")
+    v = sub.add_parser("evaluate", help="recompute the metrics of a saved map (DIR/map.ply); with DIR/trajectory.csv, "
+                                        "also where its coverage is lost (evaluation.json's misses, misses.png)")
     v.add_argument("dir")
     v.set_defaults(func=cmd_evaluate)
     return p

@@ -115,3 +115,42 @@ def coverage(map_points, surface_points, *, threshold=0.05, accuracy_points=None
         "completion_cm": float(np.mean(to_map) * 100.0),
         "accuracy_cm": float(np.mean(to_surface) * 100.0) if len(to_surface) else float("nan"),
     }
+
+
+PATH_BINS = (0.0, 1.0, 2.0, 3.0, 5.0, np.inf)  # metres from the robot's path (top-down)
+GAP_BINS = (0.05, 0.1, 0.2, 0.5, np.inf)  # metres from a missed sample to the nearest map point
+
+
+def coverage_misses(map_points, surface_points, path_xy, *, threshold=0.05, path_bins=PATH_BINS,
+                    gap_bins=GAP_BINS):
+    """Where a map's coverage is lost: the surface samples farther than ``threshold`` from every
+    map point, broken down by their top-down distance to the robot's path (a part the robot
+    never went near) and by their distance to the map (a gap just over the threshold is a
+    surface mapped too sparsely, a large one a surface not mapped at all).
+
+    Returns (missed (S,) bool, breakdown dict: "by_path_distance" rows of [lo, hi) (hi None:
+    unbounded, so the dict is strict JSON), samples,
+    missed fraction among them, share of all misses; "by_gap" rows of [lo, hi), share of misses).
+    """
+    surface_points = np.asarray(surface_points, np.float64).reshape(-1, 3)
+    to_map = _nearest_distances(surface_points, map_points)
+    missed = to_map >= threshold
+    path_xy = np.asarray(path_xy, np.float64).reshape(-1, 2)
+    if len(path_xy):
+        pts2 = np.c_[surface_points[:, :2], np.zeros(len(surface_points))]
+        to_path = _nearest_distances(pts2, np.c_[path_xy, np.zeros(len(path_xy))])
+    else:
+        to_path = np.full(len(surface_points), np.inf)
+    n_missed = max(int(missed.sum()), 1)
+    by_path = []
+    for lo, hi in zip(path_bins[:-1], path_bins[1:]):
+        sel = (to_path >= lo) & ((to_path < hi) | (hi == np.inf))  # the last bin holds "no path" too
+        by_path.append({"from_m": float(lo), "to_m": float(hi) if np.isfinite(hi) else None, "samples": int(sel.sum()),
+                        "missed_fraction": float(missed[sel].mean()) if sel.any() else 0.0,
+                        "share_of_misses": float((missed & sel).sum() / n_missed)})
+    by_gap = []
+    for lo, hi in zip(gap_bins[:-1], gap_bins[1:]):
+        sel = missed & (to_map >= lo) & ((to_map < hi) | (hi == np.inf))
+        by_gap.append({"from_m": float(lo), "to_m": float(hi) if np.isfinite(hi) else None, "share_of_misses": float(sel.sum() / n_missed)})
+    return missed, {"samples": int(len(surface_points)), "missed": int(missed.sum()),
+                    "by_path_distance": by_path, "by_gap": by_gap}

@@ -31,8 +31,13 @@ def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
     return result
 
 
-def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160, height: int = 120) -> dict:
-    """Metrics of a saved map against the scene (same test poses as the run that made it)."""
+def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160, height: int = 120,
+                 path_xy=None, misses_png: str | None = None) -> dict:
+    """Metrics of a saved map against the scene (same test poses as the run that made it).
+
+    With ``path_xy`` (the robot's (T, 2) positions, e.g. from trajectory.csv), ``result["misses"]``
+    breaks the uncovered surface samples down by their distance to the path and to the map
+    (:func:`metrics.coverage_misses`), and ``misses_png`` gets a top-down plot of them."""
     from rtguide_jax import metrics, sim
     from rtguide_jax import render as rr
     from rtguide_jax.types import Intrinsics, Pose
@@ -47,10 +52,32 @@ def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160
         rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
     result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
     active = np.asarray(g.active) > 0.5
-    result.update(metrics.coverage(np.asarray(g.means)[active], sim.observable_samples(scene, 20000, seed=0, intr=intr),
-                                   accuracy_points=scene.surface_samples(metrics.ACCURACY_SAMPLES, seed=1)))
+    means = np.asarray(g.means)[active]
+    pts = sim.observable_samples(scene, 20000, seed=0, intr=intr)
+    result.update(metrics.coverage(means, pts, accuracy_points=scene.surface_samples(metrics.ACCURACY_SAMPLES, seed=1)))
     result["n_gaussians"] = int(active.sum())
+    if path_xy is not None:
+        missed, result["misses"] = metrics.coverage_misses(means, pts, path_xy)
+        if misses_png:
+            plot_misses(misses_png, pts, missed, path_xy, scene.bounds, result["coverage"])
     return result
+
+
+def plot_misses(path, pts, missed, path_xy, bounds, coverage):
+    """Top-down: the observable surface samples the map covers (grey) and misses (red), and the
+    robot's path."""
+    plt = _mpl()
+    path_xy = np.asarray(path_xy, np.float64).reshape(-1, 2)
+    fig, ax = plt.subplots(figsize=(7, 6))
+    ax.scatter(pts[~missed, 0], pts[~missed, 1], s=0.4, c="0.7", label="covered")
+    ax.scatter(pts[missed, 0], pts[missed, 1], s=0.8, c="tab:red", label="missed")
+    if len(path_xy):
+        ax.plot(path_xy[:, 0], path_xy[:, 1], "-", color="tab:blue", lw=0.8, label="robot path")
+    lo, hi = bounds
+    ax.set_xlim(lo[0] - 0.3, hi[0] + 0.3); ax.set_ylim(lo[1] - 0.3, hi[1] + 0.3)
+    ax.set_aspect("equal"); ax.legend(loc="upper right", fontsize=8, markerscale=6)
+    ax.set_title(f"observable surface samples: coverage {coverage:.3f} (5 cm)")
+    fig.tight_layout(); fig.savefig(path, dpi=120); plt.close(fig)
 
 
 def _mpl():

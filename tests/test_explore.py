@@ -172,7 +172,11 @@ def test_cli_explore_end_to_end(tmp_path):
     ev = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "evaluate", str(out)], env=env, capture_output=True,
                         text=True, timeout=900)
     assert ev.returncode == 0, ev.stderr[-2000:]
-    assert json.load(open(out / "evaluation.json"))["n_gaussians"] == m["n_gaussians"]
+    ev_json = json.load(open(out / "evaluation.json"))
+    assert ev_json["n_gaussians"] == m["n_gaussians"]
+    assert ev_json["coverage"] == pytest.approx(m["coverage"], abs=1e-6)  # the run's own figure
+    assert (out / "misses.png").exists() and "missed surface samples" in ev.stdout
+    assert sum(r["samples"] for r in ev_json["misses"]["by_path_distance"]) == ev_json["misses"]["samples"]
 
 
 def wall_map(path):

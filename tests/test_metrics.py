@@ -78,3 +78,34 @@ def test_lpips_is_zero_for_identical_and_grows_with_noise():
     c = np.clip(a + rng.normal(0, 0.3, a.shape), 0, 1).astype(np.float32)
     assert metrics.lpips(a, a) == pytest.approx(0.0, abs=1e-6)
     assert 0.0 < metrics.lpips(b, a) < metrics.lpips(c, a)
+
+
+def test_coverage_misses_against_brute_force():
+    rng = np.random.default_rng(3)
+    surf = np.c_[rng.uniform(0, 8, (400, 2)), rng.uniform(0, 2, 400)]
+    mp = surf[:250] + rng.normal(0, 0.03, (250, 3))
+    mp = np.concatenate([mp, surf[250:300] + np.array([0.12, 0.0, 0.0])])  # 50 near misses, 12 cm off
+    path = np.c_[np.linspace(0, 8, 30), np.full(30, 1.0)]
+    missed, out = metrics.coverage_misses(mp, surf, path)
+    d = np.linalg.norm(surf[:, None] - mp[None], axis=-1).min(1)
+    np.testing.assert_array_equal(missed, d >= 0.05)
+    assert out["missed"] == int((d >= 0.05).sum()) and out["samples"] == 400
+    dp = np.array([min(np.hypot(*(s[:2] - p)) for p in path) for s in surf])
+    rows = out["by_path_distance"]
+    assert sum(r["samples"] for r in rows) == 400
+    assert sum(r["share_of_misses"] for r in rows) == pytest.approx(1.0)
+    for r in rows:
+        hi = np.inf if r["to_m"] is None else r["to_m"]
+        sel = (dp >= r["from_m"]) & (dp < hi)
+        assert r["samples"] == sel.sum()
+        assert r["missed_fraction"] == pytest.approx(missed[sel].mean() if sel.any() else 0.0)
+        assert r["share_of_misses"] == pytest.approx((missed & sel).sum() / missed.sum())
+    gaps = out["by_gap"]
+    assert sum(r["share_of_misses"] for r in gaps) == pytest.approx(1.0)
+    near = gaps[1]  # [0.1, 0.2): the samples whose map point sits 12 cm off
+    assert (near["from_m"], near["to_m"]) == (0.1, 0.2)
+    assert near["share_of_misses"] == pytest.approx(np.sum(missed & (d >= 0.1) & (d < 0.2)) / missed.sum())
+    assert near["share_of_misses"] > 0
+    # No path: every sample is infinitely far from it.
+    _, none = metrics.coverage_misses(mp, surf, np.zeros((0, 2)))
+    assert none["by_path_distance"][-1]["samples"] == 400
