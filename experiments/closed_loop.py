@@ -62,6 +62,10 @@ METHODS = {
     # The same with the give-up rule (ExploreConfig.target_patience: 10 steps without 0.3 m of
     # progress); the explorer's default since session 11.
     "rtguide_per_step_commit": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5),
+    # The same with the cost-benefit's distance scale doubled (Omega / e^(d / 8 m)): far regions
+    # weigh more (session 12: on the mesh apartment's 300 s, coverage 0.870 against 0.720).
+    "rtguide_per_step_commit_d8": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
+                                       distance_scale=8.0),
 }
 # Every other RT-GuIDE method keeps the paper's fresh target choice at each replanning, as when
 # it was measured (ExploreConfig.target_hysteresis was 0 by default until session 11).

@@ -429,6 +429,8 @@ def main():
     ap.add_argument("--quick", action="store_true", help="smoke run: one scene, 4 steps, 10 iterations, 48x36")
     ap.add_argument("--fresh", action="store_true", help="ignore finished runs in the JSON")
     ap.add_argument("--tag", default="")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: rewrite the tables, targets and plot from the finished rows (and --merge)")
     ap.add_argument("--merge", nargs="+", default=[], metavar="TAG",
                     help="first take the finished rows of these tags' JSONs (same settings; the first "
                          "row of a (scene, method) wins), e.g. to pool runs made in parallel")
@@ -443,7 +445,7 @@ def main():
     mesh = parallel.make_mesh()  # every local device; one CPU device here
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"view_selection{args.tag}.json")
-    settings = {k: v for k, v in vars(args).items() if k not in ("out", "fresh")}
+    settings = {k: v for k, v in vars(args).items() if k not in ("out", "fresh", "report_only")}
     rows = []
     keep = ("steps", "iterations", "width", "height", "seed", "densify_stride", "test_views")
     if os.path.exists(path) and not args.fresh:
@@ -461,7 +463,7 @@ def main():
                                                     for q in rows)]
     machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
                "backend": jax.default_backend()}
-    for scene_name in args.scenes:
+    for scene_name in [] if args.report_only else args.scenes:
         for method in args.methods:
             if any(r["scene"] == scene_name and r["method"] == method for r in rows):
                 continue

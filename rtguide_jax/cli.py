@@ -120,6 +120,8 @@ def cmd_explore(args) -> int:
         return _fail("--budget must be a positive number of simulated seconds")
     if args.commitment is not None and not (math.isfinite(args.commitment) and args.commitment >= 0):
         return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
+    if args.distance_scale is not None and not (math.isfinite(args.distance_scale) and args.distance_scale > 0):
+        return _fail(f"--distance-scale must be a finite number > 0, got {args.distance_scale:g}")
     out = args.resume or args.out
     err = _writable(out)
     if err:
@@ -142,8 +144,10 @@ def cmd_explore(args) -> int:
             return _fail(err)
     if args.commitment is None:
         args.commitment = ex_mod.ExploreConfig.target_hysteresis
+    if args.distance_scale is None:
+        args.distance_scale = ex_mod.ExploreConfig.distance_scale
     cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, uncertainty_rule=args.uncertainty_rule,
-                               target_hysteresis=float(args.commitment))
+                               target_hysteresis=float(args.commitment), distance_scale=float(args.distance_scale))
     explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
     budget = args.budget if args.budget is not None else DEFAULT_BUDGET
     ckpt_dir = os.path.join(out, "checkpoint")
@@ -153,7 +157,8 @@ def cmd_explore(args) -> int:
             return _fail(f"checkpoint was made with --seed {meta.get('config', {}).get('seed')}, not {args.seed}")
         for key, flag, ours in (("policy", "--policy", args.policy),
                                 ("uncertainty_rule", "--uncertainty-rule", args.uncertainty_rule),
-                                ("target_hysteresis", "--commitment", args.commitment)):
+                                ("target_hysteresis", "--commitment", args.commitment),
+                                ("distance_scale", "--distance-scale", args.distance_scale)):
             made = meta.get("config", {}).get(key)
             if made is not None and made != ours:
                 return _fail(f"checkpoint was made with {flag} {made}, not {ours}")
@@ -324,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the last guidance target unless a new one is (1 + H) times better, giving it up "
                         "after 10 steps without progress (ExploreConfig.target_hysteresis, its default when "
                         "not given; 0: the paper's fresh choice at every replanning)")
+    e.add_argument("--distance-scale", type=float, default=None, metavar="D",
+                   help="metres of the guidance's cost-benefit Omega / e^(d / D) (ExploreConfig.distance_scale, "
+                        "its default when not given): larger weighs far regions more")
     e.add_argument("--out", default="out")
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -46,7 +46,13 @@ class ExploreConfig:
     region_size: float = 2.5
     viewpoints_per_region: int = 8
     top_regions: int = 4
-    distance_scale: float = 4.0  # metres: cost-benefit Omega / e^(d / scale)
+    # Metres: cost-benefit Omega / e^(d / scale) (the paper: Omega / e^d).  On the mesh apartment
+    # (300 s, the CPU shared by four runs; experiments/results/explore_mesh300_d8_s12) 8 m gave
+    # coverage 0.870 / 19.76 dB against 0.720 / 17.35 with 4 m (explore_mesh300_s12): with 4 m the
+    # south rooms' regions, 10-20 m away over the floor grid, lost to the living room's at
+    # similar Omega.  Not yet the default: the rooms and apartment0 (which meet 0.90 with 4 m) are
+    # not re-measured with it (CLI --distance-scale; closed_loop method rtguide_per_step_commit_d8).
+    distance_scale: float = 4.0
     # Receding horizon: 1 s segments executed before replanning.  1: planning and mapping both at
     # 1 Hz, as the paper's robot ("Implementation Details"), one frame per step.  Measured on
     # room0-2 at 300 s (experiments/results/closed_loop_1hz_s8.md): 1.29-1.34 s of compute per step
@@ -702,7 +708,7 @@ class Explorer:
             "target": None if self._target is None else list(self._target),
             "abandoned": [list(a) for a in self._abandoned],
             "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule,
-                       "target_hysteresis": self.cfg.target_hysteresis},
+                       "target_hysteresis": self.cfg.target_hysteresis, "distance_scale": self.cfg.distance_scale},
         }
         return arrays, meta
 

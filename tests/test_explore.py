@@ -109,6 +109,8 @@ def test_bad_ply_files_fail_before_allocating(tmp_path):
     (["explore", "--budget", "-3"], "--budget"),
     (["explore", "--commitment", "-1"], "--commitment"),
     (["explore", "--commitment", "nan"], "--commitment"),
+    (["explore", "--distance-scale", "0"], "--distance-scale"),
+    (["explore", "--distance-scale", "inf"], "--distance-scale"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     out = tmp_path / "o"
@@ -134,12 +136,13 @@ def test_cli_resume_with_other_settings_fails_and_keeps_the_checkpoint(tmp_path,
 
     ckpt = tmp_path / "run" / "checkpoint"
     meta = {"step": 3, "config": {"seed": 0, "policy": "rtguide", "uncertainty_rule": "displacement",
-                                  "target_hysteresis": 0.5}}
+                                  "target_hysteresis": 0.5, "distance_scale": 4.0}}
     rio.save_checkpoint(str(ckpt), {"x": np.zeros(3)}, meta)
     before = sorted(p.name for p in ckpt.iterdir())
     for extra, message in ((["--uncertainty-rule", "per_step"], "--uncertainty-rule displacement"),
                            (["--uncertainty-rule", "displacement", "--policy", "frontier"], "--policy rtguide"),
-                           (["--uncertainty-rule", "displacement", "--commitment", "0"], "--commitment 0.5")):
+                           (["--uncertainty-rule", "displacement", "--commitment", "0"], "--commitment 0.5"),
+                           (["--uncertainty-rule", "displacement", "--distance-scale", "8"], "--distance-scale 4.0")):
         code = cli.main(["explore", "--resume", str(tmp_path / "run"), "--quiet"] + extra)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0]
