@@ -142,15 +142,19 @@ def coverage_misses(map_points, surface_points, path_xy, *, threshold=0.05, path
     else:
         to_path = np.full(len(surface_points), np.inf)
     n_missed = max(int(missed.sum()), 1)
-    by_path = []
-    for lo, hi in zip(path_bins[:-1], path_bins[1:]):
-        sel = (to_path >= lo) & ((to_path < hi) | (hi == np.inf))  # the last bin holds "no path" too
-        by_path.append({"from_m": float(lo), "to_m": float(hi) if np.isfinite(hi) else None, "samples": int(sel.sum()),
-                        "missed_fraction": float(missed[sel].mean()) if sel.any() else 0.0,
-                        "share_of_misses": float((missed & sel).sum() / n_missed)})
-    by_gap = []
-    for lo, hi in zip(gap_bins[:-1], gap_bins[1:]):
-        sel = missed & (to_map >= lo) & ((to_map < hi) | (hi == np.inf))
-        by_gap.append({"from_m": float(lo), "to_m": float(hi) if np.isfinite(hi) else None, "share_of_misses": float(sel.sum() / n_missed)})
+    by_path = [{"from_m": lo, "to_m": hi, "samples": int(sel.sum()),
+                "missed_fraction": float(missed[sel].mean()) if sel.any() else 0.0,
+                "share_of_misses": float((missed & sel).sum() / n_missed)}
+               for lo, hi, sel in _bins(to_path, path_bins)]  # the last bin holds "no path" too
+    by_gap = [{"from_m": lo, "to_m": hi, "share_of_misses": float((missed & sel).sum() / n_missed)}
+              for lo, hi, sel in _bins(to_map, gap_bins)]
     return missed, {"samples": int(len(surface_points)), "missed": int(missed.sum()),
                     "by_path_distance": by_path, "by_gap": by_gap}
+
+
+def _bins(values, edges):
+    """(lo, hi, mask) per bin [lo, hi) of ``edges``; an infinite last edge closes its bin (it
+    holds the infinite values) and reads None (strict JSON)."""
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (values >= lo) & ((values < hi) | (hi == np.inf))
+        yield float(lo), (float(hi) if np.isfinite(hi) else None), sel
