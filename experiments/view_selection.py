@@ -78,26 +78,21 @@ METHODS = {
     "rtguide_per_step_occluded": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, touched=True,
                                       per_step=True, occlusion=True,
                                       label="RT-GuIDE (per gradient step, occlusion-aware v)"),
-    # Table II's ablation on the explorer's bookkeeping (u per gradient step, occlusion-aware v):
-    # the same variants as the paper's rows above, so the heuristic that Table I compares is the
-    # one ablated.
-    "rtguide_per_step_occluded_sum": dict(metric="heuristic", mode="sum", kind="l2", noise=0.0, touched=True,
-                                          per_step=True, occlusion=True,
-                                          label="RT-GuIDE-sum (per gradient step, occlusion-aware v)"),
-    "rtguide_per_step_occluded_sq": dict(metric="heuristic", mode="count", kind="sq", noise=0.0, touched=True,
-                                         per_step=True, occlusion=True,
-                                         label="RT-GuIDE-sq (per gradient step, occlusion-aware v)"),
-    "rtguide_per_step_occluded_noise": dict(metric="heuristic", mode="count", kind="l2", noise=0.1, touched=True,
-                                            per_step=True, occlusion=True,
-                                            label="RT-GuIDE (noise 0.1, per gradient step, occlusion-aware v)"),
-    "rtguide_per_step_occluded_sq_noise": dict(metric="heuristic", mode="count", kind="sq", noise=0.1,
-                                               touched=True, per_step=True, occlusion=True,
-                                               label="RT-GuIDE-sq (noise 0.1, per gradient step, occlusion-aware v)"),
+}
+# Table II's ablation on the explorer's bookkeeping (u per gradient step, occlusion-aware v): the
+# paper's rows above with that bookkeeping, so the heuristic that Table I compares is the one ablated.
+for _base in ("sum", "sq", "noise", "sq_noise"):
+    _spec = METHODS[f"rtguide_{_base}"]
+    _label = _spec["label"]
+    _label = (_label[:-1] + ", " if _label.endswith(")") else _label + " (") + "per gradient step, occlusion-aware v)"
+    METHODS[f"rtguide_per_step_occluded_{_base}"] = {**_spec, "touched": True, "per_step": True, "occlusion": True,
+                                                     "label": _label}
+METHODS.update({
     # The exact metric with Var from the per-step u (the explorer's default bookkeeping); its
     # Spearman column compares it with rtguide_per_step's xi on the same candidates.
     "exact_trace_per_step": dict(metric="exact", kind="l2", noise=0.0, touched=True, per_step=True,
                                  label="exact trace (u per gradient step)"),
-}
+})
 TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
 TABLE_I_PER_STEP = ["rtguide_per_step", "rtguide_per_step_occluded", "exact_trace_per_step", "fisherrf", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
