@@ -24,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rtguide_jax import explore, info, report, sim
+from pooling import pool_rows  # beside this script
 
 COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
            ("coverage", "coverage"), ("collisions", "collisions"),
@@ -83,6 +84,14 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--fresh", action="store_true", help="ignore finished runs in the JSON")
+    ap.add_argument("--report-only", action="store_true",
+                    help="run nothing: rewrite the table, targets and plot from the finished rows (and --merge)")
+    ap.add_argument("--merge", nargs="+", default=[], metavar="TAG",
+                    help="first take the finished rows of these tags' JSONs (same budget and seed; the first "
+                         "row of a (scene, method) wins), e.g. one Table III from runs of several sessions")
+    ap.add_argument("--primary", default=None, choices=list(METHODS),
+                    help="the RT-GuIDE method the targets are checked for (default: the first rtguide* of "
+                         "--methods that has rows)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -93,7 +102,9 @@ def main():
             old = json.load(f)
         if old["settings"].get("budget") == args.budget and old["settings"].get("seed") == args.seed:
             rows = [r for r in old["rows"] if "plan_per_step_s" in r]  # finished runs are kept
-    for scene_name in args.scenes:
+    rows = pool_rows(rows, args.out, "closed_loop", args.merge, vars(args), ("budget", "seed"),
+                     finished=lambda r: "plan_per_step_s" in r, source_key="from")
+    for scene_name in [] if args.report_only else args.scenes:
         try:
             scene = sim.make_scene(scene_name)
         except ImportError as e:
@@ -129,30 +140,91 @@ def main():
             report.plot_topdown(os.path.join(run_dir, "topdown.png"), ex)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()
                               if k != "contacts"}), flush=True)
-            with open(path, "w") as f:
-                json.dump({"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-                                       "jax": jax.__version__}, "settings": vars(args), "rows": rows}, f, indent=2)
+            write_json(path, rows, args)
             write_table(rows, args)
+    write_json(path, rows, args)
     write_table(rows, args)
     plot(rows, args)
 
 
+def write_json(path, rows, args):
+    """The rows (pooled ones name their tag under "from"; their machine is that JSON's) and the
+    targets of :func:`targets`."""
+    with open(path, "w") as f:
+        json.dump({"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__},
+                   "settings": vars(args), "rows": rows, "targets": targets(rows, args)}, f, indent=2)
+
+
+def table_methods(rows, args) -> list[str]:
+    """The methods with rows: those of --methods in its order, then the others as they come."""
+    present = list(dict.fromkeys(r["method"] for r in rows))
+    return [m for m in args.methods if m in present] + [m for m in present if m not in args.methods]
+
+
 def write_table(rows, args):
-    """Table III: per scene and the mean over scenes (rewritten after every run)."""
-    lines = ["| scene | method | " + " | ".join(c[1] for c in COLUMNS) + " |",
-             "|---|---|" + "---|" * len(COLUMNS)]
+    """Table III: per scene and the mean over scenes (rewritten after every run), and the
+    issue's targets for the primary RT-GuIDE method."""
+    methods = table_methods(rows, args)
+    source = any("from" in r for r in rows)
+    lines = ["| scene | method | " + " | ".join(c[1] for c in COLUMNS) + (" | from |" if source else " |"),
+             "|---|---|" + "---|" * (len(COLUMNS) + source)]
     for r in rows:
-        lines.append(f"| {r['scene']} | {r['method']} | " + " | ".join(f"{r.get(k, np.nan):.3f}" if isinstance(r.get(k, np.nan), float) else str(r[k]) for k, _ in COLUMNS) + " |")
-    for m in args.methods:
+        lines.append(f"| {r['scene']} | {r['method']} | " + " | ".join(f"{r.get(k, np.nan):.3f}" if isinstance(r.get(k, np.nan), float) else str(r[k]) for k, _ in COLUMNS) + " |"
+                     + (f" {r.get('from', args.tag) or '(this run)'} |" if source else ""))
+    for m in methods:
         rs = [r for r in rows if r["method"] == m]
-        if rs:
-            lines.append(f"| **mean** | **{m}** | " + " | ".join(f"{np.mean([r.get(k, np.nan) for r in rs]):.3f}" for k, _ in COLUMNS) + " |")
+        lines.append(f"| **mean ({len(rs)})** | **{m}** | " + " | ".join(f"{np.mean([r.get(k, np.nan) for r in rs]):.3f}" for k, _ in COLUMNS) + " |"
+                     + (" |" if source else ""))
     with open(os.path.join(args.out, f"closed_loop{args.tag}.md"), "w") as f:
         f.write(f"Closed loop, budget {args.budget:g} simulated s, seed {args.seed}; s/step is the median wall time "
                 f"of a step (plan + mapping of its frames), s/sim s the loop's wall time per simulated second, plan s/step the planner's part, map s/frame the "
                 f"mapper's time per frame; collisions counts primitives stopped by a contact, unmapped those whose "
-                f"obstacle was not in the planner's map\n\n" + "\n".join(lines) + "\n" + survey_note(rows, args))
+                f"obstacle was not in the planner's map; mean (n): over the n scenes the method has"
+                + ("; from: the tag of the JSON the row was pooled from (--merge)" if source else "") + "\n\n"
+                + "\n".join(lines) + "\n" + survey_note(rows, args) + targets_note(rows, args))
     print("\n".join(lines))
+
+
+# The issue's targets (Table III): RT-GuIDE above both explorers in PSNR (the paper: by >= 0.8 dB),
+# coverage >= 0.90 on every scene within the budget, no collision, <= 2 s of compute per step.
+PSNR_MARGIN, COVERAGE, SECONDS_PER_STEP = 0.8, 0.90, 2.0
+
+
+def targets(rows, args) -> dict | None:
+    """Per scene of the primary method: its PSNR margin over the better of Frontier and FisherRF,
+    coverage, collisions and s/step against the targets; None without a primary method's row."""
+    primary = args.primary or next((m for m in table_methods(rows, args) if m.startswith("rtguide")), None)
+    mine = [r for r in rows if r["method"] == primary]
+    if not mine:
+        return None
+    scenes = {}
+    for r in mine:
+        base = {m: q["psnr"] for q in rows for m in ("frontier", "fisherrf") if q["scene"] == r["scene"] and q["method"] == m}
+        margin = r["psnr"] - max(base.values()) if base else None
+        scenes[r["scene"]] = dict(psnr_margin=margin, baselines=sorted(base), coverage=r["coverage"],
+                                  collisions=r["collisions"], s_per_step=r["compute_per_step_s"],
+                                  met=dict(psnr=None if margin is None else bool(margin >= PSNR_MARGIN),
+                                           coverage=bool(r["coverage"] >= COVERAGE), collisions=r["collisions"] == 0,
+                                           s_per_step=bool(r["compute_per_step_s"] <= SECONDS_PER_STEP)))
+    return dict(primary=primary, scenes=scenes)
+
+
+def targets_note(rows, args) -> str:
+    t = targets(rows, args)
+    if t is None:
+        return ""
+    out = [f"\nTargets for {t['primary']} (s/step depends on the machine and on what else it ran):\n"]
+    for sc, v in t["scenes"].items():
+        psnr = ("no baseline rows" if v["psnr_margin"] is None else
+                f"{v['psnr_margin']:+.2f} dB over the better of {' / '.join(v['baselines'])}")
+        out.append(f"- {sc}: PSNR {psnr}; coverage {v['coverage']:.3f}; {v['collisions']} collisions; "
+                   f"{v['s_per_step']:.2f} s/step")
+    for key, what in (("psnr", f"PSNR >= {PSNR_MARGIN:g} dB above Frontier and FisherRF"),
+                      ("coverage", f"coverage >= {COVERAGE:g}"), ("collisions", "no collision"),
+                      ("s_per_step", f"<= {SECONDS_PER_STEP:g} s per step")):
+        got = [v["met"][key] for v in t["scenes"].values() if v["met"][key] is not None]
+        out.append(f"- {what}: met on {sum(got)} of {len(got)} scenes")
+    return "\n".join(out) + "\n"
 
 
 def survey_note(rows, args) -> str:
@@ -173,10 +245,11 @@ def plot(rows, args):
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
     for ax, (key, label) in zip(axes, [("psnr", "PSNR [dB]"), ("coverage", "coverage"), ("depth_rmse", "depth RMSE [m]")]):
         scenes = sorted({r["scene"] for r in rows})
-        for i, m in enumerate(args.methods):
+        methods = table_methods(rows, args)
+        for i, m in enumerate(methods):
             vals = [next((r[key] for r in rows if r["method"] == m and r["scene"] == sc), np.nan) for sc in scenes]
-            ax.bar(np.arange(len(vals)) + i * 0.2, vals, width=0.2, label=m)
-        ax.set_xticks(np.arange(len(scenes)) + 0.3, scenes, fontsize=8)
+            ax.bar(np.arange(len(vals)) + i * 0.8 / len(methods), vals, width=0.8 / len(methods), label=m)
+        ax.set_xticks(np.arange(len(scenes)) + 0.4 - 0.4 / len(methods), scenes, fontsize=8)
         ax.set_title(label)
     axes[0].legend(fontsize=8)
     fig.tight_layout()

@@ -53,6 +53,7 @@ from tqdm import tqdm
 
 import rtguide_jax as rg
 from rtguide_jax import info, mapping, metrics, parallel, sim
+from pooling import pool_rows  # beside this script
 
 METHODS = {
     "rtguide": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, label="RT-GuIDE"),
@@ -448,14 +449,7 @@ def main():
             old = json.load(f)
         if all(old["settings"].get(k) == settings[k] for k in keep):
             rows = old["rows"]
-    for other in args.merge:
-        with open(os.path.join(args.out, f"view_selection{other}.json")) as f:
-            old = json.load(f)
-        diff = [k for k in keep if old["settings"].get(k) != settings[k]]
-        if diff:
-            raise SystemExit(f"--merge {other}: its settings differ in {', '.join(diff)}")
-        rows += [r for r in old["rows"] if not any(q["scene"] == r["scene"] and q["method"] == r["method"]
-                                                    for q in rows)]
+    rows = pool_rows(rows, args.out, "view_selection", args.merge, settings, keep)
     machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
                "backend": jax.default_backend()}
     for scene_name in [] if args.report_only else args.scenes:
