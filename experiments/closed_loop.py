@@ -9,6 +9,9 @@ per step.
 
 Usage:  python experiments/closed_loop.py [--scenes ...] [--methods ...] [--budget 150]
 Writes experiments/results/closed_loop.json, closed_loop.md (a Table III) and closed_loop.png.
+One Table III from runs of several sessions (each its own --tag) and the issue's targets:
+        python experiments/closed_loop.py --report-only --budget 300 --tag _table3 --merge TAG... \
+            --methods rtguide_per_step_commit_d8 frontier fisherrf gt
 """
 
 from __future__ import annotations
@@ -64,15 +67,21 @@ METHODS = {
     # progress); the explorer's default since session 11.
     "rtguide_per_step_commit": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5),
     # The same with the cost-benefit's distance scale doubled (Omega / e^(d / 8 m)): far regions
-    # weigh more (session 12: on the mesh apartment's 300 s, coverage 0.870 against 0.720).
+    # weigh more (session 12: on the mesh apartment's 300 s, coverage 0.870 against 0.720); the
+    # explorer's default since session 13.
     "rtguide_per_step_commit_d8": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
                                        distance_scale=8.0),
+    # The baselines with the explorer's default distance scale (FisherRF scores its frontier
+    # targets by information / e^(d / scale); Frontier and GT do not use it).
+    "fisherrf_d8": dict(policy="fisherrf", distance_scale=8.0),
 }
 # Every other RT-GuIDE method keeps the paper's fresh target choice at each replanning, as when
-# it was measured (ExploreConfig.target_hysteresis was 0 by default until session 11).
+# it was measured (ExploreConfig.target_hysteresis was 0 by default until session 11), and every
+# other method the distance scale of 4 m it was measured with (the default until session 13).
 for _spec in METHODS.values():
     if _spec.get("policy") == "rtguide":
         _spec.setdefault("target_hysteresis", 0.0)
+    _spec.setdefault("distance_scale", 4.0)
 
 
 def main():
@@ -87,8 +96,8 @@ def main():
     ap.add_argument("--report-only", action="store_true",
                     help="run nothing: rewrite the table, targets and plot from the finished rows (and --merge)")
     ap.add_argument("--merge", nargs="+", default=[], metavar="TAG",
-                    help="first take the finished rows of these tags' JSONs (same budget and seed; the first "
-                         "row of a (scene, method) wins), e.g. one Table III from runs of several sessions")
+                    help="first take the finished rows of --methods from these tags' JSONs (same budget and seed; the "
+                         "first row of a (scene, method) wins), e.g. one Table III from runs of several sessions")
     ap.add_argument("--primary", default=None, choices=list(METHODS),
                     help="the RT-GuIDE method the targets are checked for (default: the first rtguide* of "
                          "--methods that has rows)")
@@ -103,7 +112,7 @@ def main():
         if old["settings"].get("budget") == args.budget and old["settings"].get("seed") == args.seed:
             rows = [r for r in old["rows"] if "plan_per_step_s" in r]  # finished runs are kept
     rows = pool_rows(rows, args.out, "closed_loop", args.merge, vars(args), ("budget", "seed"),
-                     finished=lambda r: "plan_per_step_s" in r, source_key="from")
+                     finished=lambda r: "plan_per_step_s" in r and r["method"] in args.methods, source_key="from")
     for scene_name in [] if args.report_only else args.scenes:
         try:
             scene = sim.make_scene(scene_name)

@@ -159,7 +159,7 @@ def cmd_explore(args) -> int:
                                 ("uncertainty_rule", "--uncertainty-rule", args.uncertainty_rule),
                                 ("target_hysteresis", "--commitment", args.commitment),
                                 ("distance_scale", "--distance-scale", args.distance_scale)):
-            made = meta.get("config", {}).get(key)
+            made = meta.get("config", {}).get(key, _MADE_BEFORE_THE_KEY.get(key))
             if made is not None and made != ours:
                 return _fail(f"checkpoint was made with {flag} {made}, not {ours}")
         explorer.load_state_dict(arrays, meta)
@@ -303,6 +303,9 @@ def cmd_plan(args) -> int:
 
 
 DEFAULT_BUDGET = 150.0
+# Settings a checkpoint made before they were saved in it was made with: distance_scale came into
+# the checkpoint in session 12, when its default was 4 m (8 m since session 13).
+_MADE_BEFORE_THE_KEY = {"distance_scale": 4.0}
 
 
 def build_parser() -> argparse.ArgumentParser:

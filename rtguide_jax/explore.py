@@ -46,13 +46,19 @@ class ExploreConfig:
     region_size: float = 2.5
     viewpoints_per_region: int = 8
     top_regions: int = 4
-    # Metres: cost-benefit Omega / e^(d / scale) (the paper: Omega / e^d).  On the mesh apartment
+    # Metres: cost-benefit Omega / e^(d / scale) (the paper: Omega / e^d, d in metres; its scenes
+    # are single floors of MP3D houses).  8 m since session 13; 4 m before.  On the mesh apartment
     # (300 s, the CPU shared by four runs; experiments/results/explore_mesh300_d8_s12) 8 m gave
     # coverage 0.870 / 19.76 dB against 0.720 / 17.35 with 4 m (explore_mesh300_s12): with 4 m the
     # south rooms' regions, 10-20 m away over the floor grid, lost to the living room's at
-    # similar Omega.  Not yet the default: the rooms and apartment0 (which meet 0.90 with 4 m) are
-    # not re-measured with it (CLI --distance-scale; closed_loop method rtguide_per_step_commit_d8).
-    distance_scale: float = 4.0
+    # similar Omega.  On the procedural scenes at 300 s (closed_loop_s13_*_d8.md against
+    # closed_loop_s11_*commit*.md, the same code but for the scale; pooled in
+    # closed_loop_table3_s13.md): room0 29.13 dB / 0.958 against 28.51 / 0.918, room1 28.46 / 0.944
+    # against 29.03 / 0.945, room2 27.25 / 0.923 against 25.84 / 0.899, apartment0 25.34 / 0.914
+    # against 24.25 / 0.910 (mean 27.54 / 0.935 against 26.91 / 0.918; coverage >= 0.90 on all four
+    # only with 8 m).  The map grows with what the robot sees (apartment0: 111k Gaussians at 300 s
+    # against 101k).  FisherRF's frontier scores use the same scale.
+    distance_scale: float = 8.0
     # Receding horizon: 1 s segments executed before replanning.  1: planning and mapping both at
     # 1 Hz, as the paper's robot ("Implementation Details"), one frame per step.  Measured on
     # room0-2 at 300 s (experiments/results/closed_loop_1hz_s8.md): 1.29-1.34 s of compute per step

@@ -147,6 +147,15 @@ def test_cli_resume_with_other_settings_fails_and_keeps_the_checkpoint(tmp_path,
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0]
     assert sorted(p.name for p in ckpt.iterdir()) == before
+    # A checkpoint from before distance_scale was saved in it was made with the then default, 4 m:
+    # resuming it with today's default (8 m) must not silently change the run.
+    del meta["config"]["distance_scale"]
+    old = tmp_path / "old" / "checkpoint"
+    rio.save_checkpoint(str(old), {"x": np.zeros(3)}, meta)
+    assert explore.ExploreConfig.distance_scale != 4.0
+    code = cli.main(["explore", "--resume", str(tmp_path / "old"), "--quiet", "--uncertainty-rule", "displacement"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--distance-scale 4.0" in err[0]
 
 
 def _free_port():
