@@ -1,0 +1,60 @@
+"""The experiment drivers' pooling of result JSONs and closed_loop.py's target check."""
+
+import json
+import os
+import sys
+from types import SimpleNamespace
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+
+import closed_loop  # noqa: E402
+from pooling import pool_rows  # noqa: E402
+
+
+def _row(scene, method, psnr, coverage=0.95, collisions=0, s=1.5, finished=True):
+    r = dict(scene=scene, method=method, psnr=psnr, coverage=coverage, collisions=collisions, compute_per_step_s=s)
+    if finished:
+        r["plan_per_step_s"] = 0.1
+    return r
+
+
+def _write(tmp_path, tag, rows, budget=300.0, seed=0):
+    with open(tmp_path / f"closed_loop{tag}.json", "w") as f:
+        json.dump({"settings": {"budget": budget, "seed": seed}, "rows": rows}, f)
+
+
+def test_pool_rows_first_row_wins_filters_and_checks_settings(tmp_path):
+    _write(tmp_path, "_a", [_row("room0", "frontier", 20.0), _row("room1", "frontier", 19.0, finished=False)])
+    _write(tmp_path, "_b", [_row("room0", "frontier", 99.0), _row("room0", "gt", 22.0)])
+    mine = [_row("room2", "frontier", 18.0)]
+    settings = {"budget": 300.0, "seed": 0}
+    rows = pool_rows(mine, str(tmp_path), "closed_loop", ["_a", "_b"], settings, ("budget", "seed"),
+                     finished=lambda r: "plan_per_step_s" in r, source_key="from")
+    assert [(r["scene"], r["method"], r["psnr"], r.get("from")) for r in rows] == [
+        ("room2", "frontier", 18.0, None), ("room0", "frontier", 20.0, "_a"), ("room0", "gt", 22.0, "_b")]
+    assert "from" not in mine[0]  # the caller's rows are not touched
+    _write(tmp_path, "_c", [_row("room0", "fisherrf", 21.0)], budget=150.0)
+    with pytest.raises(SystemExit, match="_c.*budget"):
+        pool_rows([], str(tmp_path), "closed_loop", ["_c"], settings, ("budget", "seed"))
+
+
+def test_closed_loop_targets_per_scene():
+    rows = [_row("room0", "rtguide_per_step_commit_d8", 25.0, coverage=0.91, s=2.5),
+            _row("room0", "frontier", 24.5), _row("room0", "fisherrf", 23.0),
+            _row("room1", "rtguide_per_step_commit_d8", 30.0, coverage=0.89, collisions=1, s=1.0),
+            _row("room1", "fisherrf", 20.0),
+            _row("room2", "rtguide_per_step_commit_d8", 28.0), _row("room2", "gt", 27.0)]
+    args = SimpleNamespace(primary=None, methods=["rtguide_per_step_commit_d8", "frontier", "fisherrf", "gt"])
+    t = closed_loop.targets(rows, args)
+    assert t["primary"] == "rtguide_per_step_commit_d8"
+    room0, room1, room2 = (t["scenes"][k] for k in ("room0", "room1", "room2"))
+    assert room0["psnr_margin"] == pytest.approx(0.5) and room0["baselines"] == ["fisherrf", "frontier"]
+    assert room0["met"] == dict(psnr=False, coverage=True, collisions=True, s_per_step=False)
+    assert room1["psnr_margin"] == pytest.approx(10.0)
+    assert room1["met"] == dict(psnr=True, coverage=False, collisions=False, s_per_step=True)
+    assert room2["psnr_margin"] is None and room2["met"]["psnr"] is None  # GT is no explorer
+    note = closed_loop.targets_note(rows, args)
+    assert "met on 1 of 2 scenes" in note and "coverage >= 0.9: met on 2 of 3 scenes" in note
+    assert closed_loop.targets([r for r in rows if r["method"] == "gt"], args) is None
