@@ -34,11 +34,13 @@ def test_short_run_explores_without_collisions(tmp_path):
         assert key in result
 
 
-@pytest.mark.parametrize("hysteresis", [0.0, 0.5])
+@pytest.mark.parametrize("hysteresis", [0.0, 10.0])
 def test_resume_equals_running_through(tmp_path, hysteresis):
     scene = sim.make_scene("apartment3")
     # With the commitment on, a progress no step can make gives every target up after two steps:
-    # the checkpoint then holds a target and a given-up one.
+    # the checkpoint then holds a target and a given-up one.  A strong commitment (10: a new
+    # viewpoint must be 11x better) holds each target until it is given up, with the distance
+    # scale of 4 m and of 8 m alike (with 0.5 and 8 m the targets changed before any was given up).
     cfg = dataclasses.replace(SMALL, target_hysteresis=hysteresis, target_patience=2, target_progress=10.0)
     straight = explore.Explorer(scene, cfg, seed=2).run(7.0)
     first = explore.Explorer(scene, cfg, seed=2).run(4.0)
