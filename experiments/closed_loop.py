@@ -199,16 +199,23 @@ def write_table(rows, args):
 PSNR_MARGIN, COVERAGE, SECONDS_PER_STEP = 0.8, 0.90, 2.0
 
 
+def _policy(method: str) -> str | None:
+    """The explorer policy a method runs (its METHODS spec), None for a method no longer listed."""
+    return METHODS.get(method, {}).get("policy")
+
+
 def targets(rows, args) -> dict | None:
-    """Per scene of the primary method: its PSNR margin over the better of Frontier and FisherRF,
-    coverage, collisions and s/step against the targets; None without a primary method's row."""
-    primary = args.primary or next((m for m in table_methods(rows, args) if m.startswith("rtguide")), None)
+    """Per scene of the primary method: its PSNR margin over the best row of a Frontier or
+    FisherRF policy (any of their variants, e.g. fisherrf_d8), coverage, collisions and s/step
+    against the targets; None without a primary method's row."""
+    primary = args.primary or next((m for m in table_methods(rows, args) if _policy(m) == "rtguide"), None)
     mine = [r for r in rows if r["method"] == primary]
     if not mine:
         return None
     scenes = {}
     for r in mine:
-        base = {m: q["psnr"] for q in rows for m in ("frontier", "fisherrf") if q["scene"] == r["scene"] and q["method"] == m}
+        base = {q["method"]: q["psnr"] for q in rows
+                if q["scene"] == r["scene"] and _policy(q["method"]) in ("frontier", "fisherrf")}
         margin = r["psnr"] - max(base.values()) if base else None
         scenes[r["scene"]] = dict(psnr_margin=margin, baselines=sorted(base), coverage=r["coverage"],
                                   collisions=r["collisions"], s_per_step=r["compute_per_step_s"],

@@ -58,3 +58,7 @@ def test_closed_loop_targets_per_scene():
     note = closed_loop.targets_note(rows, args)
     assert "met on 1 of 2 scenes" in note and "coverage >= 0.9: met on 2 of 3 scenes" in note
     assert closed_loop.targets([r for r in rows if r["method"] == "gt"], args) is None
+    # Any variant of the explorers' policies is a baseline, e.g. FisherRF with another distance scale.
+    t = closed_loop.targets(rows + [_row("room2", "fisherrf_d8", 27.5)], args)
+    assert t["scenes"]["room2"]["psnr_margin"] == pytest.approx(0.5)
+    assert t["scenes"]["room2"]["baselines"] == ["fisherrf_d8"]
