@@ -9,6 +9,8 @@ per step.
 
 Usage:  python experiments/closed_loop.py [--scenes ...] [--methods ...] [--budget 150]
 Writes experiments/results/closed_loop.json, closed_loop.md (a Table III) and closed_loop.png.
+Each run is checkpointed every 20 steps (--checkpoint-every); run the same command again after
+an interruption and it goes on from there (run_one).
 One Table III from runs of several sessions (each its own --tag) and the issue's targets:
         python experiments/closed_loop.py --report-only --budget 300 --tag _table3 --merge TAG... \
             --methods rtguide_per_step_commit_d8 frontier fisherrf gt
@@ -20,13 +22,14 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import time
 
 import jax
 import numpy as np
 from tqdm import tqdm
 
-from rtguide_jax import explore, info, report, sim
+from rtguide_jax import explore, info, io as rio, parallel, report, sim
 from pooling import pool_rows  # beside this script
 
 COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
@@ -101,8 +104,17 @@ def main():
     ap.add_argument("--primary", default=None, choices=list(METHODS),
                     help="the RT-GuIDE method the targets are checked for (default: the first rtguide* of "
                          "--methods that has rows)")
+    ap.add_argument("--devices", type=int, default=1, metavar="N",
+                    help="devices the mapper composites over (ExploreConfig.devices); on a CPU split into N "
+                         "(parallel.split_cpu); 1: one device, as every run before session 14")
+    ap.add_argument("--checkpoint-every", type=int, default=20, metavar="STEPS",
+                    help="checkpoint each run every STEPS steps and resume an interrupted one (0: off)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
+    if args.devices > 1 and not args.report_only:
+        got = parallel.split_cpu(args.devices)  # before the first array
+        if got < args.devices:
+            raise SystemExit(f"--devices {args.devices}: only {got} devices")
     os.makedirs(args.out, exist_ok=True)
     rows = []
     path = os.path.join(args.out, f"closed_loop{args.tag}.json")
@@ -122,31 +134,10 @@ def main():
         for method in args.methods:
             if any(r["scene"] == scene_name and r["method"] == method for r in rows):
                 continue
-            t0 = time.perf_counter()
-            ex = explore.Explorer(scene, explore.ExploreConfig(**METHODS[method]), seed=args.seed)
-            with tqdm(total=args.budget, desc=f"{scene_name} {method}", unit="sim s",
-                      bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]{postfix}") as bar:
-                def progress(row, bar=bar):
-                    bar.update(min(row["sim_time_s"], args.budget) - bar.n)
-                    bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], s_per_step=f"{row['wall_s']:.1f}")
-                ex.run(args.budget, callback=progress)
-            res, _ = ex.evaluate()
-            res.update(scene=scene_name, method=method, wall_time_s=time.perf_counter() - t0,
-                       compute_per_step_s=float(np.median([h["wall_s"] for h in ex.history])),
-                       plan_per_step_s=float(np.median([h["plan_s"] for h in ex.history])),
-                       map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
-                                             max(1, np.sum([h["frames"] for h in ex.history]))),
-                       frames_per_step=float(np.mean([h["frames"] for h in ex.history])),
-                       # the iterations' pair buffer: median and largest over the steps
-                       pairs_median=float(np.median([h.get("max_pairs", 0) for h in ex.history])),
-                       pairs_max=int(np.max([h.get("max_pairs", 0) for h in ex.history])),
-                       # wall time of the whole loop per simulated second (1 or less: real time)
-                       compute_per_sim_s=float(np.sum([h["wall_s"] for h in ex.history]) / max(ex.sim_time, 1e-9)),
-                       survey_done_at_s=ex.survey_done_at, contacts=ex.contacts)
+            res, ex = run_one(scene, scene_name, method, args)
             rows.append(res)
-            run_dir = os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
-            os.makedirs(run_dir, exist_ok=True)
-            report.plot_topdown(os.path.join(run_dir, "topdown.png"), ex)
+            os.makedirs(run_dir(args, scene_name, method), exist_ok=True)
+            report.plot_topdown(os.path.join(run_dir(args, scene_name, method), "topdown.png"), ex)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()
                               if k != "contacts"}), flush=True)
             write_json(path, rows, args)
@@ -154,6 +145,70 @@ def main():
     write_json(path, rows, args)
     write_table(rows, args)
     plot(rows, args)
+
+
+def run_dir(args, scene_name, method) -> str:
+    return os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
+
+
+def run_one(scene, scene_name, method, args, cfg=None):
+    """One run of ``method`` on ``scene`` to ``args.budget``; returns its row and the explorer.
+
+    With ``args.checkpoint_every`` > 0 the run is checkpointed every that many steps (the CLI's
+    format: arrays and JSON, written atomically) under closed_loop_runs/SCENE_METHOD/checkpoint,
+    and a run interrupted there (a kill, the end of a session) goes on from its last checkpoint
+    the next time it is asked for, if that was made with the same scene, method, configuration,
+    budget and seed (else it starts afresh, and says so).  The folder goes once the row is
+    written.  A resumed row's seconds per step are those of the machines it ran on (each step's
+    wall time is kept in the history); its wall_time_s adds up the processes' times.
+    """
+    cfg = cfg or explore.ExploreConfig(**{**METHODS[method], "devices": getattr(args, "devices", 1)})
+    ckpt = os.path.join(run_dir(args, scene_name, method), "checkpoint")
+    key = {"scene": scene_name, "method": method, "budget": args.budget, "seed": args.seed, "config": repr(cfg)}
+    every = getattr(args, "checkpoint_every", 0)
+    t0 = time.perf_counter()
+    ex = explore.Explorer(scene, cfg, seed=args.seed)
+    spent = 0.0
+    if every > 0 and os.path.exists(os.path.join(ckpt, "state.json")):
+        arrays, meta = rio.load_checkpoint(ckpt)
+        if meta.get("closed_loop") == key:
+            ex.load_state_dict(arrays, meta)
+            spent = float(meta["closed_loop_wall_s"])
+            print(f"{scene_name} {method}: resumed at step {ex.step_count} ({ex.sim_time:.0f} sim s) from {ckpt}",
+                  flush=True)
+        else:
+            print(f"{scene_name} {method}: the checkpoint in {ckpt} was made with other settings; starting afresh",
+                  flush=True)
+
+    def save(ex):
+        if every > 0 and ex.step_count % every == 0 and ex.sim_time < args.budget:
+            arrays, meta = ex.state_dict()
+            meta.update(closed_loop=key, closed_loop_wall_s=spent + time.perf_counter() - t0)
+            rio.save_checkpoint(ckpt, arrays, meta)
+
+    with tqdm(total=args.budget, initial=min(ex.sim_time, args.budget), desc=f"{scene_name} {method}", unit="sim s",
+              bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]{postfix}") as bar:
+        def progress(row, bar=bar):
+            bar.update(min(row["sim_time_s"], args.budget) - bar.n)
+            bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], s_per_step=f"{row['wall_s']:.1f}")
+        ex.run(args.budget, callback=progress, checkpoint=save)
+    res, _ = ex.evaluate()
+    res.update(scene=scene_name, method=method, wall_time_s=spent + time.perf_counter() - t0,
+               compute_per_step_s=float(np.median([h["wall_s"] for h in ex.history])),
+               plan_per_step_s=float(np.median([h["plan_s"] for h in ex.history])),
+               map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
+                                     max(1, np.sum([h["frames"] for h in ex.history]))),
+               frames_per_step=float(np.mean([h["frames"] for h in ex.history])),
+               # the iterations' pair buffer: median and largest over the steps
+               pairs_median=float(np.median([h.get("max_pairs", 0) for h in ex.history])),
+               pairs_max=int(np.max([h.get("max_pairs", 0) for h in ex.history])),
+               # wall time of the whole loop per simulated second (1 or less: real time)
+               compute_per_sim_s=float(np.sum([h["wall_s"] for h in ex.history]) / max(ex.sim_time, 1e-9)),
+               survey_done_at_s=ex.survey_done_at, contacts=ex.contacts, devices=cfg.devices)
+    if spent:
+        res["resumed"] = True
+    shutil.rmtree(ckpt, ignore_errors=True)
+    return res, ex
 
 
 def write_json(path, rows, args):

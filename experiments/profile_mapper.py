@@ -9,7 +9,7 @@ of the (tile, Gaussian) buffer), and one iteration taken apart on the mapper's l
 each as a median over the window's views.  Run it with ``PYTHONPATH`` pointing at another
 checkout to compare code versions on the same machine, back to back.
 
-Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40]
+Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40] [--devices 2]
 Writes experiments/results/profile_mapper[_TAG].json.
 """
 
@@ -47,9 +47,13 @@ def main():
     ap.add_argument("--min-spacing", type=float, default=mapping.MapperConfig.min_spacing)
     ap.add_argument("--spacing-factor", type=float, default=mapping.MapperConfig.spacing_factor)
     ap.add_argument("--tile-size", type=int, default=mapping.MapperConfig.tile_size, help="MapperConfig.tile_size")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="MapperConfig.devices; on a CPU, split into that many devices (jax_num_cpu_devices)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
+    if args.devices > 1:
+        jax.config.update("jax_num_cpu_devices", args.devices)  # before the first array
     intr = rg.Intrinsics.from_fov(160, 120, 90.0)
     scene = sim.make_scene(args.scene)
     path = survey_poses(scene, 1.25, 8)[: args.frames]
@@ -62,7 +66,7 @@ def main():
                                                               per_view_pairs=args.per_view_pairs, cull=args.cull,
                                                               min_spacing=args.min_spacing,
                                                               spacing_factor=args.spacing_factor,
-                                                              tile_size=args.tile_size))
+                                                              tile_size=args.tile_size, devices=args.devices))
     times = {"densify": [], "iterations": [], "window": [], "prune": [], "total": []}
     step_times = []
 
@@ -208,7 +212,7 @@ def iteration_parts(m, intr, last):
                                                                tile_capacity=cfg.tile_capacity, max_pairs=mp).ids),
         "render_forward": jax.jit(lambda g, fr: render.render(g, intr, fr.pose, tile_size=cfg.tile_size,
                                                               tile_capacity=cfg.tile_capacity, max_pairs=mp,
-                                                              chunk=cfg.chunk).color),
+                                                              chunk=cfg.chunk, devices=cfg.devices).color),
         "loss_forward": jax.jit(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp)),
         "loss_value_and_grad": jax.jit(jax.value_and_grad(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp))),
         "train_step": lambda g, fr: m._step(g, m.opt_state, fr, None, max_pairs=mp),

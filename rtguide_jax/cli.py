@@ -122,12 +122,17 @@ def cmd_explore(args) -> int:
         return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
     if args.distance_scale is not None and not (math.isfinite(args.distance_scale) and args.distance_scale > 0):
         return _fail(f"--distance-scale must be a finite number > 0, got {args.distance_scale:g}")
+    if args.devices is not None and args.devices < 1:
+        return _fail(f"--devices must be >= 1, got {args.devices}")
     out = args.resume or args.out
     err = _writable(out)
     if err:
         return _fail(err)
     if args.resume and not os.path.exists(os.path.join(args.resume, "checkpoint", "state.json")):
         return _fail(f"no checkpoint to resume in {args.resume!r}")
+    from rtguide_jax import parallel
+
+    devices = parallel.split_cpu(args.devices)  # before the scene's first array
     try:
         scene = _load_scene(args)
     except ValueError as e:
@@ -146,7 +151,7 @@ def cmd_explore(args) -> int:
         args.commitment = ex_mod.ExploreConfig.target_hysteresis
     if args.distance_scale is None:
         args.distance_scale = ex_mod.ExploreConfig.distance_scale
-    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, uncertainty_rule=args.uncertainty_rule,
+    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, devices=devices, uncertainty_rule=args.uncertainty_rule,
                                target_hysteresis=float(args.commitment), distance_scale=float(args.distance_scale))
     explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
     budget = args.budget if args.budget is not None else DEFAULT_BUDGET
@@ -339,6 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--shard", action="store_true", help="spread collision checks and utilities over all devices")
+    e.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="CPU devices the mapper composites over (default: one per core; 1 on a one-GPU machine)")
     e.add_argument("--viz", action="store_true", help="serve a live viser view of the run (extra 'viz')")
     e.add_argument("--viz-host", default="127.0.0.1", help="address the live view binds to (default 127.0.0.1)")
     e.add_argument("--viz-port", type=int, default=8080)

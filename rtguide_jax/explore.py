@@ -129,6 +129,9 @@ class ExploreConfig:
     # Spread collision checks and view utilities over every local device (rtguide_jax.parallel);
     # the answers are those of the single-device path.
     shard: bool = False
+    # Local devices the mapper composites its tiles over (MapperConfig.devices).  The CLI makes
+    # the CPU one device per core (parallel.split_cpu) and uses them all.
+    devices: int = 1
 
 
 def _rng_state(rng):
@@ -153,8 +156,8 @@ class Explorer:
         self.seed = seed
         self.intr = Intrinsics.from_fov(cfg.width, cfg.height, cfg.hfov)
         self.mapper = mapping.OnlineMapper(
-            self.intr, mapping.MapperConfig(iterations=cfg.iterations, densify_stride=cfg.densify_stride,
-                                            **dict(cfg.mapper_options)), seed=seed)
+            self.intr, mapping.MapperConfig(**{"iterations": cfg.iterations, "densify_stride": cfg.densify_stride,
+                                               "devices": cfg.devices, **dict(cfg.mapper_options)}), seed=seed)
         self.uncertainty = info.init_uncertainty(self.mapper.gaussians.capacity)
         self.graph = graph.GuidanceGraph(spacing=0.5)
         self.rng = np.random.default_rng(seed)

@@ -106,6 +106,10 @@ class MapperConfig:
     # compiled sizes), and the largest window buffer stayed at 2^18 pairs all run long: the shared
     # buffer's growth is not what makes the apartment's frames dearer than the rooms' (1.1 s).
     per_view_pairs: bool = False
+    # Local devices the iterations' renders composite their tiles over (render's ``devices``):
+    # XLA runs a CPU device's loops on one thread, so on a CPU split into one device per core
+    # the compositing uses every core.  1: one device.
+    devices: int = 1
 
 
 class Frame(NamedTuple):
@@ -170,7 +174,7 @@ def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig
 
 def _loss_and_render(g, intr, frame, cfg, max_pairs):
     out = _render.render(g, intr, frame.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
-                         max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop)
+                         max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop, devices=cfg.devices)
     valid = frame.depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
@@ -503,7 +507,7 @@ def _kernels(intr: Intrinsics, cfg: MapperConfig):
     count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr, tile_size=cfg.tile_size), in_axes=(None, 0, 0)))
     render = jax.jit(
         lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
-                                                  max_pairs=max_pairs),
+                                                  max_pairs=max_pairs, devices=cfg.devices),
         static_argnames="max_pairs")
     return optimizer, step, count, render
 

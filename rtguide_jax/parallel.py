@@ -44,6 +44,29 @@ CAND, GAUSS = "cand", "gauss"
 ALL = (CAND, GAUSS)
 
 
+def split_cpu(devices: int | None = None) -> int:
+    """Makes the CPU ``devices`` JAX devices (default: one per core) if JAX has not started yet.
+
+    XLA runs the while loops of one CPU device on one thread, so the mapper's compositing
+    (``MapperConfig.devices``) uses more than one core only over several devices.  Call it before
+    the first JAX array (the CLI does); afterwards, or when ``XLA_FLAGS`` already fixes the count
+    (``--xla_force_host_platform_device_count``), the devices stay as they are.  Returns the local
+    device count, at most ``devices``: what ``devices=`` of the renderer may use (1 on a one-GPU
+    machine).
+    """
+    import os
+
+    want = int(devices or os.cpu_count() or 1)
+    if want < 1:
+        raise ValueError(f"devices must be >= 1, got {devices}")
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        try:
+            jax.config.update("jax_num_cpu_devices", want)
+        except RuntimeError:  # JAX has started: its devices stay
+            pass
+    return max(1, min(want, jax.local_device_count()))
+
+
 def make_mesh(candidates: int | None = None, devices=None) -> Mesh:
     """A (candidates, gaussians) mesh over ``devices`` (default: all devices, all on the Gaussian axis).
 
@@ -274,5 +297,5 @@ def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses
         budget = 1 << (budget + int(missing) - 1).bit_length()
 
 
-__all__ = ["make_mesh", "hit_counts", "check", "index_hit_counts", "index_check", "view_utility",
+__all__ = ["split_cpu", "make_mesh", "hit_counts", "check", "index_hit_counts", "index_check", "view_utility",
            "tree_dot", "information_scores", "CAND", "GAUSS"]

@@ -62,3 +62,45 @@ def test_closed_loop_targets_per_scene():
     t = closed_loop.targets(rows + [_row("room2", "fisherrf_d8", 27.5)], args)
     assert t["scenes"]["room2"]["psnr_margin"] == pytest.approx(0.5)
     assert t["scenes"]["room2"]["baselines"] == ["fisherrf_d8"]
+
+
+def test_closed_loop_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    from rtguide_jax import explore, sim
+
+    # Expansions, not wall time, bound the planner, so the runs are deterministic.
+    cfg = explore.ExploreConfig(width=48, height=36, test_views=2, coverage_samples=500, accuracy_samples=5000,
+                                planner=dataclasses.replace(explore.ExploreConfig().planner, time_limit=1e9,
+                                                            max_expansions=300))
+    scene = sim.make_scene("apartment3")
+    through, _ = closed_loop.run_one(scene, "apartment3", "m", SimpleNamespace(
+        out=str(tmp_path / "through"), budget=5.0, seed=2, checkpoint_every=0), cfg)
+    args = SimpleNamespace(out=str(tmp_path / "split"), budget=5.0, seed=2, checkpoint_every=2)
+    ckpt = tmp_path / "split" / "closed_loop_runs" / "apartment3_m" / "checkpoint"
+    step = explore.Explorer.step
+
+    def killed_after(n):
+        def stepper(self):
+            if self.step_count == n:
+                raise KeyboardInterrupt
+            return step(self)
+        return stepper
+
+    monkeypatch.setattr(explore.Explorer, "step", killed_after(3))
+    with pytest.raises(KeyboardInterrupt):
+        closed_loop.run_one(scene, "apartment3", "m", args, cfg)
+    assert json.loads((ckpt / "state.json").read_text())["step"] == 2  # the last one written
+    # Another configuration does not take the checkpoint (killed before its own first one, it
+    # leaves it as it was).
+    monkeypatch.setattr(explore.Explorer, "step", killed_after(1))
+    with pytest.raises(KeyboardInterrupt):
+        closed_loop.run_one(scene, "apartment3", "m", args, dataclasses.replace(cfg, target_hysteresis=0.0))
+    assert "other settings; starting afresh" in capsys.readouterr().out
+    monkeypatch.setattr(explore.Explorer, "step", step)
+    resumed, ex = closed_loop.run_one(scene, "apartment3", "m", args, cfg)
+    assert "resumed at step 2" in capsys.readouterr().out
+    assert resumed["resumed"] and not ckpt.exists()  # the finished run's checkpoint is gone
+    assert len(ex.history) == through["steps"] and ex.history[0]["step"] == 1
+    for key in ("psnr", "coverage", "n_gaussians", "collisions", "sim_time_s"):
+        assert resumed[key] == pytest.approx(through[key], rel=1e-4, abs=1e-4), key

@@ -113,6 +113,7 @@ def test_bad_ply_files_fail_before_allocating(tmp_path):
     (["explore", "--commitment", "nan"], "--commitment"),
     (["explore", "--distance-scale", "0"], "--distance-scale"),
     (["explore", "--distance-scale", "inf"], "--distance-scale"),
+    (["explore", "--devices", "0"], "--devices"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     out = tmp_path / "o"

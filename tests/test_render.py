@@ -387,3 +387,29 @@ def test_candidate_count_is_the_buffer_that_examines_everything(seed):
     assert int(rg.render.render(g, intr, IDENTITY, max_pairs=count - 1).candidates_unexamined) == 1
     big = rg.render.render(g, intr, IDENTITY, max_pairs=4 * count)
     np.testing.assert_array_equal(np.asarray(exact.color), np.asarray(big.color))
+
+
+@pytest.mark.parametrize("devices", [2, 3])
+def test_tiles_split_over_devices_equal_one_device(devices):
+    # conftest.py makes 4 CPU devices; 3 does not divide the 20 tiles (padding tiles walk nothing).
+    assert jax.local_device_count() >= devices
+    g = random_scene(5, 120)
+    intr = rg.Intrinsics(30.0, 34.0, 20.3, 15.1, 40, 30)
+    pose = IDENTITY
+    out = rg.render.render(g, intr, pose, devices=devices, tile_size=8)
+    assert_matches_dense(out, dense(g, intr, pose))
+    wc, wd, ws = _weights(30, 40, seed=4)
+
+    def loss(g, d):
+        o = rg.render.render(g, intr, pose, devices=d, tile_size=8)
+        return jnp.sum(o.color * wc) + jnp.sum(o.depth * wd) + jnp.sum(o.silhouette * ws)
+
+    one, split = jax.grad(loss)(g, 1), jax.grad(loss)(g, devices)
+    for name in ("means", "colors", "log_radii", "logit_opacities"):
+        a, b = np.asarray(getattr(one, name)), np.asarray(getattr(split, name))
+        assert np.abs(a).max() > 0
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5 * np.abs(a).max(), err_msg=name)
+    with pytest.raises(ValueError, match="devices"):
+        rg.render.render(g, intr, pose, devices=0)
+    with pytest.raises(ValueError, match="local devices"):
+        rg.render.render(g, intr, pose, devices=jax.local_device_count() + 1)

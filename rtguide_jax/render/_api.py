@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from rtguide_jax.render._binning import bin_gaussians
-from rtguide_jax.render._composite import composite, tile_pixels, untile
+from rtguide_jax.render._composite import composite, deal_tiles, tile_pixels, untile
 from rtguide_jax.render._project import project
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
 
@@ -56,21 +56,77 @@ def _check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
     chex.assert_shape(pose.t, (3,))
 
 
-@functools.partial(
-    jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "t_stop")
-)
-def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop):
+def _project_bin_composite(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop, part=None):
+    """Colour, depth, silhouette (T, P, ...) of all tiles, and the tile lists.  With ``part`` =
+    (devices, device index) only that device's share of the tiles (``deal_tiles``), and which."""
     proj = project(g, intr, pose, near=near)
     tiles = bin_gaussians(
-        proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity, max_pairs=max_pairs
+        proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity, max_pairs=max_pairs,
+        host_sort=part is None,
     )
     longest = jnp.minimum(jnp.max(tiles.counts), tile_capacity)
     n_steps = (longest + chunk - 1) // chunk
     pixels = tile_pixels(intr.width, intr.height, tile_size)
+    ids, mine = tiles.ids, None
+    if part is not None:
+        devices, k = part
+        n, num = proj.alphas.shape[0], ids.shape[0]
+        mine = deal_tiles(ids, n, chunk, devices)[k]
+        pad = mine.shape[0] * devices - num
+        ids = jnp.concatenate([ids, jnp.full((pad, ids.shape[1]), n, ids.dtype)])[mine]
+        pixels = jnp.concatenate([pixels, jnp.zeros((pad,) + pixels.shape[1:], pixels.dtype)])[mine]
     col, dep, sil = composite(
-        proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths, tiles.ids, n_steps, chunk, pixels,
-        t_stop,
+        proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths, ids, n_steps, chunk, pixels, t_stop,
     )
+    return col, dep, sil, tiles, mine
+
+
+def _on_devices(g, intr, pose, *, devices, **static):
+    """The tiles split over the first ``devices`` local devices (``render``'s ``devices``).
+
+    Every device projects and bins the whole map, with XLA's sorts (the NumPy sorts of
+    ``_sort`` are host callbacks, and a program over several CPU devices that calls back into
+    Python deadlocks, inside ``shard_map`` or not), and composites its share of the tiles; the gradients of the map, which
+    each device gets from its own tiles, are summed over the devices.  XLA runs a CPU device's
+    while loops on one thread, so on a CPU split into one device per core the compositing, most
+    of a render's time, uses every core.  The image is the one-device image up to float rounding
+    (other groups of tiles walk together, see ``_composite._grouped_loop``).
+    """
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    local = jax.local_devices()
+    if len(local) < devices:
+        raise ValueError(f"render over {devices} devices, but only {len(local)} local devices exist "
+                         "(on a CPU: jax.config.update('jax_num_cpu_devices', N) before the first array)")
+
+    def part(g, pose):
+        col, dep, sil, tiles, mine = _project_bin_composite(
+            g, intr, pose, part=(devices, jax.lax.axis_index("tiles")), **static)
+        return col, dep, sil, mine, tiles._replace(ids=jnp.zeros((), jnp.int32))
+
+    # check_vma off: the composite's custom VJP sums its gradients from zeros, which the
+    # varying-axes check would want cast; the map's gradients are summed over "tiles" (tested
+    # against one device).  The tile counts are the same on every device: device 0's are taken.
+    split, rep = P("tiles"), P()
+    col, dep, sil, dealt, tiles = jax.shard_map(
+        part, mesh=Mesh(local[:devices], ("tiles",)), check_vma=False, in_specs=(rep, rep),
+        out_specs=(split, split, split, split, rep))(g, pose)
+    num = tiles.counts.shape[0]
+    back = jnp.argsort(dealt)[:num]  # dealt holds every tile once (device-major)
+    return col[back], dep[back], sil[back], tiles
+
+
+@functools.partial(
+    jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "t_stop", "devices")
+)
+def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop, devices):
+    static = dict(tile_size=tile_size, tile_capacity=tile_capacity, max_pairs=max_pairs, chunk=chunk, near=near,
+                  t_stop=t_stop)
+    if devices > 1:
+        col, dep, sil, tiles = _on_devices(g, intr, pose, devices=devices, **static)
+    else:
+        col, dep, sil, tiles, _ = _project_bin_composite(g, intr, pose, **static)
     return RenderOutput(
         color=untile(col, intr.width, intr.height, tile_size),
         depth=untile(dep, intr.width, intr.height, tile_size),
@@ -93,6 +149,7 @@ def render(
     chunk: int = 16,
     near: float = 0.01,
     t_stop: float = 0.0,
+    devices: int = 1,
 ) -> RenderOutput:
     """Renders colour, depth and silhouette of ``g`` seen from ``pose``.
 
@@ -114,6 +171,10 @@ def render(
         that would bring T below 1e-4), a pixel stops once its transmittance has fallen below
         ``t_stop``, after the contribution that took it there, so what it leaves out weighs
         less than ``t_stop`` in total.  0 (the default): 3DGS's rule alone.
+      devices: composite the tiles split over this many local devices (the first ones); the
+        same image up to float rounding.  On a CPU made into one device per core
+        (``jax.config.update("jax_num_cpu_devices", os.cpu_count())`` before the first array),
+        the compositing then uses every core (``_on_devices``).
 
     Returns:
       RenderOutput with color (H, W, 3), depth (H, W), silhouette (H, W) and overflow counts.
@@ -124,7 +185,9 @@ def render(
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
     ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
     static = dict(tile_size=int(tile_size), tile_capacity=tile_capacity, chunk=int(chunk), near=float(near),
-                  t_stop=float(t_stop))
+                  t_stop=float(t_stop), devices=int(devices))
+    if static["devices"] < 1:
+        raise ValueError(f"devices must be >= 1, got {devices}")
     if not 0.0 <= static["t_stop"] < 1.0:
         raise ValueError(f"t_stop must lie in [0, 1), got {t_stop}")
     if max_pairs is not None:

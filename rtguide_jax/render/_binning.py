@@ -33,7 +33,7 @@ _NEAR_BITS = 0x3C23D70A  # float32 bits of 0.01, below which nothing is live
 _FAR = 1e6
 
 
-def depth_argsort(depths, live):
+def depth_argsort(depths, live, host_sort: bool = True):
     """Exact argsort of ``depths`` over ``live`` slots, ties by index, culled last.
 
     The float32 bit pattern of a positive depth is monotone in the depth, so sorting bits
@@ -43,7 +43,7 @@ def depth_argsort(depths, live):
     bits = jax.lax.bitcast_convert_type(d.astype(jnp.float32), jnp.int32) - _NEAR_BITS
     far_key = int(np.asarray(np.float32(_FAR)).view(np.int32)) - _NEAR_BITS + 1
     key = jnp.where(live, jnp.maximum(bits, 0), far_key)
-    return stable_argsort(key, int(far_key).bit_length())
+    return stable_argsort(key, int(far_key).bit_length(), host=host_sort)
 
 
 def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:
@@ -91,7 +91,10 @@ def bin_gaussians(
     tile_size: int,
     tile_capacity: int,
     max_pairs: int,
+    host_sort: bool = True,
 ) -> TileLists:
+    """The tile lists of ``proj``; ``host_sort`` False keeps the sorts in XLA on a CPU too
+    (``_sort.stable_argsort``)."""
     n = proj.depths.shape[0]
     ntx, nty = tile_grid(width, height, tile_size)
     num_tiles = ntx * nty
@@ -107,7 +110,7 @@ def bin_gaussians(
     n_boxes = wx * wy  # (N,)
 
     # Global depth order (ties by slot index); culled Gaussians go last with no tiles.
-    order = depth_argsort(depths, live)
+    order = depth_argsort(depths, live, host_sort)
     n_sorted = n_boxes[order]
     ends = jnp.cumsum(n_sorted)
     starts = ends - n_sorted
@@ -140,7 +143,7 @@ def bin_gaussians(
     # (tile * max_pairs + slot, all distinct) when it fits: a single-operand integer sort is
     # several times faster than a multi-operand one (and goes to NumPy on CPU, ``_sort``).
     if (num_tiles + 1) * max_pairs < 2**31:
-        packed = sort_unique(key * max_pairs + slot)
+        packed = sort_unique(key * max_pairs + slot, host=host_sort)
         gid_sorted = gid[packed % max_pairs]
     else:
         _, gid_sorted = jax.lax.sort((key, gid), num_keys=1, is_stable=True)

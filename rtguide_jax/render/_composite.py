@@ -296,3 +296,14 @@ def _composite_bwd(chunk, t_stop, res, cotangents):
 
 
 composite.defvjp(_composite_fwd, _composite_bwd)
+
+
+def deal_tiles(ids, n, chunk, devices: int):
+    """(devices, T') tile indices, T' = ceil(T / devices): the tiles dealt by list length (the
+    longest to device 0, the next to device 1, ...) so that each device gets as much work.
+    Indices >= T are padding tiles (empty lists)."""
+    steps = _tile_steps(ids, n, chunk)
+    pad = -steps.shape[0] % devices
+    steps = jnp.concatenate([steps, jnp.full((pad,), -1, steps.dtype)])  # padding deals last
+    return jnp.argsort(-steps).reshape(-1, devices).T
+

@@ -59,16 +59,24 @@ def xla_radix_argsort(keys, key_bits: int):
     return order
 
 
-def stable_argsort(keys, key_bits: int):
-    """(n,) int32 permutation sorting int32 ``keys`` (0 <= key < 2**key_bits), ties by index."""
+def stable_argsort(keys, key_bits: int, host: bool = True):
+    """(n,) int32 permutation sorting int32 ``keys`` (0 <= key < 2**key_bits), ties by index.
+
+    ``host`` False: XLA's sort on every backend (a program over several CPU devices cannot call
+    back into Python: it deadlocks, see ``render``'s ``devices``)."""
     keys = jnp.asarray(keys, jnp.int32)
     if keys.shape[0] <= 1:
         return jnp.arange(keys.shape[0], dtype=jnp.int32)
+    if not host:
+        return xla_radix_argsort(keys, key_bits)
     return jax.lax.platform_dependent(
         keys, cpu=lambda k: _callback(_host_argsort, k), default=lambda k: xla_radix_argsort(k, key_bits))
 
 
-def sort_unique(x):
-    """Ascending sort of an (n,) int32 array whose entries are distinct (so any sort is stable)."""
+def sort_unique(x, host: bool = True):
+    """Ascending sort of an (n,) int32 array whose entries are distinct (so any sort is stable);
+    ``host`` as in :func:`stable_argsort`."""
     x = jnp.asarray(x, jnp.int32)
+    if not host:
+        return jnp.sort(x)
     return jax.lax.platform_dependent(x, cpu=lambda v: _callback(_host_sort, v), default=jnp.sort)
