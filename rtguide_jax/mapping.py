@@ -330,6 +330,7 @@ class OnlineMapper:
             self.opt_state = self.optimizer.init(self.gaussians)
         unexamined = []
         touched = jnp.zeros((self.gaussians.capacity,), jnp.int32)
+        self.gaussians, self.opt_state = self._spread((self.gaussians, self.opt_state))
         for _ in range(self.cfg.iterations):
             k = self.rng.integers(len(window))
             self.gaussians, self.opt_state, loss, missing, hit = self._step(
@@ -337,6 +338,7 @@ class OnlineMapper:
             losses.append(loss)
             unexamined.append(missing)
             touched = touched + hit
+        self.gaussians, self.opt_state, touched = self._home((self.gaussians, self.opt_state, touched))
         pruned = self._prune()
         if self.frames_seen % self.cfg.keyframe_every == 0:
             self.keyframes.append(frame)
@@ -345,6 +347,26 @@ class OnlineMapper:
         return MapUpdate(before, np.asarray(self.gaussians.means), np.asarray(self.gaussians.active) > 0.5,
                          added, pruned, losses[0], losses[-1], int(sum(int(m) for m in unexamined)),
                          np.asarray(touched) if self.cfg.iterations else None)
+
+    def _spread(self, tree):
+        """``tree`` copied onto each of the ``cfg.devices`` devices the renders run over (a program
+        over several devices takes no argument that lives on one of them)."""
+        if self.cfg.devices <= 1:
+            return tree
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        mesh = Mesh(jax.local_devices()[: self.cfg.devices], ("tiles",))
+        return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+    def _home(self, tree):
+        """``tree`` back on the default device, uncommitted as the outputs of a one-device program
+        (so ``parallel``'s kernels over every device still take them).  A program over several
+        devices leaves its outputs on all of them, and every later program on such arrays would
+        run on all of them too: twice the work, and one with a host callback in it (the NumPy
+        sorts) deadlocks.  Through the host: on a CPU a copy of a few MB per frame."""
+        if self.cfg.devices <= 1:
+            return tree
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)), tree)
 
     def _pair_budgets(self, window: list[Frame]) -> list[int]:
         """Each window view's pair buffer (see ``MapperConfig.pair_headroom``, ``per_view_pairs``):
@@ -376,10 +398,10 @@ class OnlineMapper:
             # Start small (most of a growing map is out of view) and grow on demand.
             budget = max(self.max_pairs, 64 * self._num_tiles())
             self.max_pairs = budget
-            out = self._render_jit(self.gaussians, pose, max_pairs=budget)
+            out = self._render_jit(self._spread(self.gaussians), pose, max_pairs=budget)
             missing = int(out.candidates_unexamined)
             if missing == 0:
-                return out
+                return self._home(out)
             # Powers of two: the kernels compile a handful of times per exploration.
             self.max_pairs = 1 << (budget + missing - 1).bit_length()
 

@@ -1,5 +1,6 @@
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -257,3 +258,21 @@ def test_mappers_share_kernels_only_when_the_step_is_the_same():
     c = mapping.OnlineMapper(intr, mapping.MapperConfig(lr_means=1e-3))
     d = mapping.OnlineMapper(rg.Intrinsics.from_fov(48, 36, 90.0), mapping.MapperConfig())
     assert a._step is b._step and a._step is not c._step and a._step is not d._step
+
+
+def test_iterations_over_two_devices_equal_one_device():
+    """MapperConfig.devices: the tiles split over two devices (conftest.py makes four) give the
+    one-device updates to float rounding, and the map comes back uncommitted on the default
+    device (a later program over every device, e.g. parallel's, still takes it)."""
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    cfg = mapping.MapperConfig(iterations=3, densify_stride=2, keyframe_window=3)
+    one = mapping.OnlineMapper(intr, cfg)
+    two = mapping.OnlineMapper(intr, dataclasses.replace(cfg, devices=2))
+    for rgb, depth, pose in box_room_views(intr, (0.0, 1.6, 3.2)):
+        a, b = one.add_frame(rgb, depth, pose), two.add_frame(rgb, depth, pose)
+        assert a.added == b.added and a.loss_last == pytest.approx(b.loss_last, rel=1e-5)
+    for name in ("means", "colors", "log_radii", "logit_opacities"):
+        np.testing.assert_allclose(np.asarray(getattr(two.gaussians, name)), np.asarray(getattr(one.gaussians, name)),
+                                   atol=1e-5, err_msg=name)
+    for x in jax.tree_util.tree_leaves((two.gaussians, two.opt_state, two.render(pose))):
+        assert not x._committed and x.sharding.device_set == {jax.devices()[0]}

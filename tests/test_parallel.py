@@ -140,3 +140,9 @@ def test_sharded_explorer_follows_the_same_trajectory():
     xa = np.array([[r["x"], r["y"], r["theta"]] for r in a.log])
     xb = np.array([[r["x"], r["y"], r["theta"]] for r in b.log])
     np.testing.assert_allclose(xa, xb, atol=1e-5)
+    # The mapper's tiles over two devices too (ExploreConfig.devices): its map feeds the kernels
+    # over all four, which take no array committed to one device.
+    c = explore.Explorer(scene, dataclasses.replace(SMALL, shard=True, devices=2), seed=4).run(2.0)
+    assert c.mapper.cfg.devices == 2
+    xc = np.array([[r["x"], r["y"], r["theta"]] for r in c.log])
+    np.testing.assert_allclose(xa, xc, atol=1e-4)
