@@ -19,6 +19,7 @@ One Table III from runs of several sessions (each its own --tag) and the issue's
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -74,6 +75,13 @@ METHODS = {
     # explorer's default since session 13.
     "rtguide_per_step_commit_d8": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
                                        distance_scale=8.0),
+    # The same with the planner's robot checked at 0.3, 0.7 and 1.0 m (PlannerConfig.check_heights;
+    # the default checks 0.3 m only): the mesh apartment's one contact at 800 s (session 14) was a
+    # table top 0.72-0.78 m above the floor with nothing under it, which the GT robot (0.1-1.2 m)
+    # hits and the planner drove under.  Not measured yet.
+    "rtguide_per_step_commit_d8_h3": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
+                                          distance_scale=8.0, planner=dataclasses.replace(
+                                              explore.ExploreConfig().planner, check_heights=(0.3, 0.7, 1.0))),
     # The baselines with the explorer's default distance scale (FisherRF scores its frontier
     # targets by information / e^(d / scale); Frontier and GT do not use it).
     "fisherrf_d8": dict(policy="fisherrf", distance_scale=8.0),

@@ -122,7 +122,7 @@ def cmd_explore(args) -> int:
         return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
     if args.distance_scale is not None and not (math.isfinite(args.distance_scale) and args.distance_scale > 0):
         return _fail(f"--distance-scale must be a finite number > 0, got {args.distance_scale:g}")
-    if args.devices is not None and args.devices < 1:
+    if args.devices < 1:
         return _fail(f"--devices must be >= 1, got {args.devices}")
     out = args.resume or args.out
     err = _writable(out)
@@ -132,7 +132,7 @@ def cmd_explore(args) -> int:
         return _fail(f"no checkpoint to resume in {args.resume!r}")
     from rtguide_jax import parallel
 
-    devices = parallel.split_cpu(args.devices)  # before the scene's first array
+    devices = parallel.split_cpu(args.devices) if args.devices > 1 else 1  # before the scene's first array
     try:
         scene = _load_scene(args)
     except ValueError as e:
@@ -307,7 +307,7 @@ def cmd_plan(args) -> int:
     return 0 if reached else 1
 
 
-DEFAULT_BUDGET = 150.0
+DEFAULT_BUDGET = 100.0
 # Settings a checkpoint made before they were saved in it was made with: distance_scale came into
 # the checkpoint in session 12, when its default was 4 m (8 m since session 13).
 _MADE_BEFORE_THE_KEY = {"distance_scale": 4.0}
@@ -344,8 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--shard", action="store_true", help="spread collision checks and utilities over all devices")
-    e.add_argument("--devices", type=int, default=None, metavar="N",
-                   help="CPU devices the mapper composites over (default: one per core; 1 on a one-GPU machine)")
+    e.add_argument("--devices", type=int, default=1, metavar="N",
+                   help="devices the mapper composites its tiles over; on a CPU, split into N (default 1)")
     e.add_argument("--viz", action="store_true", help="serve a live viser view of the run (extra 'viz')")
     e.add_argument("--viz-host", default="127.0.0.1", help="address the live view binds to (default 127.0.0.1)")
     e.add_argument("--viz-port", type=int, default=8080)

@@ -192,6 +192,25 @@ def test_no_path_and_start_in_collision_are_statuses():
     assert res.status == "start_in_collision" and res.chosen is None
 
 
+
+def test_an_overhang_blocks_only_a_planner_that_checks_its_height():
+    """A table top 0.72-0.78 m above the floor with nothing under it (the mesh apartment's one
+    contact at 800 s, session 14, was such an overhang): the default check height (0.3 m) drives
+    under it, check heights up to the robot's body (the mesh scene counts 0.1-1.2 m) go around."""
+    xs, ys = np.meshgrid(np.arange(1.0, 2.0, 0.04), np.arange(-0.5, 0.5, 0.04))
+    top = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.75)], 1)
+    g = rg.Gaussians.create(top, np.full(len(top), 0.02), np.zeros((len(top), 3)), np.full(len(top), 0.9))
+    start, goal = np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.0])
+    for heights, under in (((0.3,), True), ((0.3, 0.7, 1.0), False)):
+        cfg = search.PlannerConfig(check_heights=heights, time_limit=1e9, max_expansions=20000)
+        idx = collision.CollisionIndex.build(g, cfg.robot_radius, heights=heights)
+        res = search.plan(start, goal, idx.check, None, cfg)
+        assert res.status == "ok" and res.chosen is not None
+        xy = np.asarray(res.chosen.states)[:, :2]
+        inside = (xy[:, 0] > 1.0 - cfg.robot_radius) & (xy[:, 0] < 2.0 + cfg.robot_radius) & \
+                 (np.abs(xy[:, 1]) < 0.5 + cfg.robot_radius)
+        assert bool(inside.any()) == under, heights
+
 # ------------------------------------------------------------ graph, regions
 
 def test_dijkstra_equals_floyd_warshall():
