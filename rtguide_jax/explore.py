@@ -129,8 +129,7 @@ class ExploreConfig:
     # Spread collision checks and view utilities over every local device (rtguide_jax.parallel);
     # the answers are those of the single-device path.
     shard: bool = False
-    # Local devices the mapper composites its tiles over (MapperConfig.devices).  The CLI makes
-    # the CPU one device per core (parallel.split_cpu) and uses them all.
+    # Local devices the mapper composites its tiles over (MapperConfig.devices; measured there).
     devices: int = 1
 
 

@@ -106,9 +106,10 @@ class MapperConfig:
     # compiled sizes), and the largest window buffer stayed at 2^18 pairs all run long: the shared
     # buffer's growth is not what makes the apartment's frames dearer than the rooms' (1.1 s).
     per_view_pairs: bool = False
-    # Local devices the iterations' renders composite their tiles over (render's ``devices``):
-    # XLA runs a CPU device's loops on one thread, so on a CPU split into one device per core
-    # the compositing uses every core.  1: one device.
+    # Local devices the renders composite their tiles over (render's ``devices``; on a CPU split
+    # by parallel.split_cpu).  1: one device.  2 on this project's 2-core CPU: a train step 1.11x
+    # faster on room0's 64k-Gaussian survey map (experiments/results/devices_ab_s14_room0.json),
+    # a forward render 0.80x, so it stays off.
     devices: int = 1
 
 

@@ -47,12 +47,11 @@ ALL = (CAND, GAUSS)
 def split_cpu(devices: int | None = None) -> int:
     """Makes the CPU ``devices`` JAX devices (default: one per core) if JAX has not started yet.
 
-    XLA runs the while loops of one CPU device on one thread, so the mapper's compositing
-    (``MapperConfig.devices``) uses more than one core only over several devices.  Call it before
-    the first JAX array (the CLI does); afterwards, or when ``XLA_FLAGS`` already fixes the count
-    (``--xla_force_host_platform_device_count``), the devices stay as they are.  Returns the local
-    device count, at most ``devices``: what ``devices=`` of the renderer may use (1 on a one-GPU
-    machine).
+    For the renderer's ``devices`` (``MapperConfig.devices``, ``rtguide explore --devices``) and
+    for this module's kernels on a CPU.  Call it before the first JAX array; afterwards, or when
+    ``XLA_FLAGS`` already fixes the count (``--xla_force_host_platform_device_count``), the
+    devices stay as they are.  Returns the local device count, at most ``devices``: what
+    ``devices=`` of the renderer may use (1 on a one-GPU machine).
     """
     import os
 

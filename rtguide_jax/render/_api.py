@@ -86,11 +86,12 @@ def _on_devices(g, intr, pose, *, devices, **static):
 
     Every device projects and bins the whole map, with XLA's sorts (the NumPy sorts of
     ``_sort`` are host callbacks, and a program over several CPU devices that calls back into
-    Python deadlocks, inside ``shard_map`` or not), and composites its share of the tiles; the gradients of the map, which
-    each device gets from its own tiles, are summed over the devices.  XLA runs a CPU device's
-    while loops on one thread, so on a CPU split into one device per core the compositing, most
-    of a render's time, uses every core.  The image is the one-device image up to float rounding
-    (other groups of tiles walk together, see ``_composite._grouped_loop``).
+    Python deadlocks, inside ``shard_map`` or not), and composites its share of the tiles; the
+    gradients of the map, which each device gets from its own tiles, are summed over the
+    devices.  The image is the one-device image up to float rounding (other groups of tiles walk
+    together, see ``_composite._grouped_loop``).  Measured on a 2-core CPU split into 2 devices
+    (experiments/results/devices_ab_s14_room0.json, 64k Gaussians): a mapping train step 1.11x
+    faster, a forward render 0.80x; one device already keeps 1.7 cores busy.
     """
     from jax.sharding import Mesh
     from jax.sharding import PartitionSpec as P
@@ -172,9 +173,8 @@ def render(
         ``t_stop``, after the contribution that took it there, so what it leaves out weighs
         less than ``t_stop`` in total.  0 (the default): 3DGS's rule alone.
       devices: composite the tiles split over this many local devices (the first ones); the
-        same image up to float rounding.  On a CPU made into one device per core
-        (``jax.config.update("jax_num_cpu_devices", os.cpu_count())`` before the first array),
-        the compositing then uses every core (``_on_devices``).
+        same image up to float rounding (``_on_devices``).  On a CPU, split it first
+        (``parallel.split_cpu(N)`` before the first array).
 
     Returns:
       RenderOutput with color (H, W, 3), depth (H, W), silhouette (H, W) and overflow counts.
