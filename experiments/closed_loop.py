@@ -78,7 +78,9 @@ METHODS = {
     # The same with the planner's robot checked at 0.3, 0.7 and 1.0 m (PlannerConfig.check_heights;
     # the default checks 0.3 m only): the mesh apartment's one contact at 800 s (session 14) was a
     # table top 0.72-0.78 m above the floor with nothing under it, which the GT robot (0.1-1.2 m)
-    # hits and the planner drove under.  Not measured yet.
+    # hits and the planner drove under.  apartment0, 300 s (closed_loop_s14_apt0_h3.md): 25.29 dB /
+    # coverage 0.8996, 0 contacts, planning 1.95 s per step against 25.34 / 0.914 / 1.15 s with 0.3 m
+    # only (closed_loop_s13_apt0_d8.md, a machine of the same speed).  The mesh at 800 s: not run.
     "rtguide_per_step_commit_d8_h3": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
                                           distance_scale=8.0, planner=dataclasses.replace(
                                               explore.ExploreConfig().planner, check_heights=(0.3, 0.7, 1.0))),
