@@ -28,7 +28,7 @@ import numpy as np
 import optax
 
 import rtguide_jax as rg
-from rtguide_jax import mapping, sim
+from rtguide_jax import mapping, parallel, sim
 
 sys.path.insert(0, os.path.dirname(__file__))
 from map_survey import survey_poses  # noqa: E402
@@ -48,12 +48,12 @@ def main():
     ap.add_argument("--spacing-factor", type=float, default=mapping.MapperConfig.spacing_factor)
     ap.add_argument("--tile-size", type=int, default=mapping.MapperConfig.tile_size, help="MapperConfig.tile_size")
     ap.add_argument("--devices", type=int, default=1,
-                    help="MapperConfig.devices; on a CPU, split into that many devices (jax_num_cpu_devices)")
+                    help="MapperConfig.devices; on a CPU, split into that many devices (parallel.split_cpu)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
-    if args.devices > 1:
-        jax.config.update("jax_num_cpu_devices", args.devices)  # before the first array
+    if args.devices > 1 and parallel.split_cpu(args.devices) < args.devices:  # before the first array
+        raise SystemExit(f"--devices {args.devices}: only {jax.local_device_count()} devices")
     intr = rg.Intrinsics.from_fov(160, 120, 90.0)
     scene = sim.make_scene(args.scene)
     path = survey_poses(scene, 1.25, 8)[: args.frames]

@@ -354,10 +354,11 @@ class OnlineMapper:
         over several devices takes no argument that lives on one of them)."""
         if self.cfg.devices <= 1:
             return tree
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        from jax.sharding import NamedSharding, PartitionSpec
 
-        mesh = Mesh(jax.local_devices()[: self.cfg.devices], ("tiles",))
-        return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+        from rtguide_jax.render._api import tile_mesh
+
+        return jax.device_put(tree, NamedSharding(tile_mesh(self.cfg.devices), PartitionSpec()))
 
     def _home(self, tree):
         """``tree`` back on the default device, uncommitted as the outputs of a one-device program

@@ -55,7 +55,7 @@ def split_cpu(devices: int | None = None) -> int:
     """
     import os
 
-    want = int(devices or os.cpu_count() or 1)
+    want = int(devices) if devices is not None else (os.cpu_count() or 1)
     if want < 1:
         raise ValueError(f"devices must be >= 1, got {devices}")
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):

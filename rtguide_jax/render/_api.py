@@ -81,6 +81,18 @@ def _project_bin_composite(g, intr, pose, *, tile_size, tile_capacity, max_pairs
     return col, dep, sil, tiles, mine
 
 
+def tile_mesh(devices: int):
+    """The mesh ``render(..., devices=N)`` splits its tiles over: the first N local devices.  Its
+    arguments must live on exactly these (``OnlineMapper._spread``)."""
+    from jax.sharding import Mesh
+
+    local = jax.local_devices()
+    if len(local) < devices:
+        raise ValueError(f"render over {devices} devices, but only {len(local)} local devices exist "
+                         "(on a CPU: parallel.split_cpu(N) before the first array)")
+    return Mesh(local[:devices], ("tiles",))
+
+
 def _on_devices(g, intr, pose, *, devices, **static):
     """The tiles split over the first ``devices`` local devices (``render``'s ``devices``).
 
@@ -93,13 +105,7 @@ def _on_devices(g, intr, pose, *, devices, **static):
     (experiments/results/devices_ab_s14_room0.json, 64k Gaussians): a mapping train step 1.11x
     faster, a forward render 0.80x; one device already keeps 1.7 cores busy.
     """
-    from jax.sharding import Mesh
     from jax.sharding import PartitionSpec as P
-
-    local = jax.local_devices()
-    if len(local) < devices:
-        raise ValueError(f"render over {devices} devices, but only {len(local)} local devices exist "
-                         "(on a CPU: jax.config.update('jax_num_cpu_devices', N) before the first array)")
 
     def part(g, pose):
         col, dep, sil, tiles, mine = _project_bin_composite(
@@ -111,7 +117,7 @@ def _on_devices(g, intr, pose, *, devices, **static):
     # against one device).  The tile counts are the same on every device: device 0's are taken.
     split, rep = P("tiles"), P()
     col, dep, sil, dealt, tiles = jax.shard_map(
-        part, mesh=Mesh(local[:devices], ("tiles",)), check_vma=False, in_specs=(rep, rep),
+        part, mesh=tile_mesh(devices), check_vma=False, in_specs=(rep, rep),
         out_specs=(split, split, split, split, rep))(g, pose)
     num = tiles.counts.shape[0]
     back = jnp.argsort(dealt)[:num]  # dealt holds every tile once (device-major)
