@@ -84,6 +84,12 @@ METHODS = {
     "rtguide_per_step_commit_d8_h3": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
                                           distance_scale=8.0, planner=dataclasses.replace(
                                               explore.ExploreConfig().planner, check_heights=(0.3, 0.7, 1.0))),
+    # The same with the robot checked as one vertical capsule from 0.3 to 1.0 m
+    # (PlannerConfig.check_column 0.7, plan.collision): the whole body band in one query per point,
+    # where the three heights above take three and leave the gaps between their balls unchecked.
+    "rtguide_per_step_commit_d8_col": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
+                                           distance_scale=8.0, planner=dataclasses.replace(
+                                               explore.ExploreConfig().planner, check_column=0.7)),
     # The baselines with the explorer's default distance scale (FisherRF scores its frontier
     # targets by information / e^(d / scale); Frontier and GT do not use it).
     "fisherrf_d8": dict(policy="fisherrf", distance_scale=8.0),

@@ -234,7 +234,8 @@ class Explorer:
         # A slab index at the planner's check heights: every query of a plan (primitives, graph
         # links, contacts) is at those heights; same answers as the 3-D grid, ~10x less work.
         idx = collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius, p.radius_scale,
-                                             ground_band=self.cfg.ground_band, heights=p.check_heights)
+                                             ground_band=self.cfg.ground_band, heights=p.check_heights,
+                                             column=p.check_column)
         # The query's candidate buffer is sized per query shape: sharing one dict across the
         # indices of successive map updates keeps its size (no regrowth, no recompilation).
         object.__setattr__(idx, "_budget", self._budgets)

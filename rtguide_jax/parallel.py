@@ -141,10 +141,11 @@ def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, 
 
 # ------------------------------------------------------------------ collision (culled index)
 
-@functools.partial(jax.jit, static_argnames=("mesh", "budget", "span"))
-def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, budget, span):
+@functools.partial(jax.jit, static_argnames=("mesh", "budget", "span", "column"))
+def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, budget, span,
+                   column=0.0):
     def local(pts, *rest):
-        counts, total = collision._query(pts, *rest, budget, span)
+        counts, total = collision._query(pts, *rest, budget, span, column)
         return counts, jax.lax.pmax(total, ALL)
 
     rep = P()
@@ -170,7 +171,7 @@ def index_hit_counts(index: collision.CollisionIndex, points, *, mesh: Mesh) -> 
     while True:
         counts, total = _sharded_query(padded, index.origin, index.cell, index.dims, index.order, index.cell_start,
                                        index.centres, index.reach_sq, index.big, index.valid, mesh=mesh,
-                                       budget=budget, span=index.span)
+                                       budget=budget, span=index.span, column=index.column)
         if int(total) <= budget:
             index._budget[key] = budget
             return counts[:m]

@@ -100,6 +100,51 @@ def test_slab_index_equals_brute_force_at_its_heights(seed, n, rr, tol, heights,
     np.testing.assert_array_equal(np.asarray(idx.check(pts)), expected > tol)
 
 
+def brute_column_counts(points, g, robot_radius, scale, band, column):
+    """Hits on the vertical segments from each point up by ``column``: the textbook distance to a
+    segment a + t (b - a), t = clip(projection, 0, 1), in float64."""
+    m = np.asarray(g.means, np.float64)
+    r = np.asarray(g.radii, np.float64)
+    keep = (np.asarray(g.active) > 0.5) & (m[:, 2] > band)
+    a = np.asarray(points, np.float64)
+    d = np.array([0.0, 0.0, column])
+    t = np.clip(((m[None] - a[:, None]) @ d) / (d @ d), 0.0, 1.0)  # (M, N)
+    nearest = a[:, None] + t[..., None] * d
+    dist = np.linalg.norm(m[None] - nearest, axis=-1)
+    return np.sum((dist < robot_radius + scale * r) & keep, axis=1)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), n=st.sampled_from([1, 50, 400]), rr=st.floats(0.05, 0.4), tol=st.integers(0, 3),
+       heights=st.sampled_from([(0.3,), (0.2, 0.6)]), column=st.floats(0.05, 1.0), cell=st.sampled_from([0.03, 0.1, 0.5]))
+def test_column_check_equals_the_distance_to_a_segment(seed, n, rr, tol, heights, column, cell):
+    g = random_map(seed, n)
+    rng = np.random.default_rng(seed + 3)
+    pts = rng.uniform([-0.5, -0.5, 0], [4.5, 4.5, 0], (96, 3)).astype(np.float32)
+    pts[:, 2] = rng.choice(np.asarray(heights, np.float32), len(pts))
+    expected = brute_column_counts(pts, g, rr, 3.0, 0.1, column)
+    np.testing.assert_array_equal(np.asarray(collision.hit_counts(pts, g, rr, 3.0, column=column)), expected)
+    idx = collision.CollisionIndex.build(g, rr, 3.0, tolerance=tol, heights=heights, slab_cell=cell, column=column)
+    np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
+    np.testing.assert_array_equal(np.asarray(idx.check(pts)), expected > tol)
+    # A column holds every ball along it: nothing a check at its foot, middle or top finds is missed.
+    for f in (0.0, 0.5, 1.0):
+        at = pts + np.float32([0.0, 0.0, f * column])
+        assert np.all(brute_counts(at, g, rr, 3.0, 0.1) <= expected)
+
+
+def test_column_needs_a_slab_and_a_sane_height():
+    g = random_map(0, 50)
+    with pytest.raises(ValueError, match="slab"):
+        collision.CollisionIndex.build(g, 0.2, column=0.5)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="column"):
+            collision.CollisionIndex.build(g, 0.2, heights=(0.3,), column=bad)
+    idx = collision.CollisionIndex.build(g, 0.2, heights=(0.3,), column=0.7)
+    with pytest.raises(ValueError, match="heights"):  # points stand for columns' feet, at 0.3
+        idx.check(np.array([[1.0, 1.0, 0.7]], np.float32))
+
+
 def test_slab_index_refuses_points_off_its_heights():
     g = random_map(0, 50)
     idx = collision.CollisionIndex.build(g, 0.2, heights=(0.3, 0.5))
@@ -196,14 +241,15 @@ def test_no_path_and_start_in_collision_are_statuses():
 def test_an_overhang_blocks_only_a_planner_that_checks_its_height():
     """A table top 0.72-0.78 m above the floor with nothing under it (the mesh apartment's one
     contact at 800 s, session 14, was such an overhang): the default check height (0.3 m) drives
-    under it, check heights up to the robot's body (the mesh scene counts 0.1-1.2 m) go around."""
+    under it, check heights up to the robot's body (the mesh scene counts 0.1-1.2 m) or a column
+    from 0.3 to 1.0 m go around."""
     xs, ys = np.meshgrid(np.arange(1.0, 2.0, 0.04), np.arange(-0.5, 0.5, 0.04))
     top = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.75)], 1)
     g = rg.Gaussians.create(top, np.full(len(top), 0.02), np.zeros((len(top), 3)), np.full(len(top), 0.9))
     start, goal = np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.0])
-    for heights, under in (((0.3,), True), ((0.3, 0.7, 1.0), False)):
-        cfg = search.PlannerConfig(check_heights=heights, time_limit=1e9, max_expansions=20000)
-        idx = collision.CollisionIndex.build(g, cfg.robot_radius, heights=heights)
+    for heights, column, under in (((0.3,), 0.0, True), ((0.3, 0.7, 1.0), 0.0, False), ((0.3,), 0.7, False)):
+        cfg = search.PlannerConfig(check_heights=heights, check_column=column, time_limit=1e9, max_expansions=20000)
+        idx = collision.CollisionIndex.build(g, cfg.robot_radius, heights=heights, column=column)
         res = search.plan(start, goal, idx.check, None, cfg)
         assert res.status == "ok" and res.chosen is not None
         xy = np.asarray(res.chosen.states)[:, :2]

@@ -15,6 +15,13 @@ chance constraint: how many hits count).  Two kernels with identical answers:
   Gaussian whose influence ball reaches into the cell's column within the height range, so a
   query looks at one cell, and only Gaussians near the checked heights are candidates.  The
   final test is the same 3-D distance test either way, so the answers are those of ``check``.
+
+``column`` > 0 checks a vertical capsule instead of a ball: a point p stands for the robot's
+axis from p_z up to p_z + column, and a Gaussian hits it when its centre lies within its reach
+of that segment (horizontal distance and the height outside [p_z, p_z + column]).  One query per
+point covers the robot's whole height band, where checking several heights takes one query per
+height (and leaves the gaps between the balls unchecked).  GS-Planner checks a ball; a column is
+our addition for ground robots whose body spans table-top heights (issue 6's one contact).
 """
 
 from __future__ import annotations
@@ -37,14 +44,25 @@ def _obstacles(g: Gaussians, robot_radius, radius_scale, ground_band):
     return jnp.where(valid[:, None], g.means, 0.0), reach**2, valid
 
 
-def collides(point, centres, reach_sq, valid):
-    """Number of Gaussians hitting one point (3,)."""
-    d2 = jnp.sum((centres - point) ** 2, axis=-1)
+def _dist_sq(centres, points, column: float = 0.0):
+    """Squared distance from centres (..., 3) to the points (..., 3), or (``column`` > 0, a static
+    float) to the vertical segments from each point up by ``column``."""
+    if not column:
+        return jnp.sum((centres - points) ** 2, axis=-1)
+    dxy = jnp.sum((centres[..., :2] - points[..., :2]) ** 2, axis=-1)
+    z = centres[..., 2] - points[..., 2]
+    dz = jnp.maximum(0.0, jnp.maximum(-z, z - column))
+    return dxy + dz * dz
+
+
+def collides(point, centres, reach_sq, valid, column: float = 0.0):
+    """Number of Gaussians hitting one point (3,) (or its column)."""
+    d2 = _dist_sq(centres, point, column)
     return jnp.sum((valid & (d2 < reach_sq)).astype(jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnames=("chunk",))
-def _dense_counts(points, centres, reach_sq, valid, chunk):
+@functools.partial(jax.jit, static_argnames=("chunk", "column"))
+def _dense_counts(points, centres, reach_sq, valid, chunk, column=0.0):
     n = centres.shape[0]
     pad = (-n) % chunk
     centres = jnp.pad(centres, ((0, pad), (0, 0)))
@@ -53,28 +71,35 @@ def _dense_counts(points, centres, reach_sq, valid, chunk):
 
     def body(counts, blk):
         c, r, v = blk
-        return counts + jax.vmap(lambda p: collides(p, c, r, v))(points), None
+        return counts + jax.vmap(lambda p: collides(p, c, r, v, column))(points), None
 
     blocks = (centres.reshape(-1, chunk, 3), reach_sq.reshape(-1, chunk), valid.reshape(-1, chunk))
     counts, _ = jax.lax.scan(body, jnp.zeros(points.shape[0], jnp.int32), blocks)
     return counts
 
 
+def _column(column) -> float:
+    column = float(column)
+    if not (column >= 0.0 and np.isfinite(column)):
+        raise ValueError(f"column must be a finite height >= 0, got {column}")
+    return column
+
+
 def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
-               chunk: int = 65536):
-    """(M,) int: how many Gaussians hit each point (dense)."""
+               chunk: int = 65536, column: float = 0.0):
+    """(M,) int: how many Gaussians hit each point (its column when ``column`` > 0; dense)."""
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 2)
     chex.assert_axis_dimension(points, 1, 3)
     centres, reach_sq, valid = _obstacles(g, robot_radius, radius_scale, ground_band)
     chunk = int(min(chunk, max(g.capacity, 1)))
-    return _dense_counts(points, centres, reach_sq, valid, chunk)
+    return _dense_counts(points, centres, reach_sq, valid, chunk, _column(column))
 
 
 def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
-          tolerance: int = 0) -> jax.Array:
+          tolerance: int = 0, column: float = 0.0) -> jax.Array:
     """(M,) bool, True = collides: more than ``tolerance`` Gaussians within reach (dense kernel)."""
-    return hit_counts(points, g, robot_radius, radius_scale, ground_band=ground_band) > tolerance
+    return hit_counts(points, g, robot_radius, radius_scale, ground_band=ground_band, column=column) > tolerance
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,21 +127,26 @@ class CollisionIndex:
 
     span: int = 1  # cells searched on each side of a point's cell: 1 (3-D grid), 0 (slab)
     heights: tuple | None = None  # (lowest, highest) height a slab index answers for
+    column: float = 0.0  # > 0: each point checks the segment up to column above it (slab only)
 
     @classmethod
     def build(cls, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
               tolerance: int = 0, quantile: float = 0.99, heights=None,
-              slab_cell: float = 0.1) -> "CollisionIndex":
+              slab_cell: float = 0.1, column: float = 0.0) -> "CollisionIndex":
         """The index of ``g``'s obstacles.
 
         ``heights``: None for the 3-D grid (any point); a sequence of heights for a slab index,
         which answers only points at heights within [min, max] of them (the planner checks its
-        robot at fixed heights) with ``slab_cell``-metre cells.
+        robot at fixed heights) with ``slab_cell``-metre cells.  ``column`` > 0 (slab only): each
+        point checks the vertical segment up to ``column`` above it (see the module docstring).
         """
+        column = _column(column)
+        if column and heights is None:
+            raise ValueError("a column check needs a slab index: build it with the check heights")
         centres, reach_sq, valid = _obstacles(g, robot_radius, radius_scale, ground_band)
         if heights is not None:
             return cls._build_slab(g, centres, reach_sq, valid, tuple(float(h) for h in heights), float(slab_cell),
-                                   int(tolerance))
+                                   int(tolerance), column)
         reach = np.sqrt(np.asarray(reach_sq))
         v = np.asarray(valid)
         if v.any():
@@ -133,10 +163,11 @@ class CollisionIndex:
                    centres, reach_sq, jnp.asarray(big), valid, int(tolerance))
 
     @classmethod
-    def _build_slab(cls, g, centres, reach_sq, valid, heights, cell, tolerance):
+    def _build_slab(cls, g, centres, reach_sq, valid, heights, cell, tolerance, column=0.0):
         if not heights or cell <= 0:
             raise ValueError(f"a slab index needs heights and a positive cell, got {heights} and {cell}")
-        zlo, zhi = min(heights), max(heights)
+        # The slab spans every height a check reaches: the points' heights and their columns.
+        zlo, zhi = min(heights), max(heights) + column
         c = np.asarray(centres, np.float64)
         r2 = np.asarray(reach_sq, np.float64)
         v = np.asarray(valid)
@@ -179,7 +210,7 @@ class CollisionIndex:
         return cls(jnp.asarray(np.r_[lo, zlo], jnp.float32), jnp.float32(cell),
                    jnp.asarray([dims[0], dims[1], 1], jnp.int32), jnp.asarray(order, jnp.int32),
                    jnp.asarray(start, jnp.int32), cap, centres, reach_sq, jnp.asarray(big, jnp.int32), valid,
-                   int(tolerance), span=0, heights=(zlo, zhi))
+                   int(tolerance), span=0, heights=(zlo, max(heights)), column=column)
 
     def hit_counts(self, points) -> jax.Array:
         """(M,) hits per point.  Work follows the candidates actually near the points: their
@@ -192,7 +223,8 @@ class CollisionIndex:
         budget = self._budget.get(key, 1 << int(max(64 * m, 1024) - 1).bit_length())
         while True:
             counts, total = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start,
-                                   self.centres, self.reach_sq, self.big, self.valid, budget, self.span)
+                                   self.centres, self.reach_sq, self.big, self.valid, budget, self.span,
+                                   self.column)
             if isinstance(total, jax.core.Tracer) or int(total) <= budget:
                 self._budget[key] = budget
                 return counts
@@ -252,10 +284,11 @@ def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
     return order, start, jnp.max(counts)
 
 
-@functools.partial(jax.jit, static_argnames=("budget", "span"))
-def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, budget, span=1):
+@functools.partial(jax.jit, static_argnames=("budget", "span", "column"))
+def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, budget, span=1, column=0.0):
     """Hits per point from the cells around it (27 for span 1, its own for span 0) plus the big
-    list; returns (counts, pairs needed)."""
+    list; returns (counts, pairs needed).  ``column`` > 0 (span 0): distances to each point's
+    vertical segment."""
     n = centres.shape[0]
     m = points.shape[0]
     near = tuple(range(-span, span + 1))
@@ -280,10 +313,10 @@ def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, val
     pair = jnp.clip(jnp.cumsum(marks) - 1, 0, m * k - 1)
     gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, order.shape[0] - 1)]
     owner = pair // k
-    d2 = jnp.sum((centres[gauss] - points[owner]) ** 2, -1)
+    d2 = _dist_sq(centres[gauss], points[owner], column)
     hit = (slot < total) & (d2 < reach_sq[gauss])
     grid_hits = jax.ops.segment_sum(hit.astype(jnp.int32), owner, m)
     bslot = jnp.clip(big, 0, n - 1)
-    bd2 = jnp.sum((centres[bslot][None] - points[:, None]) ** 2, -1)
+    bd2 = _dist_sq(centres[bslot][None], points[:, None], column)
     big_hits = jnp.sum(((big < n) & valid[bslot])[None] & (bd2 < reach_sq[bslot][None]), axis=1)
     return grid_hits + big_hits.astype(jnp.int32), total

@@ -40,6 +40,9 @@ class PlannerConfig:
     robot_radius: float = 0.25
     radius_scale: float = 3.0  # lambda_g
     check_heights: tuple = (0.3,)
+    # > 0: the robot is checked as a vertical capsule from each check height up by this much (one
+    # query per point for the whole body, see plan.collision); 0: a ball at each check height.
+    check_column: float = 0.0
     resolution: tuple | None = (0.1, 2 * math.pi / 32)  # closed-set cells (x/y metres, yaw); None: no closed set
     # "min_time": the paper's lambda_t |p_goal - p| / v_max.  "min_cost": |p_goal - p| times the
     # least cost per metre of any control, min_v (lambda_t + v^2) / v; also admissible (same optimum),
