@@ -196,7 +196,6 @@ class Explorer:
         self._coverage_pts = None
         self._accuracy_pts = None
         self._map_s, self._frames = 0.0, 0  # mapping time and frames of the step in flight
-        self._budgets: dict = {}  # collision-query pair buffers, kept across map updates (no regrowth)
         self._mesh = None
         if cfg.shard:
             from rtguide_jax import parallel
@@ -236,9 +235,6 @@ class Explorer:
         idx = collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius, p.radius_scale,
                                              ground_band=self.cfg.ground_band, heights=p.check_heights,
                                              column=p.check_column)
-        # The query's candidate buffer is sized per query shape: sharing one dict across the
-        # indices of successive map updates keeps its size (no regrowth, no recompilation).
-        object.__setattr__(idx, "_budget", self._budgets)
         return idx
 
     @property

@@ -141,11 +141,11 @@ def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, 
 
 # ------------------------------------------------------------------ collision (culled index)
 
-@functools.partial(jax.jit, static_argnames=("mesh", "budget", "span", "column"))
-def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, budget, span,
+@functools.partial(jax.jit, static_argnames=("mesh", "span", "column"))
+def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, span,
                    column=0.0):
     def local(pts, *rest):
-        counts, total = collision._query(pts, *rest, budget, span, column)
+        counts, total = collision._query(pts, *rest, span=span, column=column)
         return counts, jax.lax.pmax(total, ALL)
 
     rep = P()
@@ -156,26 +156,17 @@ def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, 
 def index_hit_counts(index: collision.CollisionIndex, points, *, mesh: Mesh) -> jax.Array:
     """(M,) hits per point from a :class:`CollisionIndex`, the points split over every device.
 
-    The index (its grid over the map) is replicated; each device expands the candidate pairs of
-    its own points into a buffer that grows, as the single-device query's, until all fit.
+    The index (its grid over the map) is replicated; each device tests the candidate pairs of its
+    own points, in as many chunks as they fill (the single-device query's loop).
     """
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 2)
     index._check_heights(points)
     m = points.shape[0]
-    n = _size(mesh, ALL)
-    padded = _pad(points, n)
-    per = padded.shape[0] // n
-    key = ("sharded", per, n, index.span)
-    budget = index._budget.get(key, 1 << int(max(64 * per, 1024) - 1).bit_length())
-    while True:
-        counts, total = _sharded_query(padded, index.origin, index.cell, index.dims, index.order, index.cell_start,
-                                       index.centres, index.reach_sq, index.big, index.valid, mesh=mesh,
-                                       budget=budget, span=index.span, column=index.column)
-        if int(total) <= budget:
-            index._budget[key] = budget
-            return counts[:m]
-        budget = 1 << (int(total) - 1).bit_length()
+    counts, _ = _sharded_query(_pad(points, _size(mesh, ALL)), index.origin, index.cell, index.dims, index.order,
+                               index.cell_start, index.centres, index.reach_sq, index.big, index.valid, mesh=mesh,
+                               span=index.span, column=index.column)
+    return counts[:m]
 
 
 def index_check(index: collision.CollisionIndex, points, *, mesh: Mesh) -> jax.Array:

@@ -108,8 +108,8 @@ class CollisionIndex:
 
     Cells have the edge ``cell`` >= the influence radius of every Gaussian in the grid, so the
     27 cells around a point hold every Gaussian that can hit it; Gaussians with a larger reach
-    sit in a dense list ``big``.  Queries expand (point, Gaussian) candidates into a buffer that
-    grows in powers of two, so their work follows the Gaussians near the points.
+    sit in a dense list ``big``.  Queries test their (point, Gaussian) candidates in fixed chunks,
+    as many as the candidates fill, so their work follows the Gaussians near the points.
     """
 
     origin: jax.Array  # (3,)
@@ -123,7 +123,6 @@ class CollisionIndex:
     big: jax.Array  # (B,) slots of Gaussians with reach > cell (N = padding)
     valid: jax.Array  # (N,) bool
     tolerance: int = 0
-    _budget: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)  # pair buffer per query size
 
     span: int = 1  # cells searched on each side of a point's cell: 1 (3-D grid), 0 (slab)
     heights: tuple | None = None  # (lowest, highest) height a slab index answers for
@@ -214,21 +213,14 @@ class CollisionIndex:
 
     def hit_counts(self, points) -> jax.Array:
         """(M,) hits per point.  Work follows the candidates actually near the points: their
-        (point, Gaussian) pairs fill a buffer whose size doubles (eagerly) until all fit."""
+        (point, Gaussian) pairs are tested in fixed chunks, as many as they fill (one compiled
+        shape for every map and query, traced or not)."""
         points = jnp.asarray(points, jnp.float32)
         chex.assert_rank(points, 2)
         self._check_heights(points)
-        m = points.shape[0]
-        key = (m, self.span)
-        budget = self._budget.get(key, 1 << int(max(64 * m, 1024) - 1).bit_length())
-        while True:
-            counts, total = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start,
-                                   self.centres, self.reach_sq, self.big, self.valid, budget, self.span,
-                                   self.column)
-            if isinstance(total, jax.core.Tracer) or int(total) <= budget:
-                self._budget[key] = budget
-                return counts
-            budget = 1 << (int(total) - 1).bit_length()
+        counts, _ = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
+                           self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
+        return counts
 
     def check(self, points) -> jax.Array:
         """(M,) bool: the same answers as :func:`check` on the map the index was built from."""
@@ -284,16 +276,10 @@ def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
     return order, start, jnp.max(counts)
 
 
-@functools.partial(jax.jit, static_argnames=("budget", "span", "column"))
-def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, budget, span=1, column=0.0):
-    """Hits per point from the cells around it (27 for span 1, its own for span 0) plus the big
-    list; returns (counts, pairs needed).  ``column`` > 0 (span 0): distances to each point's
-    vertical segment."""
-    n = centres.shape[0]
-    m = points.shape[0]
+def _cells_near(points, origin, cell, dims, start, span):
+    """The cells a query looks at, (M * k,) ids, and their Gaussian counts (M * k,)."""
     near = tuple(range(-span, span + 1))
     offsets = jnp.array([(a, b, c) for a in near for b in near for c in near], jnp.int32)
-    k = offsets.shape[0]
     # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell (a
     # slab index lists each Gaussian in every cell its disk reaches: p's own cell suffices).
     ijk = jnp.floor((points - origin) / cell).astype(jnp.int32)
@@ -302,20 +288,43 @@ def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, val
     nb = ijk[:, None, :] + offsets[None]  # (M, k, 3)
     inside = jnp.all((nb >= 0) & (nb < dims), axis=-1)
     cid = jnp.where(inside, (nb[..., 0] * dims[1] + nb[..., 1]) * dims[2] + nb[..., 2], 0).reshape(-1)
-    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * k,)
+    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)
+    return cid, cnt
+
+
+# Candidate pairs tested per loop iteration of a query: work is ceil(pairs / chunk) chunks.
+QUERY_CHUNK = 1 << 13
+
+
+@functools.partial(jax.jit, static_argnames=("span", "column", "chunk"))
+def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, span=1, column=0.0,
+           chunk=QUERY_CHUNK):
+    """Hits per point from the cells around it (27 for span 1, its own for span 0) plus the big
+    list; returns (counts, candidate pairs tested).  ``column`` > 0 (span 0): distances to each
+    point's vertical segment."""
+    n = centres.shape[0]
+    m = points.shape[0]
+    cid, cnt = _cells_near(points, origin, cell, dims, start, span)
+    k = (2 * span + 1) ** 3
     ends = jnp.cumsum(cnt)
     first = ends - cnt
-    total = ends[-1]
-    # Expand (point, cell) pairs into (point, Gaussian) candidates: slot q belongs to the last
-    # pair whose first slot is <= q (pairs with no Gaussians share their successor's start).
-    slot = jnp.arange(budget, dtype=jnp.int32)
-    marks = jnp.zeros((budget,), jnp.int32).at[first].add(1, mode="drop")
-    pair = jnp.clip(jnp.cumsum(marks) - 1, 0, m * k - 1)
-    gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, order.shape[0] - 1)]
-    owner = pair // k
-    d2 = _dist_sq(centres[gauss], points[owner], column)
-    hit = (slot < total) & (d2 < reach_sq[gauss])
-    grid_hits = jax.ops.segment_sum(hit.astype(jnp.int32), owner, m)
+    total = ends[-1] if m else jnp.int32(0)
+
+    # (point, cell) pairs expand into (point, Gaussian) candidates, numbered 0 .. total - 1 in
+    # pair order; candidate q belongs to the first pair whose end is past q.  A while loop takes
+    # them ``chunk`` at a time, so the work follows the candidates and no buffer is sized.
+    def body(state):
+        i, hits = state
+        slot = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
+        pair = jnp.clip(jnp.searchsorted(ends, slot, side="right"), 0, m * k - 1)
+        gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, order.shape[0] - 1)]
+        owner = pair // k
+        d2 = _dist_sq(centres[gauss], points[owner], column)
+        hit = (slot < total) & (d2 < reach_sq[gauss])
+        return i + 1, hits + jax.ops.segment_sum(hit.astype(jnp.int32), owner, m)
+
+    rounds = (total + chunk - 1) // chunk
+    _, grid_hits = jax.lax.while_loop(lambda s: s[0] < rounds, body, (jnp.int32(0), jnp.zeros((m,), jnp.int32)))
     bslot = jnp.clip(big, 0, n - 1)
     bd2 = _dist_sq(centres[bslot][None], points[:, None], column)
     big_hits = jnp.sum(((big < n) & valid[bslot])[None] & (bd2 < reach_sq[bslot][None]), axis=1)
