@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -122,6 +123,8 @@ def cmd_explore(args) -> int:
         return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
     if args.distance_scale is not None and not (math.isfinite(args.distance_scale) and args.distance_scale > 0):
         return _fail(f"--distance-scale must be a finite number > 0, got {args.distance_scale:g}")
+    if args.check_column is not None and not (math.isfinite(args.check_column) and args.check_column >= 0):
+        return _fail(f"--check-column must be a finite height >= 0, got {args.check_column:g}")
     if args.devices < 1:
         return _fail(f"--devices must be >= 1, got {args.devices}")
     out = args.resume or args.out
@@ -151,8 +154,12 @@ def cmd_explore(args) -> int:
         args.commitment = ex_mod.ExploreConfig.target_hysteresis
     if args.distance_scale is None:
         args.distance_scale = ex_mod.ExploreConfig.distance_scale
+    if args.check_column is None:
+        args.check_column = ex_mod.ExploreConfig.planner.check_column
+    planner = dataclasses.replace(ex_mod.ExploreConfig.planner, check_column=float(args.check_column))
     cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, devices=devices, uncertainty_rule=args.uncertainty_rule,
-                               target_hysteresis=float(args.commitment), distance_scale=float(args.distance_scale))
+                               target_hysteresis=float(args.commitment), distance_scale=float(args.distance_scale),
+                               planner=planner)
     explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
     budget = args.budget if args.budget is not None else DEFAULT_BUDGET
     ckpt_dir = os.path.join(out, "checkpoint")
@@ -163,7 +170,8 @@ def cmd_explore(args) -> int:
         for key, flag, ours in (("policy", "--policy", args.policy),
                                 ("uncertainty_rule", "--uncertainty-rule", args.uncertainty_rule),
                                 ("target_hysteresis", "--commitment", args.commitment),
-                                ("distance_scale", "--distance-scale", args.distance_scale)):
+                                ("distance_scale", "--distance-scale", args.distance_scale),
+                                ("check_column", "--check-column", args.check_column)):
             made = meta.get("config", {}).get(key, _MADE_BEFORE_THE_KEY.get(key))
             if made is not None and made != ours:
                 return _fail(f"checkpoint was made with {flag} {made}, not {ours}")
@@ -270,6 +278,8 @@ def cmd_plan(args) -> int:
         return _fail(str(e))
     if not args.robot_radius > 0:
         return _fail("--robot-radius must be positive")
+    if not (math.isfinite(args.check_column) and args.check_column >= 0):
+        return _fail(f"--check-column must be a finite height >= 0, got {args.check_column:g}")
     if not os.path.isfile(args.map):
         return _fail(f"map file not found: {args.map}")
     if args.out:
@@ -286,9 +296,13 @@ def cmd_plan(args) -> int:
     except ValueError as e:
         return _fail(str(e))
     cfg = search.PlannerConfig(robot_radius=args.robot_radius, time_limit=args.time_limit,
-                               max_expansions=args.max_expansions, goal_radius=args.goal_radius)
+                               max_expansions=args.max_expansions, goal_radius=args.goal_radius,
+                               check_column=float(args.check_column))
     t0 = time.perf_counter()
-    idx = collision.CollisionIndex.build(g, cfg.robot_radius, cfg.radius_scale, ground_band=args.ground_band)
+    # A column is checked on a slab index at the check heights (plan.collision); a ball on the 3-D grid.
+    idx = collision.CollisionIndex.build(g, cfg.robot_radius, cfg.radius_scale, ground_band=args.ground_band,
+                                         heights=cfg.check_heights if cfg.check_column else None,
+                                         column=cfg.check_column)
     build_s = time.perf_counter() - t0
     res = search.plan(np.asarray(start), np.asarray(goal), idx.check, None, cfg)
     reached = res.chosen is not None and float(np.linalg.norm(res.chosen.states[-1][:2] - goal)) <= cfg.goal_radius
@@ -310,7 +324,8 @@ def cmd_plan(args) -> int:
 DEFAULT_BUDGET = 100.0
 # Settings a checkpoint made before they were saved in it was made with: distance_scale came into
 # the checkpoint in session 12, when its default was 4 m (8 m since session 13).
-_MADE_BEFORE_THE_KEY = {"distance_scale": 4.0}
+# check_column came in session 15 (before it, the planner checked a ball at 0.3 m: column 0).
+_MADE_BEFORE_THE_KEY = {"distance_scale": 4.0, "check_column": 0.0}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -340,6 +355,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--distance-scale", type=float, default=None, metavar="D",
                    help="metres of the guidance's cost-benefit Omega / e^(d / D) (ExploreConfig.distance_scale, "
                         "its default when not given): larger weighs far regions more")
+    e.add_argument("--check-column", type=float, default=None, metavar="H",
+                   help="check the planner's robot as a vertical capsule from its check height (0.3 m) up by H "
+                        "metres (PlannerConfig.check_column, the explorer's default when not given; 0: a ball "
+                        "at 0.3 m, which drives under table tops)")
     e.add_argument("--out", default="out")
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -358,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--robot-radius", type=float, default=0.2)
     pl.add_argument("--goal-radius", type=float, default=0.4)
     pl.add_argument("--ground-band", type=float, default=0.1, help="Gaussians below this height are floor")
+    pl.add_argument("--check-column", type=float, default=0.0, metavar="H",
+                    help="check the robot as a vertical capsule from 0.3 m up by H metres (0: a ball at 0.3 m)")
     pl.add_argument("--max-expansions", type=int, default=20000)
     pl.add_argument("--time-limit", type=float, default=30.0, help="seconds of search")
     pl.add_argument("--out", default=None, help="folder for plan.json and plan.png")

@@ -713,7 +713,8 @@ class Explorer:
             "target": None if self._target is None else list(self._target),
             "abandoned": [list(a) for a in self._abandoned],
             "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule,
-                       "target_hysteresis": self.cfg.target_hysteresis, "distance_scale": self.cfg.distance_scale},
+                       "target_hysteresis": self.cfg.target_hysteresis, "distance_scale": self.cfg.distance_scale,
+                       "check_column": self.cfg.planner.check_column},
         }
         return arrays, meta
 

@@ -114,6 +114,8 @@ def test_bad_ply_files_fail_before_allocating(tmp_path):
     (["explore", "--distance-scale", "0"], "--distance-scale"),
     (["explore", "--distance-scale", "inf"], "--distance-scale"),
     (["explore", "--devices", "0"], "--devices"),
+    (["explore", "--check-column", "-0.5"], "--check-column"),
+    (["explore", "--check-column", "nan"], "--check-column"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     out = tmp_path / "o"
@@ -145,7 +147,10 @@ def test_cli_resume_with_other_settings_fails_and_keeps_the_checkpoint(tmp_path,
     for extra, message in ((["--uncertainty-rule", "per_step"], "--uncertainty-rule displacement"),
                            (["--uncertainty-rule", "displacement", "--policy", "frontier"], "--policy rtguide"),
                            (["--uncertainty-rule", "displacement", "--commitment", "0"], "--commitment 0.5"),
-                           (["--uncertainty-rule", "displacement", "--distance-scale", "8"], "--distance-scale 4.0")):
+                           (["--uncertainty-rule", "displacement", "--distance-scale", "8"], "--distance-scale 4.0"),
+                           # Made before check_column was saved: with the ball (0).
+                           (["--uncertainty-rule", "displacement", "--distance-scale", "4", "--check-column", "0.7"],
+                            "--check-column 0.0")):
         code = cli.main(["explore", "--resume", str(tmp_path / "run"), "--quiet"] + extra)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0]
@@ -237,11 +242,35 @@ def test_cli_plan_in_a_saved_map(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["reached_goal"] is False
 
 
+def test_cli_plan_with_a_column_goes_around_a_table_top(tmp_path, capsys):
+    """A table top at 0.75 m with nothing under it: the ball at 0.3 m drives under it, the
+    column (0.3 to 1.0 m) goes around; the CLI's path equals the planner's own on a slab index."""
+    from rtguide_jax.plan import collision, search
+
+    xs, ys = np.meshgrid(np.arange(1.0, 2.0, 0.04), np.arange(-0.5, 0.5, 0.04))
+    top = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.75)], 1)
+    g = rg.Gaussians.create(top, np.full(len(top), 0.02), np.zeros((len(top), 3)), np.full(len(top), 0.9))
+    rio.write_ply(str(tmp_path / "table.ply"), g)
+    paths = {}
+    for column in ("0", "0.7"):
+        out = tmp_path / f"plan{column}"
+        assert cli.main(["plan", "--map", str(tmp_path / "table.ply"), "--start", "0,0,0", "--goal", "3,0",
+                         "--check-column", column, "--out", str(out)]) == 0, capsys.readouterr().err
+        paths[column] = np.asarray(json.load(open(out / "plan.json"))["states"])[:, :2]
+    under = lambda xy: bool(np.any((xy[:, 0] > 1.0) & (xy[:, 0] < 2.0) & (np.abs(xy[:, 1]) < 0.5)))  # noqa: E731
+    assert under(paths["0"]) and not under(paths["0.7"])
+    cfg = search.PlannerConfig(robot_radius=0.2, time_limit=30.0, max_expansions=20000, check_column=0.7)
+    idx = collision.CollisionIndex.build(g, cfg.robot_radius, heights=cfg.check_heights, column=0.7)
+    ref = search.plan(np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.0]), idx.check, None, cfg)
+    np.testing.assert_allclose(paths["0.7"], np.asarray(ref.chosen.states)[:, :2], atol=1e-4)
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--start", "1,2", "--goal", "2,0"], "--start"),
     (["--start", "0,0,nan", "--goal", "2,0"], "--start"),
     (["--start", "0,0,0", "--goal", "a,b"], "--goal"),
     (["--start", "0,0,0", "--goal", "2,0", "--robot-radius", "0"], "--robot-radius"),
+    (["--start", "0,0,0", "--goal", "2,0", "--check-column", "-1"], "--check-column"),
 ])
 def test_cli_plan_bad_input(extra, message, tmp_path, capsys):
     wall_map(tmp_path / "map.ply")
