@@ -40,6 +40,9 @@ COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_
            ("compute_per_sim_s", "s/sim s")]
 
 
+# The planner of sessions 1-14: its robot a ball at 0.3 m (no column).
+BALL = dataclasses.replace(explore.ExploreConfig().planner, check_column=0.0)
+
 # Methods: the explorer's policies, and RT-GuIDE with the uncertainty-rule variants of
 # info.update_uncertainty (not in the paper's table).
 METHODS = {
@@ -73,8 +76,10 @@ METHODS = {
     # The same with the cost-benefit's distance scale doubled (Omega / e^(d / 8 m)): far regions
     # weigh more (session 12: on the mesh apartment's 300 s, coverage 0.870 against 0.720); the
     # explorer's default since session 13.
+    # The planner's body is pinned to the ball at 0.3 m it had then (check_column 0; the column is
+    # the default since session 15).
     "rtguide_per_step_commit_d8": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
-                                       distance_scale=8.0),
+                                       distance_scale=8.0, planner=BALL),
     # The same with the planner's robot checked at 0.3, 0.7 and 1.0 m (PlannerConfig.check_heights;
     # the default checks 0.3 m only): the mesh apartment's one contact at 800 s (session 14) was a
     # table top 0.72-0.78 m above the floor with nothing under it, which the GT robot (0.1-1.2 m)
@@ -83,10 +88,11 @@ METHODS = {
     # only (closed_loop_s13_apt0_d8.md, a machine of the same speed).  The mesh at 800 s: not run.
     "rtguide_per_step_commit_d8_h3": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
                                           distance_scale=8.0, planner=dataclasses.replace(
-                                              explore.ExploreConfig().planner, check_heights=(0.3, 0.7, 1.0))),
+                                              BALL, check_heights=(0.3, 0.7, 1.0))),
     # The same with the robot checked as one vertical capsule from 0.3 to 1.0 m
     # (PlannerConfig.check_column 0.7, plan.collision): the whole body band in one query per point,
     # where the three heights above take three and leave the gaps between their balls unchecked.
+    # The explorer's default since session 15 (apartment0, 300 s: closed_loop_s15_apt0_col.md).
     "rtguide_per_step_commit_d8_col": dict(policy="rtguide", uncertainty_rule="per_step", target_hysteresis=0.5,
                                            distance_scale=8.0, planner=dataclasses.replace(
                                                explore.ExploreConfig().planner, check_column=0.7)),

@@ -78,9 +78,15 @@ class ExploreConfig:
     uncertainty_rule: str = "per_step"
     occlusion: info.Occlusion | None = None  # occlusion-aware v(x, g) (a z-buffer test); None: the paper's
     # The planner's robot radius equals the body's (robot_radius): its margin, robot radius + 3 r, then
-    # always covers the body however small the Gaussians of a close-up surface are.
+    # always covers the body however small the Gaussians of a close-up surface are.  Its body is a
+    # vertical capsule from 0.3 to 1.0 m (check_column 0.7; the mesh scene's robot spans 0.1-1.2 m):
+    # a ball at 0.3 m drives under table tops (session 14's one contact on the mesh apartment;
+    # experiments/body_check_ab.py: the ball's chosen paths touched the ground truth in 4 of 39
+    # plans there, the column's in none, for 1.28x the planning time; apartment0, 300 s: 25.68 dB /
+    # coverage 0.922 / 0 contacts against the ball's 25.34 / 0.914 / 0).
     planner: search.PlannerConfig = search.PlannerConfig(robot_radius=0.2, radius_scale=3.0, time_limit=1.0,
-                                                         max_expansions=1200, resolution=(0.2, 2 * math.pi / 16))
+                                                         max_expansions=1200, resolution=(0.2, 2 * math.pi / 16),
+                                                         check_column=0.7)
     # Drive only where the camera has looked: a planned robot position whose footprint holds a
     # cell of a 5 cm floor grid that no depth ray has crossed (baselines.FrontierMap's UNKNOWN)
     # is in collision; the footprints the robot has stood on count as seen.  The Gaussian map
