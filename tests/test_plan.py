@@ -145,6 +145,24 @@ def test_column_needs_a_slab_and_a_sane_height():
         idx.check(np.array([[1.0, 1.0, 0.7]], np.float32))
 
 
+@pytest.mark.parametrize("heights, column", [(None, 0.0), ((0.3,), 0.0), ((0.3,), 0.7)])
+def test_a_query_of_many_chunks_equals_brute_force(heights, column):
+    """Candidates fill several of the query loop's chunks (and end inside one): the counts are
+    still exact, for the 3-D grid, the slab and the column."""
+    rng = np.random.default_rng(7)
+    n = 3000
+    means = rng.uniform([0, 0, 0.1], [1.5, 1.5, 1.3], (n, 3))
+    g = rg.Gaussians.create(means, rng.uniform(0.005, 0.03, n), np.zeros((n, 3)), np.full(n, 0.5))
+    idx = collision.CollisionIndex.build(g, 0.2, heights=heights, column=column)
+    pts = rng.uniform([0, 0, 0.3], [1.5, 1.5, 0.3], (301, 3)).astype(np.float32)
+    counts, total = collision._query(jnp.asarray(pts), idx.origin, idx.cell, idx.dims, idx.order, idx.cell_start,
+                                     idx.centres, idx.reach_sq, idx.big, idx.valid, span=idx.span, column=idx.column)
+    assert int(total) > 3 * collision.QUERY_CHUNK and int(total) % collision.QUERY_CHUNK
+    expected = brute_column_counts(pts, g, 0.2, 3.0, 0.1, column) if column else brute_counts(pts, g, 0.2, 3.0, 0.1)
+    np.testing.assert_array_equal(np.asarray(counts), expected)
+    np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
+
+
 def test_slab_index_refuses_points_off_its_heights():
     g = random_map(0, 50)
     idx = collision.CollisionIndex.build(g, 0.2, heights=(0.3, 0.5))
