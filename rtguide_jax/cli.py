@@ -123,8 +123,8 @@ def cmd_explore(args) -> int:
         return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
     if args.distance_scale is not None and not (math.isfinite(args.distance_scale) and args.distance_scale > 0):
         return _fail(f"--distance-scale must be a finite number > 0, got {args.distance_scale:g}")
-    if args.check_column is not None and not (math.isfinite(args.check_column) and args.check_column >= 0):
-        return _fail(f"--check-column must be a finite height >= 0, got {args.check_column:g}")
+    if args.check_column is not None and _bad_column(args.check_column):
+        return _fail(_bad_column(args.check_column))
     if args.devices < 1:
         return _fail(f"--devices must be >= 1, got {args.devices}")
     out = args.resume or args.out
@@ -269,6 +269,13 @@ def _floats(text: str, n: int, name: str):
     return vals
 
 
+def _bad_column(h: float) -> str | None:
+    """The error of a --check-column value, or None (explore and plan take the same)."""
+    if not (math.isfinite(h) and h >= 0):
+        return f"--check-column must be a finite height >= 0, got {h:g}"
+    return None
+
+
 def cmd_plan(args) -> int:
     """Plans in a saved map (any 3DGS PLY of the layout in DESIGN.md): primitive A* to a goal."""
     try:
@@ -278,8 +285,8 @@ def cmd_plan(args) -> int:
         return _fail(str(e))
     if not args.robot_radius > 0:
         return _fail("--robot-radius must be positive")
-    if not (math.isfinite(args.check_column) and args.check_column >= 0):
-        return _fail(f"--check-column must be a finite height >= 0, got {args.check_column:g}")
+    if _bad_column(args.check_column):
+        return _fail(_bad_column(args.check_column))
     if not os.path.isfile(args.map):
         return _fail(f"map file not found: {args.map}")
     if args.out:

@@ -237,7 +237,8 @@ class Explorer:
     def _index(self, planner=None):
         p = self.cfg.planner if planner is None else planner
         # A slab index at the planner's check heights: every query of a plan (primitives, graph
-        # links, contacts) is at those heights; same answers as the 3-D grid, ~10x less work.
+        # links, contacts) is at those heights (~10x less work than the 3-D grid); with the
+        # planner's column, each point checks its body's segment above it.
         idx = collision.CollisionIndex.build(self.mapper.gaussians, p.robot_radius, p.radius_scale,
                                              ground_band=self.cfg.ground_band, heights=p.check_heights,
                                              column=p.check_column)

@@ -276,22 +276,6 @@ def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
     return order, start, jnp.max(counts)
 
 
-def _cells_near(points, origin, cell, dims, start, span):
-    """The cells a query looks at, (M * k,) ids, and their Gaussian counts (M * k,)."""
-    near = tuple(range(-span, span + 1))
-    offsets = jnp.array([(a, b, c) for a in near for b in near for c in near], jnp.int32)
-    # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell (a
-    # slab index lists each Gaussian in every cell its disk reaches: p's own cell suffices).
-    ijk = jnp.floor((points - origin) / cell).astype(jnp.int32)
-    if span == 0:
-        ijk = ijk.at[:, 2].set(0)  # the slab is one cell high
-    nb = ijk[:, None, :] + offsets[None]  # (M, k, 3)
-    inside = jnp.all((nb >= 0) & (nb < dims), axis=-1)
-    cid = jnp.where(inside, (nb[..., 0] * dims[1] + nb[..., 1]) * dims[2] + nb[..., 2], 0).reshape(-1)
-    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)
-    return cid, cnt
-
-
 # Candidate pairs tested per loop iteration of a query: work is ceil(pairs / chunk) chunks.
 QUERY_CHUNK = 1 << 13
 
@@ -304,8 +288,18 @@ def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, val
     point's vertical segment."""
     n = centres.shape[0]
     m = points.shape[0]
-    cid, cnt = _cells_near(points, origin, cell, dims, start, span)
-    k = (2 * span + 1) ** 3
+    near = tuple(range(-span, span + 1))
+    offsets = jnp.array([(a, b, c) for a in near for b in near for c in near], jnp.int32)
+    k = offsets.shape[0]
+    # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell (a
+    # slab index lists each Gaussian in every cell its disk reaches: p's own cell suffices).
+    ijk = jnp.floor((points - origin) / cell).astype(jnp.int32)
+    if span == 0:
+        ijk = ijk.at[:, 2].set(0)  # the slab is one cell high
+    nb = ijk[:, None, :] + offsets[None]  # (M, k, 3)
+    inside = jnp.all((nb >= 0) & (nb < dims), axis=-1)
+    cid = jnp.where(inside, (nb[..., 0] * dims[1] + nb[..., 1]) * dims[2] + nb[..., 2], 0).reshape(-1)
+    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * k,)
     ends = jnp.cumsum(cnt)
     first = ends - cnt
     total = ends[-1] if m else jnp.int32(0)
