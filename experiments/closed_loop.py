@@ -169,6 +169,13 @@ def main():
     plot(rows, args)
 
 
+def _config_key(cfg) -> str:
+    """``repr(cfg)`` without ``capacity``, the map's first size (session 16): a resumed run's
+    arrays carry their own, and checkpoints made before the field resume as before."""
+    fields = [f for f in dataclasses.fields(cfg) if f.repr and f.name != "capacity"]
+    return f"{type(cfg).__name__}(" + ", ".join(f"{f.name}={getattr(cfg, f.name)!r}" for f in fields) + ")"
+
+
 def run_dir(args, scene_name, method) -> str:
     return os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
 
@@ -186,7 +193,7 @@ def run_one(scene, scene_name, method, args, cfg=None):
     """
     cfg = cfg or explore.ExploreConfig(**{**METHODS[method], "devices": getattr(args, "devices", 1)})
     ckpt = os.path.join(run_dir(args, scene_name, method), "checkpoint")
-    key = {"scene": scene_name, "method": method, "budget": args.budget, "seed": args.seed, "config": repr(cfg)}
+    key = {"scene": scene_name, "method": method, "budget": args.budget, "seed": args.seed, "config": _config_key(cfg)}
     every = getattr(args, "checkpoint_every", 0)
     t0 = time.perf_counter()
     ex = explore.Explorer(scene, cfg, seed=args.seed)

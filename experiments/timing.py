@@ -23,3 +23,12 @@ def run_times(fn, reps: int, warmup: int = 1) -> np.ndarray:
 def median_time(fn, reps: int, warmup: int = 1) -> float:
     """The median of :func:`run_times`."""
     return float(np.median(run_times(fn, reps, warmup)))
+
+
+def machine_info() -> dict:
+    """What the figures of a result file were measured on."""
+    import os
+    import platform
+
+    return {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+            "backend": jax.default_backend()}

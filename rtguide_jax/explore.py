@@ -43,6 +43,12 @@ class ExploreConfig:
     densify_stride: int = 2
     # Further MapperConfig fields, as (name, value) pairs, e.g. (("per_view_pairs", True),).
     mapper_options: tuple = ()
+    # The map's first capacity (Gaussian slots; it doubles when full).  Each capacity compiles the
+    # mapper's train step, its render and the planner's query anew (~15 s of compilation per
+    # bucket on a 2-core CPU); a map grows past 8k Gaussians in its first step.  A train step at
+    # 32k slots with 7.6k Gaussians costs what one at 8k does (236 against 233 ms; 341 at 64k), so
+    # the buckets below 32k are skipped.
+    capacity: int = 1 << 15
     region_size: float = 2.5
     viewpoints_per_region: int = 8
     top_regions: int = 4
@@ -162,7 +168,8 @@ class Explorer:
         self.intr = Intrinsics.from_fov(cfg.width, cfg.height, cfg.hfov)
         self.mapper = mapping.OnlineMapper(
             self.intr, mapping.MapperConfig(**{"iterations": cfg.iterations, "densify_stride": cfg.densify_stride,
-                                               "devices": cfg.devices, **dict(cfg.mapper_options)}), seed=seed)
+                                               "devices": cfg.devices, **dict(cfg.mapper_options)}), seed=seed,
+            capacity=cfg.capacity)
         self.uncertainty = info.init_uncertainty(self.mapper.gaussians.capacity)
         self.graph = graph.GuidanceGraph(spacing=0.5)
         self.rng = np.random.default_rng(seed)

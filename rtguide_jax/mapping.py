@@ -372,10 +372,14 @@ class OnlineMapper:
 
     def _pair_budgets(self, window: list[Frame]) -> list[int]:
         """Each window view's pair buffer (see ``MapperConfig.pair_headroom``, ``per_view_pairs``):
-        one vmapped candidate count over the window's poses."""
-        R = jnp.stack([f.pose.R for f in window])
-        t = jnp.stack([f.pose.t for f in window])
-        need = np.ceil(self.cfg.pair_headroom * np.asarray(self._count(self.gaussians, R, t))).astype(np.int64)
+        one vmapped candidate count over the window's poses, padded to the largest window (one
+        compiled count per capacity while the keyframes accumulate, not one per window size)."""
+        poses = [f.pose for f in window]
+        poses += poses[:1] * max(0, self.cfg.keyframe_window - len(poses))
+        R = jnp.stack([p.R for p in poses])
+        t = jnp.stack([p.t for p in poses])
+        counts = np.asarray(self._count(self.gaussians, R, t))[: len(window)]
+        need = np.ceil(self.cfg.pair_headroom * counts).astype(np.int64)
         if self.cfg.per_view_pairs:
             floor = 64 * self._num_tiles()
             return [1 << int(max(floor, int(c)) - 1).bit_length() for c in need]

@@ -163,6 +163,35 @@ def test_a_query_of_many_chunks_equals_brute_force(heights, column):
     np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
 
 
+def test_queries_of_any_batch_size_share_one_compiled_shape():
+    """The explorer queries 1 to ~2000 points at a time: each size padded to the same rows, with
+    the same answers; two maps of one capacity and different extent and size index alike."""
+    def map_of(seed, n, extent):
+        rng = np.random.default_rng(seed)
+        means = rng.uniform([0, 0, 0], [extent, extent, 2], (n, 3))
+        return rg.Gaussians.create(means, rng.uniform(0.005, 0.15, n), np.zeros((n, 3)), np.full(n, 0.5),
+                                   capacity=512)
+
+    g = map_of(3, 400, 4.0)
+    idx = collision.CollisionIndex.build(g, 0.2, heights=(0.3,), column=0.7)
+    rng = np.random.default_rng(5)
+    before = collision._query._cache_size()
+    for m in (1, 64, 511, 1920, collision.QUERY_MIN_POINTS):
+        pts = rng.uniform([-0.5, -0.5, 0.3], [4.5, 4.5, 0.3], (m, 3)).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), brute_column_counts(pts, g, 0.2, 3.0, 0.1, 0.7))
+    assert collision._query._cache_size() - before <= 1
+    small = map_of(4, 150, 2.0)  # the same capacity, fewer Gaussians in a smaller box
+    other = collision.CollisionIndex.build(small, 0.2, heights=(0.3,), column=0.7)
+    assert g.capacity == small.capacity
+    assert [a.shape for a in (idx.order, idx.cell_start, idx.big)] == [a.shape for a in (other.order, other.cell_start, other.big)]
+    pts = rng.uniform([-0.5, -0.5, 0.3], [2.5, 2.5, 0.3], (700, 3)).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(other.hit_counts(pts)), brute_column_counts(pts, small, 0.2, 3.0, 0.1, 0.7))
+    assert collision._query._cache_size() - before <= 1
+    wide = rng.uniform([0, 0, 0.3], [1, 1, 0.3], (collision.QUERY_MIN_POINTS + 1, 3)).astype(np.float32)
+    assert idx.hit_counts(wide).shape == (len(wide),)
+    assert collision._query._cache_size() - before <= 2
+
+
 def test_slab_index_refuses_points_off_its_heights():
     g = random_map(0, 50)
     idx = collision.CollisionIndex.build(g, 0.2, heights=(0.3, 0.5))

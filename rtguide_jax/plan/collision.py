@@ -199,12 +199,16 @@ class CollisionIndex:
         counts = np.bincount(cid, minlength=n_cells)
         # Powers of two (cells, list length, big list) above floors: few compiled query shapes
         # across the map updates of an exploration.
-        bucket = max(1 << 12, 1 << int(n_cells).bit_length())
+        # The floors are sized so that an exploration's index changes shape mostly when the map's
+        # capacity does: 2^15 cells of 10 cm (a 330 m2 floor), 64 list entries per slot (an
+        # exploration's maps list 30-40), 256 big Gaussians.  Each new shape recompiles the query
+        # (~1.5 s on a 2-core CPU), and the list sizes cost nothing per query (gathers only).
+        bucket = max(SLAB_MIN_CELLS, 1 << int(n_cells).bit_length())
         start = np.zeros(bucket + 1, np.int64)
         start[1: n_cells + 1] = np.cumsum(counts)
         start[n_cells + 1:] = start[n_cells]
-        order = _pow2_pad(order, 0, floor=1 << 16)
-        big = _pow2_pad(np.flatnonzero(huge), n)
+        order = _pow2_pad(order, 0, floor=max(1 << 16, SLAB_ENTRIES_PER_SLOT * n))
+        big = _pow2_pad(np.flatnonzero(huge), n, floor=SLAB_MIN_BIG)
         cap = 1 << int(max(int(counts.max()) if n_cells else 1, 1) - 1).bit_length()
         return cls(jnp.asarray(np.r_[lo, zlo], jnp.float32), jnp.float32(cell),
                    jnp.asarray([dims[0], dims[1], 1], jnp.int32), jnp.asarray(order, jnp.int32),
@@ -218,9 +222,17 @@ class CollisionIndex:
         points = jnp.asarray(points, jnp.float32)
         chex.assert_rank(points, 2)
         self._check_heights(points)
+        m = points.shape[0]
+        rows = _query_rows(m)
+        if rows > m:
+            # Padded with points far outside the index (no cell, out of every big Gaussian's
+            # reach): the plan's batches, graph links, viewpoints and contact checks of 1 to
+            # ~2000 points share one compiled query per index shape instead of one each.
+            far = jnp.broadcast_to(self.origin - 1e4, (rows - m, 3))
+            points = jnp.concatenate([points, far.astype(jnp.float32)])
         counts, _ = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
                            self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
-        return counts
+        return counts[:m]
 
     def check(self, points) -> jax.Array:
         """(M,) bool: the same answers as :func:`check` on the map the index was built from."""
@@ -278,6 +290,19 @@ def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
 
 # Candidate pairs tested per loop iteration of a query: work is ceil(pairs / chunk) chunks.
 QUERY_CHUNK = 1 << 13
+# Index queries run on a power of two of points, at least this many (padding costs little: the
+# padded points have no candidates): the explorer's point batches (1, 64, 512, 1920, ...) share
+# one compiled shape.  Its 100-s quick start compiled the query 4-5x per index shape before.
+QUERY_MIN_POINTS = 1 << 11
+# Floors of a slab index's shapes (see CollisionIndex._build_slab).
+SLAB_MIN_CELLS = 1 << 15
+SLAB_ENTRIES_PER_SLOT = 64
+SLAB_MIN_BIG = 256
+
+
+def _query_rows(m: int) -> int:
+    """Rows a query of ``m`` points runs on: the next power of two >= max(m, QUERY_MIN_POINTS)."""
+    return max(QUERY_MIN_POINTS, 1 << int(max(m, 1) - 1).bit_length())
 
 
 @functools.partial(jax.jit, static_argnames=("span", "column", "chunk"))
