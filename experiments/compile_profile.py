@@ -68,14 +68,13 @@ def main(argv=None):
     from rtguide_jax import cli
 
     tally = _Tally()
-    for name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.pjit", "jax._src.compiler",
-                 "jax._src.interpreters.mlir", "jax"):
-        logger = logging.getLogger(name)
-        logger.addHandler(tally)
-        logger.setLevel(logging.DEBUG)
+    # JAX's modules log under "jax._src..."; their records reach the "jax" logger, and only it
+    # holds the tally (a handler on a child as well would count each record twice).
+    logger = logging.getLogger("jax")
+    logger.addHandler(tally)
+    logger.setLevel(logging.DEBUG)
+    logger.propagate = False  # the log lines go to the tally only (the progress bar stays readable)
     jax.config.update("jax_log_compiles", True)
-    # The log lines go to the tally only (the run's own progress bar stays readable).
-    logging.getLogger("jax").propagate = False
 
     with tempfile.TemporaryDirectory() as tmp:
         out_dir = args.keep or os.path.join(tmp, "run")

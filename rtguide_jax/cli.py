@@ -328,7 +328,10 @@ def cmd_plan(args) -> int:
     return 0 if reached else 1
 
 
-DEFAULT_BUDGET = 100.0
+# Simulated seconds of `rtguide explore` by default: the quick start must end within 10 minutes of
+# wall time on a 2-core CPU.  150 until session 13 (13:30 there), 100 until session 16 (11:19 alone
+# on session 16's machine, experiments/results/compile_profile_s16_quickstart_b100.json).
+DEFAULT_BUDGET = 90.0
 # Settings a checkpoint made before they were saved in it was made with: distance_scale came into
 # the checkpoint in session 12, when its default was 4 m (8 m since session 13).
 # check_column came in session 15 (before it, the planner checked a ball at 0.3 m: column 0).

@@ -1,5 +1,6 @@
 """The experiment drivers' pooling of result JSONs and closed_loop.py's target check."""
 
+import dataclasses
 import json
 import os
 import sys
@@ -104,3 +105,16 @@ def test_closed_loop_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, caps
     assert len(ex.history) == through["steps"] and ex.history[0]["step"] == 1
     for key in ("psnr", "coverage", "n_gaussians", "collisions", "sim_time_s"):
         assert resumed[key] == pytest.approx(through[key], rel=1e-4, abs=1e-4), key
+
+
+def test_a_checkpoint_key_ignores_only_the_first_capacity():
+    """Checkpoints made before ExploreConfig.capacity existed (session 16) still resume: the key is
+    the config's repr without that field, and every other field still tells two configs apart."""
+    from rtguide_jax import explore
+
+    cfg = explore.ExploreConfig(**closed_loop.METHODS["frontier"])
+    assert closed_loop._config_key(cfg) == repr(cfg).replace(f"capacity={cfg.capacity!r}, ", "")
+    assert "capacity" not in closed_loop._config_key(cfg)
+    bigger = dataclasses.replace(cfg, capacity=4 * cfg.capacity)
+    assert closed_loop._config_key(bigger) == closed_loop._config_key(cfg)
+    assert closed_loop._config_key(dataclasses.replace(cfg, iterations=cfg.iterations + 1)) != closed_loop._config_key(cfg)
