@@ -123,8 +123,8 @@ def cmd_explore(args) -> int:
         return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
     if args.distance_scale is not None and not (math.isfinite(args.distance_scale) and args.distance_scale > 0):
         return _fail(f"--distance-scale must be a finite number > 0, got {args.distance_scale:g}")
-    if args.check_column is not None and _bad_column(args.check_column):
-        return _fail(_bad_column(args.check_column))
+    if args.check_column is not None and (err := _bad_column(args.check_column)):
+        return _fail(err)
     if args.devices < 1:
         return _fail(f"--devices must be >= 1, got {args.devices}")
     out = args.resume or args.out
@@ -285,8 +285,8 @@ def cmd_plan(args) -> int:
         return _fail(str(e))
     if not args.robot_radius > 0:
         return _fail("--robot-radius must be positive")
-    if _bad_column(args.check_column):
-        return _fail(_bad_column(args.check_column))
+    if err := _bad_column(args.check_column):
+        return _fail(err)
     if not os.path.isfile(args.map):
         return _fail(f"map file not found: {args.map}")
     if args.out:

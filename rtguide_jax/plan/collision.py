@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rtguide_jax.types import Gaussians
+from rtguide_jax.types import Gaussians, capacity_bucket
 
 
 def _obstacles(g: Gaussians, robot_radius, radius_scale, ground_band):
@@ -223,7 +223,7 @@ class CollisionIndex:
         chex.assert_rank(points, 2)
         self._check_heights(points)
         m = points.shape[0]
-        rows = _query_rows(m)
+        rows = capacity_bucket(m, minimum=QUERY_MIN_POINTS)
         if rows > m:
             # Padded with points far outside the index (no cell, out of every big Gaussian's
             # reach): the plan's batches, graph links, viewpoints and contact checks of 1 to
@@ -299,10 +299,6 @@ SLAB_MIN_CELLS = 1 << 15
 SLAB_ENTRIES_PER_SLOT = 64
 SLAB_MIN_BIG = 256
 
-
-def _query_rows(m: int) -> int:
-    """Rows a query of ``m`` points runs on: the next power of two >= max(m, QUERY_MIN_POINTS)."""
-    return max(QUERY_MIN_POINTS, 1 << int(max(m, 1) - 1).bit_length())
 
 
 @functools.partial(jax.jit, static_argnames=("span", "column", "chunk"))
