@@ -158,8 +158,7 @@ def main():
                 continue
             res, ex = run_one(scene, scene_name, method, args)
             rows.append(res)
-            os.makedirs(run_dir(args, scene_name, method), exist_ok=True)
-            report.plot_topdown(os.path.join(run_dir(args, scene_name, method), "topdown.png"), ex)
+            save_run(run_dir(args, scene_name, method), ex)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()
                               if k != "contacts"}), flush=True)
             write_json(path, rows, args)
@@ -174,6 +173,15 @@ def _config_key(cfg) -> str:
     arrays carry their own, and checkpoints made before the field resume as before."""
     fields = [f for f in dataclasses.fields(cfg) if f.repr and f.name != "capacity"]
     return f"{type(cfg).__name__}(" + ", ".join(f"{f.name}={getattr(cfg, f.name)!r}" for f in fields) + ")"
+
+
+def save_run(folder, ex) -> None:
+    """A finished run's top-down plot, path (trajectory.csv, committed) and map (map.ply,
+    git-ignored: tens of MB), so that ``rtguide evaluate FOLDER`` can recompute its metrics."""
+    os.makedirs(folder, exist_ok=True)
+    report.plot_topdown(os.path.join(folder, "topdown.png"), ex)
+    rio.write_ply(os.path.join(folder, "map.ply"), ex.mapper.gaussians)
+    report.write_trajectory(os.path.join(folder, "trajectory.csv"), ex.log)
 
 
 def run_dir(args, scene_name, method) -> str:

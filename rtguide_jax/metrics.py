@@ -1,7 +1,9 @@
 """Image and geometry metrics of the paper (Sec. V): PSNR, SSIM, LPIPS, depth RMSE, coverage.
 
 Images are (H, W, 3) float in [0, 1]; depth (H, W) metres with 0 = no measurement.
-PSNR and SSIM come from dm-pix (SSIM: 11x11 Gaussian window, sigma 1.5, as 3DGS).
+PSNR and SSIM come from dm-pix (SSIM: 11x11 Gaussian window, sigma 1.5, as 3DGS); PSNR's mean
+squared error is floored at 8-bit quantisation noise (:data:`PSNR_MSE_FLOOR`), so a render that
+matches a blank ground truth exactly scores :data:`PSNR_MAX` dB, not inf.
 """
 
 from __future__ import annotations
@@ -20,10 +22,21 @@ def _check_images(a, b):
     return a, b
 
 
+# The mean squared error of rounding a uniform [0, 1] signal to 8 bits, (1/255)^2 / 12: two images
+# closer than this cannot be told apart on a display (or in the 8-bit frames of a real dataset).
+# Without a floor one exactly reproduced view (a blank white wall, rendered saturated white: the
+# mesh apartment's test view 16, session 16) gives inf, and so does the mean over the test views.
+PSNR_MSE_FLOOR = (1.0 / 255.0) ** 2 / 12.0
+PSNR_MAX = float(-10.0 * np.log10(PSNR_MSE_FLOOR))  # 58.92 dB
+
+
 def psnr(pred, target) -> float:
-    """Peak signal-to-noise ratio in dB for images in [0, 1]."""
+    """Peak signal-to-noise ratio in dB for images in [0, 1]: -10 log10 max(MSE, PSNR_MSE_FLOOR).
+
+    dm-pix's PSNR (no floor) for MSE above the floor, :data:`PSNR_MAX` at or below it."""
     a, b = _check_images(pred, target)
-    return float(dm_pix.psnr(jnp.clip(a, 0, 1), b))
+    mse = jnp.mean((jnp.clip(a, 0, 1) - b) ** 2)
+    return float(jnp.where(mse > PSNR_MSE_FLOOR, dm_pix.psnr(jnp.clip(a, 0, 1), b), PSNR_MAX))
 
 
 def ssim(pred, target) -> float:

@@ -17,10 +17,7 @@ def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
                   scene_file=getattr(explorer.scene, "path", None), seed=explorer.seed, policy=explorer.cfg.policy,
                   compute_per_step_s=float(np.median([h["wall_s"] for h in explorer.history])) if explorer.history else None)
     rio.write_ply(os.path.join(out, "map.ply"), explorer.mapper.gaussians)
-    with open(os.path.join(out, "trajectory.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["t", "x", "y", "theta", "step", "event"])
-        w.writeheader()
-        w.writerows(explorer.log)
+    write_trajectory(os.path.join(out, "trajectory.csv"), explorer.log)
     with open(os.path.join(out, "history.json"), "w") as f:
         json.dump(explorer.history, f)
     with open(os.path.join(out, "metrics.json"), "w") as f:
@@ -29,6 +26,14 @@ def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
     plot_views(os.path.join(out, "views.png"), shots)
     plot_history(os.path.join(out, "metrics_over_time.png"), explorer.history)
     return result
+
+
+def write_trajectory(path: str, log) -> None:
+    """The explorer's log (one row per pose: t, x, y, theta, step, event) as CSV."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["t", "x", "y", "theta", "step", "event"])
+        w.writeheader()
+        w.writerows(log)
 
 
 def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160, height: int = 120,

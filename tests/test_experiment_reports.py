@@ -6,6 +6,7 @@ import os
 import sys
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
@@ -75,8 +76,20 @@ def test_closed_loop_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, caps
                                 planner=dataclasses.replace(explore.ExploreConfig().planner, time_limit=1e9,
                                                             max_expansions=300))
     scene = sim.make_scene("apartment3")
-    through, _ = closed_loop.run_one(scene, "apartment3", "m", SimpleNamespace(
+    through, ex = closed_loop.run_one(scene, "apartment3", "m", SimpleNamespace(
         out=str(tmp_path / "through"), budget=5.0, seed=2, checkpoint_every=0), cfg)
+    # The run's folder keeps its map and path: the saved map, evaluated afresh, gives the row's
+    # image metrics (same test poses), and the path is the explorer's log.
+    from rtguide_jax import io as rio, report
+
+    folder = tmp_path / "through" / "closed_loop_runs" / "apartment3_m"
+    closed_loop.save_run(str(folder), ex)
+    again = report.evaluate_map(rio.read_ply(str(folder / "map.ply")), scene, seed=2, n_views=2, width=48, height=36)
+    for key in ("psnr", "ssim", "depth_rmse", "n_gaussians"):
+        assert again[key] == pytest.approx(through[key], rel=1e-3, abs=1e-3), key
+    traj = np.loadtxt(folder / "trajectory.csv", delimiter=",", skiprows=1, usecols=(1, 2))
+    np.testing.assert_allclose(traj, [[r["x"], r["y"]] for r in ex.log], atol=1e-6)
+    assert (folder / "topdown.png").stat().st_size > 0
     args = SimpleNamespace(out=str(tmp_path / "split"), budget=5.0, seed=2, checkpoint_every=2)
     ckpt = tmp_path / "split" / "closed_loop_runs" / "apartment3_m" / "checkpoint"
     step = explore.Explorer.step

@@ -27,7 +27,20 @@ def test_ssim_matches_scikit_image():
 def test_identical_images_are_perfect():
     a, _ = _pair()
     assert metrics.ssim(a, a) == pytest.approx(1.0, abs=1e-5)
-    assert metrics.psnr(a, a) > 100
+    assert metrics.psnr(a, a) == pytest.approx(metrics.PSNR_MAX)
+
+
+def test_psnr_of_a_blank_view_is_finite_at_the_quantisation_floor():
+    """A blank ground truth rendered exactly (the mesh apartment's white-wall test view) scores
+    PSNR_MAX = -10 log10((1/255)^2 / 12), not inf; errors above the floor are untouched."""
+    white = np.ones((30, 40, 3), np.float32)
+    assert np.isfinite(metrics.psnr(white, white))
+    assert metrics.PSNR_MAX == pytest.approx(20 * np.log10(255) + 10 * np.log10(12), abs=1e-4)  # 58.92
+    assert metrics.psnr(np.full_like(white, 1.5), white) == pytest.approx(metrics.PSNR_MAX)  # clipped to 1
+    for err in (0.5 / 255, 0.2 / 255):  # an error just above and one below the floor's RMS (0.289 / 255)
+        mse = err ** 2
+        want = -10 * np.log10(mse) if mse > metrics.PSNR_MSE_FLOOR else metrics.PSNR_MAX
+        assert metrics.psnr(white - err, white) == pytest.approx(want, abs=1e-2)
 
 
 def test_depth_rmse_ignores_invalid_pixels():
