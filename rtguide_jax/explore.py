@@ -336,8 +336,7 @@ class Explorer:
             if not pts:
                 return np.ones(0, bool)
             pts, owner = np.concatenate(pts), np.concatenate(owner)
-            size = max(64, 1 << int(len(pts) - 1).bit_length())  # powers of two: few compiled shapes
-            hit = np.asarray(collides(_pad(pts, size)))[: len(pts)]
+            hit = np.asarray(collides(pts))  # the index pads the query (one compiled shape)
             return ~np.bincount(owner, weights=hit, minlength=len(a)).astype(bool)
 
         return free
@@ -377,7 +376,7 @@ class Explorer:
         lo, hi = self.scene.bounds
         inside = np.all((vps[:, :2] >= lo[:2]) & (vps[:, :2] <= hi[:2]), 1)
         pts = np.c_[vps[:, :2], np.full(len(vps), self.cfg.planner.check_heights[0])].astype(np.float32)
-        free = ~np.asarray(self._collides(idx)(_pad(pts)))[: len(pts)] & inside
+        free = ~np.asarray(self._collides(idx)(pts)) & inside
         vps, om, rid = vps[free], om[free], rid[free]
         if len(vps) == 0:
             self._target = None
@@ -598,7 +597,7 @@ class Explorer:
         mapped = None
         if self.last_index is not None:
             pts = search.sample_points(np.asarray(sample, np.float64)[None, None], self.cfg.planner.check_heights)
-            mapped = bool(np.asarray(self.last_index.check(_pad(pts)))[: len(pts)].any())
+            mapped = bool(np.asarray(self.last_index.check(pts)).any())
         plan = self.last_plan
         r = self.cfg.planner.robot_radius
         self.contacts.append({"step": self.step_count, "t": self.sim_time, "state": [float(x) for x in self.state],
@@ -787,10 +786,3 @@ def _disk(r: int) -> np.ndarray:
     """(2r + 1, 2r + 1) bool: the cells within ``r`` cells of the centre one."""
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     return xx * xx + yy * yy <= r * r
-
-
-def _pad(points, multiple: int = 64):
-    """Pads a point batch to a multiple of ``multiple`` rows (fewer compiled shapes)."""
-    points = np.asarray(points, np.float32)
-    extra = (-len(points)) % multiple
-    return np.concatenate([points, np.repeat(points[:1], extra, 0)]) if extra else points

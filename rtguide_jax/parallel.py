@@ -159,11 +159,8 @@ def index_hit_counts(index: collision.CollisionIndex, points, *, mesh: Mesh) -> 
     The index (its grid over the map) is replicated; each device tests the candidate pairs of its
     own points, in as many chunks as they fill (the single-device query's loop).
     """
-    points = jnp.asarray(points, jnp.float32)
-    chex.assert_rank(points, 2)
-    index._check_heights(points)
-    m = points.shape[0]
-    counts, _ = _sharded_query(_pad(points, _size(mesh, ALL)), index.origin, index.cell, index.dims, index.order,
+    points, m = index.padded(points, _size(mesh, ALL))
+    counts, _ = _sharded_query(points, index.origin, index.cell, index.dims, index.order,
                                index.cell_start, index.centres, index.reach_sq, index.big, index.valid, mesh=mesh,
                                span=index.span, column=index.column)
     return counts[:m]

@@ -219,20 +219,27 @@ class CollisionIndex:
         """(M,) hits per point.  Work follows the candidates actually near the points: their
         (point, Gaussian) pairs are tested in fixed chunks, as many as they fill (one compiled
         shape for every map and query, traced or not)."""
+        points, m = self.padded(points)
+        counts, _ = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
+                           self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
+        return counts[:m]
+
+    def padded(self, points, multiple: int = 1):
+        """(rows, 3) float32 points and M, the number of them given: M (checked) points padded to
+        a power of two >= ``QUERY_MIN_POINTS`` (then to a multiple of ``multiple``, the devices of
+        a sharded query) with points far outside the index (no cell, out of every big Gaussian's
+        reach), whose answers are 0 and sliced off.  The plan's batches, graph links, viewpoints
+        and contact checks of 1 to ~2000 points share one compiled query per index shape."""
         points = jnp.asarray(points, jnp.float32)
         chex.assert_rank(points, 2)
         self._check_heights(points)
         m = points.shape[0]
         rows = capacity_bucket(m, minimum=QUERY_MIN_POINTS)
+        rows += (-rows) % multiple
         if rows > m:
-            # Padded with points far outside the index (no cell, out of every big Gaussian's
-            # reach): the plan's batches, graph links, viewpoints and contact checks of 1 to
-            # ~2000 points share one compiled query per index shape instead of one each.
             far = jnp.broadcast_to(self.origin - 1e4, (rows - m, 3))
             points = jnp.concatenate([points, far.astype(jnp.float32)])
-        counts, _ = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
-                           self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
-        return counts[:m]
+        return points, m
 
     def check(self, points) -> jax.Array:
         """(M,) bool: the same answers as :func:`check` on the map the index was built from."""
