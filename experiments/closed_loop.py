@@ -22,16 +22,15 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import shutil
 import time
 
-import jax
 import numpy as np
 from tqdm import tqdm
 
 from rtguide_jax import explore, info, io as rio, parallel, report, sim
 from pooling import pool_rows  # beside this script
+from timing import machine_info  # beside this script
 
 COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
            ("coverage", "coverage"), ("collisions", "collisions"),
@@ -252,7 +251,7 @@ def write_json(path, rows, args):
     """The rows (pooled ones name their tag under "from"; their machine is that JSON's) and the
     targets of :func:`targets`."""
     with open(path, "w") as f:
-        json.dump({"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__},
+        json.dump({"machine": machine_info(),
                    "settings": vars(args), "rows": rows, "targets": targets(rows, args)}, f, indent=2)
 
 

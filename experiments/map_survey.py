@@ -16,7 +16,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import time
 
 import jax
@@ -26,6 +25,7 @@ from tqdm import tqdm
 import rtguide_jax as rg
 from rtguide_jax import io as rio
 from rtguide_jax import mapping, metrics, sim
+from timing import machine_info  # beside this script
 
 
 def survey_poses(scene, spacing: float, yaws: int, robot_radius: float = 0.25):
@@ -164,8 +164,7 @@ def main():
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()}), flush=True)
     os.makedirs(args.out, exist_ok=True)
     out = {
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                    "backend": jax.default_backend()},
+        "machine": machine_info(),
         "settings": {k: v for k, v in vars(args).items() if k != "out"},
         "targets": {"time_per_frame_10it_s<=1.0": None, "psnr_db>=25 (procedural)": None, "coverage>=0.95 (procedural)": None},
         "results": results,

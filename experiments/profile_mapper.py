@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
@@ -32,6 +31,7 @@ from rtguide_jax import mapping, parallel, sim
 
 sys.path.insert(0, os.path.dirname(__file__))
 from map_survey import survey_poses  # noqa: E402
+from timing import machine_info  # noqa: E402
 
 
 def main():
@@ -119,8 +119,7 @@ def main():
     print("one iteration by part (ms, median over the window):", json.dumps(parts), flush=True)
     walk = walk_profile(m, intr, frames[-8:])
     print("where the compositing walk goes (means over the last 8 views):", json.dumps(walk), flush=True)
-    out = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                       "backend": jax.default_backend()},
+    out = {"machine": machine_info(),
            "settings": {k: v for k, v in vars(args).items() if k != "out"},
            "code": os.path.dirname(rg.__file__),
            "gaussians": int(np.asarray(m.gaussians.num_active())), "mapper_max_pairs": int(m.max_pairs),

@@ -43,7 +43,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import time
 
 import jax
@@ -54,6 +53,7 @@ from tqdm import tqdm
 import rtguide_jax as rg
 from rtguide_jax import info, mapping, metrics, parallel, sim
 from pooling import pool_rows  # beside this script
+from timing import machine_info  # beside this script
 
 METHODS = {
     "rtguide": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, label="RT-GuIDE"),
@@ -450,8 +450,7 @@ def main():
         if all(old["settings"].get(k) == settings[k] for k in keep):
             rows = old["rows"]
     rows = pool_rows(rows, args.out, "view_selection", args.merge, settings, keep)
-    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-               "backend": jax.default_backend()}
+    machine = machine_info()
     for scene_name in [] if args.report_only else args.scenes:
         for method in args.methods:
             if any(r["scene"] == scene_name and r["method"] == method for r in rows):
