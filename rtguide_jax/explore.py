@@ -645,7 +645,8 @@ class Explorer:
                "plan_s": plan_s, "map_s": self._map_s, "frames": self._frames,
                "max_pairs": self.mapper.last_pairs,
                "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "segments": executed,
-               "status": None if res is None else res.status, "collisions": self.collisions}
+               "status": None if res is None else res.status,
+               "expansions": None if res is None else int(res.expansions), "collisions": self.collisions}
         self.history.append(row)
         return row
 
