@@ -127,6 +127,10 @@ def cmd_explore(args) -> int:
         return _fail(err)
     if args.devices < 1:
         return _fail(f"--devices must be >= 1, got {args.devices}")
+    if args.plan_time_limit is not None and not args.plan_time_limit > 0:  # inf: no wall-time limit
+        return _fail(f"--plan-time-limit must be a number of seconds > 0 (or inf), got {args.plan_time_limit:g}")
+    if args.max_expansions is not None and args.max_expansions < 1:
+        return _fail(f"--max-expansions must be >= 1, got {args.max_expansions}")
     out = args.resume or args.out
     err = _writable(out)
     if err:
@@ -154,9 +158,15 @@ def cmd_explore(args) -> int:
         args.commitment = ex_mod.ExploreConfig.target_hysteresis
     if args.distance_scale is None:
         args.distance_scale = ex_mod.ExploreConfig.distance_scale
+    default_planner = ex_mod.ExploreConfig.planner
     if args.check_column is None:
-        args.check_column = ex_mod.ExploreConfig.planner.check_column
-    planner = dataclasses.replace(ex_mod.ExploreConfig.planner, check_column=float(args.check_column))
+        args.check_column = default_planner.check_column
+    if args.plan_time_limit is None:
+        args.plan_time_limit = default_planner.time_limit
+    if args.max_expansions is None:
+        args.max_expansions = default_planner.max_expansions
+    planner = dataclasses.replace(default_planner, check_column=float(args.check_column),
+                                  time_limit=float(args.plan_time_limit), max_expansions=int(args.max_expansions))
     cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, devices=devices, uncertainty_rule=args.uncertainty_rule,
                                target_hysteresis=float(args.commitment), distance_scale=float(args.distance_scale),
                                planner=planner)
@@ -171,7 +181,9 @@ def cmd_explore(args) -> int:
                                 ("uncertainty_rule", "--uncertainty-rule", args.uncertainty_rule),
                                 ("target_hysteresis", "--commitment", args.commitment),
                                 ("distance_scale", "--distance-scale", args.distance_scale),
-                                ("check_column", "--check-column", args.check_column)):
+                                ("check_column", "--check-column", args.check_column),
+                                ("time_limit", "--plan-time-limit", args.plan_time_limit),
+                                ("max_expansions", "--max-expansions", args.max_expansions)):
             made = meta.get("config", {}).get(key, _MADE_BEFORE_THE_KEY.get(key))
             if made is not None and made != ours:
                 return _fail(f"checkpoint was made with {flag} {made}, not {ours}")
@@ -335,7 +347,8 @@ DEFAULT_BUDGET = 90.0
 # Settings a checkpoint made before they were saved in it was made with: distance_scale came into
 # the checkpoint in session 12, when its default was 4 m (8 m since session 13).
 # check_column came in session 15 (before it, the planner checked a ball at 0.3 m: column 0).
-_MADE_BEFORE_THE_KEY = {"distance_scale": 4.0, "check_column": 0.0}
+# The A*'s limits came in session 17 (1 s of wall time, 1200 expansions, unchanged since session 8).
+_MADE_BEFORE_THE_KEY = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -369,6 +382,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="check the planner's robot as a vertical capsule from its check height (0.3 m) up by H "
                         "metres (PlannerConfig.check_column, the explorer's default when not given; 0: a ball "
                         "at 0.3 m, which drives under table tops)")
+    e.add_argument("--plan-time-limit", type=float, default=None, metavar="S",
+                   help="seconds of wall time each A* search may take (PlannerConfig.time_limit, the explorer's "
+                        "default 1 when not given); 'inf' leaves only --max-expansions, so that a run's path "
+                        "does not depend on the machine's speed or load")
+    e.add_argument("--max-expansions", type=int, default=None, metavar="N",
+                   help="nodes each A* search may expand (PlannerConfig.max_expansions, the explorer's default "
+                        "1200 when not given)")
     e.add_argument("--out", default="out")
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")

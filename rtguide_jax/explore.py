@@ -728,7 +728,8 @@ class Explorer:
             "abandoned": [list(a) for a in self._abandoned],
             "config": {"seed": self.seed, "policy": self.cfg.policy, "uncertainty_rule": self.cfg.uncertainty_rule,
                        "target_hysteresis": self.cfg.target_hysteresis, "distance_scale": self.cfg.distance_scale,
-                       "check_column": self.cfg.planner.check_column},
+                       "check_column": self.cfg.planner.check_column, "time_limit": self.cfg.planner.time_limit,
+                       "max_expansions": self.cfg.planner.max_expansions},
         }
         return arrays, meta
 

@@ -116,6 +116,9 @@ def test_bad_ply_files_fail_before_allocating(tmp_path):
     (["explore", "--devices", "0"], "--devices"),
     (["explore", "--check-column", "-0.5"], "--check-column"),
     (["explore", "--check-column", "nan"], "--check-column"),
+    (["explore", "--plan-time-limit", "0"], "--plan-time-limit"),
+    (["explore", "--plan-time-limit", "nan"], "--plan-time-limit"),
+    (["explore", "--max-expansions", "0"], "--max-expansions"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     out = tmp_path / "o"
@@ -150,7 +153,12 @@ def test_cli_resume_with_other_settings_fails_and_keeps_the_checkpoint(tmp_path,
                            (["--uncertainty-rule", "displacement", "--distance-scale", "8"], "--distance-scale 4.0"),
                            # Made before check_column was saved: with the ball (0).
                            (["--uncertainty-rule", "displacement", "--distance-scale", "4", "--check-column", "0.7"],
-                            "--check-column 0.0")):
+                            "--check-column 0.0"),
+                           # Made before the A*'s limits were saved: 1 s and 1200 expansions.
+                           (["--uncertainty-rule", "displacement", "--distance-scale", "4", "--check-column", "0",
+                             "--plan-time-limit", "inf"], "--plan-time-limit 1.0"),
+                           (["--uncertainty-rule", "displacement", "--distance-scale", "4", "--check-column", "0",
+                             "--max-expansions", "5000"], "--max-expansions 1200")):
         code = cli.main(["explore", "--resume", str(tmp_path / "run"), "--quiet"] + extra)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0]
@@ -197,6 +205,23 @@ def test_cli_explore_end_to_end(tmp_path):
     assert ev_json["coverage"] == pytest.approx(m["coverage"], abs=1e-6)  # the run's own figure
     assert (out / "misses.png").exists() and "missed surface samples" in ev.stdout
     assert sum(r["samples"] for r in ev_json["misses"]["by_path_distance"]) == ev_json["misses"]["samples"]
+
+
+def test_cli_planner_limits_reach_the_search_and_make_runs_repeat(tmp_path):
+    """--max-expansions bounds every A* search of the run (to within one batch), and with
+    --plan-time-limit inf nothing of the path depends on the machine's speed: two runs write the
+    same trajectory."""
+    cfg = explore.ExploreConfig.planner
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert cli.main(["explore", "--scene", "box_room", "--budget", "4", "--out", str(out), "--quiet",
+                         "--plan-time-limit", "inf", "--max-expansions", "40"]) == 0
+        history = json.load(open(out / "history.json"))
+        searched = [r["expansions"] for r in history if r["expansions"] is not None]
+        assert searched and max(searched) < 40 + cfg.batch
+        runs.append((out / "trajectory.csv").read_text())
+    assert runs[0] == runs[1] and len(runs[0].splitlines()) > 3
 
 
 def wall_map(path):
