@@ -157,7 +157,7 @@ def main():
                 continue
             res, ex = run_one(scene, scene_name, method, args)
             rows.append(res)
-            save_run(run_dir(args, scene_name, method), ex)
+            save_run(run_dir(args, scene_name, method), ex, res)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()
                               if k != "contacts"}), flush=True)
             write_json(path, rows, args)
@@ -174,11 +174,14 @@ def _config_key(cfg) -> str:
     return f"{type(cfg).__name__}(" + ", ".join(f"{f.name}={getattr(cfg, f.name)!r}" for f in fields) + ")"
 
 
-def save_run(folder, ex) -> None:
-    """A finished run's top-down plot, path (trajectory.csv, committed) and map (map.ply,
-    git-ignored: tens of MB), so that ``rtguide evaluate FOLDER`` can recompute its metrics."""
+def save_run(folder, ex, row) -> None:
+    """A finished run's top-down plot, its row (metrics.json, with the scene and seed), path
+    (trajectory.csv) and map (map.ply, git-ignored: ~10 MB), so that ``rtguide evaluate FOLDER``
+    can recompute its metrics."""
     os.makedirs(folder, exist_ok=True)
     report.plot_topdown(os.path.join(folder, "topdown.png"), ex)
+    with open(os.path.join(folder, "metrics.json"), "w") as f:
+        json.dump({**row, "seed": ex.seed, "scene_file": None}, f, indent=2)  # a built-in scene, by name
     rio.write_ply(os.path.join(folder, "map.ply"), ex.mapper.gaussians)
     report.write_trajectory(os.path.join(folder, "trajectory.csv"), ex.log)
 

@@ -83,7 +83,9 @@ def test_closed_loop_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, caps
     from rtguide_jax import io as rio, report
 
     folder = tmp_path / "through" / "closed_loop_runs" / "apartment3_m"
-    closed_loop.save_run(str(folder), ex)
+    closed_loop.save_run(str(folder), ex, through)
+    saved = json.loads((folder / "metrics.json").read_text())  # what rtguide evaluate reads back
+    assert (saved["scene"], saved["seed"], saved["psnr"]) == ("apartment3", 2, through["psnr"])
     again = report.evaluate_map(rio.read_ply(str(folder / "map.ply")), scene, seed=2, n_views=2, width=48, height=36)
     for key in ("psnr", "ssim", "depth_rmse", "n_gaussians"):
         assert again[key] == pytest.approx(through[key], rel=1e-3, abs=1e-3), key
