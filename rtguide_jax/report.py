@@ -14,7 +14,7 @@ from rtguide_jax import io as rio
 def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
     result, shots = explorer.evaluate()
     result.update(wall_time_s=float(wall_time_s), scene=getattr(explorer.scene, "name", None),
-                  scene_file=getattr(explorer.scene, "path", None), seed=explorer.seed, policy=explorer.cfg.policy,
+                  scene_file=scene_file(explorer.scene), seed=explorer.seed, policy=explorer.cfg.policy,
                   compute_per_step_s=float(np.median([h["wall_s"] for h in explorer.history])) if explorer.history else None)
     rio.write_ply(os.path.join(out, "map.ply"), explorer.mapper.gaussians)
     write_trajectory(os.path.join(out, "trajectory.csv"), explorer.log)
@@ -26,6 +26,13 @@ def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
     plot_views(os.path.join(out, "views.png"), shots)
     plot_history(os.path.join(out, "metrics_over_time.png"), explorer.history)
     return result
+
+
+def scene_file(scene) -> str | None:
+    """The mesh file a run's scene was loaded from (``rtguide evaluate`` loads it again), or None
+    for a built-in scene, which the run names instead: the mesh apartment's file lies inside the
+    installed package, a path that need not exist where the run is evaluated."""
+    return None if getattr(scene, "builtin", False) else getattr(scene, "path", None)
 
 
 def write_trajectory(path: str, log) -> None:

@@ -73,6 +73,11 @@ def test_named_apartment_loads():
     rgb, depth = scene.render(intr, rg.Pose(poses.R[0], poses.t[0]))
     assert rgb.shape == (48, 64, 3) and float(np.asarray(depth).max()) > 0
     assert os.path.basename(scene.path) == "appartment.bam"
+    # A run names the built-in scene, not the package's file (which need not exist where the run
+    # is evaluated); a scene loaded from a file keeps its path.
+    from rtguide_jax import report
+
+    assert scene.builtin and report.scene_file(scene) is None
 
 
 def test_every_point_of_the_apartment_floor_is_floor():
@@ -122,3 +127,13 @@ def test_apartment_views_and_start_are_in_the_reachable_wing():
     west = scene.sample_free(5, np.random.default_rng(2), 0.2, clearance=0.3)
     assert np.all(west[:, 0] > -4.5)
     assert scene.is_free(np.array([[-8.0, 4.0]]), 0.25).all() and not scene.reachable(np.array([[-8.0, 4.0]]), 0.25).any()
+
+
+def test_a_run_records_the_file_of_a_loaded_scene_only(box_pair):
+    """metrics.json's scene_file: a mesh loaded from a file keeps its path (rtguide evaluate loads
+    it again); a procedural scene has none (the built-in mesh apartment: test_named_apartment_loads)."""
+    from rtguide_jax import report
+
+    m, ray = box_pair
+    assert not m.builtin and report.scene_file(m) == m.path and os.path.isfile(m.path)
+    assert report.scene_file(ray) is None

@@ -82,7 +82,9 @@ def make_scene(name: str = DEFAULT_SCENE, **sensor):
     if name == "apartment":  # the furnished mesh apartment of panda3d-assetcoop (extra 'mesh')
         from rtguide_jax.sim.mesh import MeshScene, assetcoop_apartment_path
 
-        return MeshScene(assetcoop_apartment_path(), name=name, **sensor)
+        scene = MeshScene(assetcoop_apartment_path(), name=name, **sensor)
+        scene.builtin = True
+        return scene
     if name == "box_room":
         return ProceduralScene(make_box_room(), name=name, **sensor)
     if name not in SCENES:

@@ -83,6 +83,7 @@ class MeshScene:
         from panda3d.core import Filename
 
         self.path = path
+        self.builtin = False  # make_scene("apartment") sets it: runs name the scene, not its file
         self.name = name or os.path.splitext(os.path.basename(path))[0]
         try:
             self.model = base.loader.loadModel(Filename.fromOsSpecific(os.path.abspath(path)), noCache=True)
