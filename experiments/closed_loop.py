@@ -176,14 +176,10 @@ def _config_key(cfg) -> str:
 
 def save_run(folder, ex, row) -> None:
     """A finished run's top-down plot, its row (metrics.json, with the scene and seed), path
-    (trajectory.csv) and map (map.ply, git-ignored: ~10 MB), so that ``rtguide evaluate FOLDER``
-    can recompute its metrics."""
+    (trajectory.csv) and map (map.ply, git-ignored: ~10 MB), as ``rtguide explore`` writes them, so
+    that ``rtguide evaluate FOLDER`` can recompute its metrics."""
     os.makedirs(folder, exist_ok=True)
-    report.plot_topdown(os.path.join(folder, "topdown.png"), ex)
-    with open(os.path.join(folder, "metrics.json"), "w") as f:
-        json.dump({**row, "seed": ex.seed, "scene_file": None}, f, indent=2)  # a built-in scene, by name
-    rio.write_ply(os.path.join(folder, "map.ply"), ex.mapper.gaussians)
-    report.write_trajectory(os.path.join(folder, "trajectory.csv"), ex.log)
+    report.write_map_files(folder, ex, {**row, "seed": ex.seed, "scene_file": report.scene_file(ex.scene)})
 
 
 def run_dir(args, scene_name, method) -> str:

@@ -1,9 +1,10 @@
 """Image and geometry metrics of the paper (Sec. V): PSNR, SSIM, LPIPS, depth RMSE, coverage.
 
 Images are (H, W, 3) float in [0, 1]; depth (H, W) metres with 0 = no measurement.
-PSNR and SSIM come from dm-pix (SSIM: 11x11 Gaussian window, sigma 1.5, as 3DGS); PSNR's mean
-squared error is floored at 8-bit quantisation noise (:data:`PSNR_MSE_FLOOR`), so a render that
-matches a blank ground truth exactly scores :data:`PSNR_MAX` dB, not inf.
+SSIM comes from dm-pix (11x11 Gaussian window, sigma 1.5, as 3DGS); PSNR is -10 log10(MSE), as
+dm-pix and scikit-image define it, with the mean squared error floored at 8-bit quantisation
+noise (:data:`PSNR_MSE_FLOOR`), so a render that matches a blank ground truth exactly scores
+:data:`PSNR_MAX` dB, not inf.
 """
 
 from __future__ import annotations
@@ -33,10 +34,10 @@ PSNR_MAX = float(-10.0 * np.log10(PSNR_MSE_FLOOR))  # 58.92 dB
 def psnr(pred, target) -> float:
     """Peak signal-to-noise ratio in dB for images in [0, 1]: -10 log10 max(MSE, PSNR_MSE_FLOOR).
 
-    dm-pix's PSNR (no floor) for MSE above the floor, :data:`PSNR_MAX` at or below it."""
+    dm-pix's PSNR (which has no floor) for MSE above the floor, :data:`PSNR_MAX` at or below it."""
     a, b = _check_images(pred, target)
     mse = jnp.mean((jnp.clip(a, 0, 1) - b) ** 2)
-    return float(jnp.where(mse > PSNR_MSE_FLOOR, dm_pix.psnr(jnp.clip(a, 0, 1), b), PSNR_MAX))
+    return float(-10.0 * jnp.log10(jnp.maximum(mse, PSNR_MSE_FLOOR)))
 
 
 def ssim(pred, target) -> float:

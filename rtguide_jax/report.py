@@ -16,13 +16,9 @@ def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
     result.update(wall_time_s=float(wall_time_s), scene=getattr(explorer.scene, "name", None),
                   scene_file=scene_file(explorer.scene), seed=explorer.seed, policy=explorer.cfg.policy,
                   compute_per_step_s=float(np.median([h["wall_s"] for h in explorer.history])) if explorer.history else None)
-    rio.write_ply(os.path.join(out, "map.ply"), explorer.mapper.gaussians)
-    write_trajectory(os.path.join(out, "trajectory.csv"), explorer.log)
+    write_map_files(out, explorer, result)
     with open(os.path.join(out, "history.json"), "w") as f:
         json.dump(explorer.history, f)
-    with open(os.path.join(out, "metrics.json"), "w") as f:
-        json.dump(result, f, indent=2)
-    plot_topdown(os.path.join(out, "topdown.png"), explorer)
     plot_views(os.path.join(out, "views.png"), shots)
     plot_history(os.path.join(out, "metrics_over_time.png"), explorer.history)
     return result
@@ -35,12 +31,18 @@ def scene_file(scene) -> str | None:
     return None if getattr(scene, "builtin", False) else getattr(scene, "path", None)
 
 
-def write_trajectory(path: str, log) -> None:
-    """The explorer's log (one row per pose: t, x, y, theta, step, event) as CSV."""
-    with open(path, "w", newline="") as f:
+def write_map_files(out: str, explorer, result: dict) -> None:
+    """What ``rtguide evaluate OUT`` reads back: map.ply, metrics.json (``result``, which names the
+    scene and seed), trajectory.csv (the explorer's log: t, x, y, theta, step, event), and the
+    top-down plot of the path."""
+    rio.write_ply(os.path.join(out, "map.ply"), explorer.mapper.gaussians)
+    with open(os.path.join(out, "trajectory.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["t", "x", "y", "theta", "step", "event"])
         w.writeheader()
-        w.writerows(log)
+        w.writerows(explorer.log)
+    with open(os.path.join(out, "metrics.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    plot_topdown(os.path.join(out, "topdown.png"), explorer)
 
 
 def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160, height: int = 120,

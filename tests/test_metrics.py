@@ -15,6 +15,9 @@ def _pair(seed=0):
 def test_psnr_matches_scikit_image():
     a, b = _pair()
     assert metrics.psnr(b, a) == pytest.approx(peak_signal_noise_ratio(a, b, data_range=1.0), abs=1e-3)
+    import dm_pix
+
+    assert metrics.psnr(b, a) == pytest.approx(float(dm_pix.psnr(b, a)), abs=1e-4)  # above the floor
 
 
 def test_ssim_matches_scikit_image():
