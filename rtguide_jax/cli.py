@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import math
 import os
@@ -116,79 +115,34 @@ def _load_scene(args):
         raise ValueError(str(e)) from e
 
 
-def cmd_explore(args) -> int:
-    if args.budget is not None and not args.budget > 0:
-        return _fail("--budget must be a positive number of simulated seconds")
-    if args.commitment is not None and not (math.isfinite(args.commitment) and args.commitment >= 0):
-        return _fail(f"--commitment must be a finite number >= 0, got {args.commitment:g}")
-    if args.distance_scale is not None and not (math.isfinite(args.distance_scale) and args.distance_scale > 0):
-        return _fail(f"--distance-scale must be a finite number > 0, got {args.distance_scale:g}")
-    if args.check_column is not None and (err := _bad_column(args.check_column)):
-        return _fail(err)
-    if args.devices < 1:
-        return _fail(f"--devices must be >= 1, got {args.devices}")
-    if args.plan_time_limit is not None and not args.plan_time_limit > 0:  # inf: no wall-time limit
-        return _fail(f"--plan-time-limit must be a number of seconds > 0 (or inf), got {args.plan_time_limit:g}")
-    if args.max_expansions is not None and args.max_expansions < 1:
-        return _fail(f"--max-expansions must be >= 1, got {args.max_expansions}")
-    out = args.resume or args.out
-    err = _writable(out)
-    if err:
-        return _fail(err)
-    if args.resume and not os.path.exists(os.path.join(args.resume, "checkpoint", "state.json")):
-        return _fail(f"no checkpoint to resume in {args.resume!r}")
-    from rtguide_jax import parallel
+def _explore_config(args):
+    """The run's ExploreConfig from the flags (explore.config.FLAGS and --shard)."""
+    from rtguide_jax.explore import config
 
-    devices = parallel.split_cpu(args.devices) if args.devices > 1 else 1  # before the scene's first array
+    return config.replace(config.from_flags(args), "shard", bool(args.shard))
+
+
+def _resume_error(meta, cfg, seed) -> str | None:
+    """Why the checkpoint ``meta`` cannot be resumed with ``cfg`` and ``seed`` (None if it can)."""
+    from rtguide_jax.explore import checkpoint, config
+
     try:
-        scene = _load_scene(args)
+        _, meta = checkpoint.migrate({}, meta)
     except ValueError as e:
-        return _fail(str(e))
-    from tqdm import tqdm
+        return str(e)
+    if meta.get("seed") != seed:
+        return f"checkpoint was made with --seed {meta.get('seed')}, not {seed}"
+    saved = config.flatten(meta["config"])
+    ours = config.flatten(config.to_dict(cfg))
+    diff = config.differences(meta["config"], cfg)
+    if diff:
+        return "checkpoint was made with " + ", ".join(
+            f"{config.flag_of(p)} {saved.get(p)} (not {ours.get(p)})" for p in diff)
+    return None
 
-    from rtguide_jax import explore as ex_mod
-    from rtguide_jax import io as rio
-    from rtguide_jax import report
 
-    if args.rerun:
-        err = _writable(os.path.dirname(os.path.abspath(args.rerun)))
-        if err:
-            return _fail(err)
-    if args.commitment is None:
-        args.commitment = ex_mod.ExploreConfig.target_hysteresis
-    if args.distance_scale is None:
-        args.distance_scale = ex_mod.ExploreConfig.distance_scale
-    default_planner = ex_mod.ExploreConfig.planner
-    if args.check_column is None:
-        args.check_column = default_planner.check_column
-    if args.plan_time_limit is None:
-        args.plan_time_limit = default_planner.time_limit
-    if args.max_expansions is None:
-        args.max_expansions = default_planner.max_expansions
-    planner = dataclasses.replace(default_planner, check_column=float(args.check_column),
-                                  time_limit=float(args.plan_time_limit), max_expansions=int(args.max_expansions))
-    cfg = ex_mod.ExploreConfig(policy=args.policy, shard=args.shard, devices=devices, uncertainty_rule=args.uncertainty_rule,
-                               target_hysteresis=float(args.commitment), distance_scale=float(args.distance_scale),
-                               planner=planner)
-    explorer = ex_mod.Explorer(scene, cfg, seed=args.seed)
-    budget = args.budget if args.budget is not None else DEFAULT_BUDGET
-    ckpt_dir = os.path.join(out, "checkpoint")
-    if args.resume:
-        arrays, meta = rio.load_checkpoint(ckpt_dir)
-        if meta.get("config", {}).get("seed") != args.seed:
-            return _fail(f"checkpoint was made with --seed {meta.get('config', {}).get('seed')}, not {args.seed}")
-        for key, flag, ours in (("policy", "--policy", args.policy),
-                                ("uncertainty_rule", "--uncertainty-rule", args.uncertainty_rule),
-                                ("target_hysteresis", "--commitment", args.commitment),
-                                ("distance_scale", "--distance-scale", args.distance_scale),
-                                ("check_column", "--check-column", args.check_column),
-                                ("time_limit", "--plan-time-limit", args.plan_time_limit),
-                                ("max_expansions", "--max-expansions", args.max_expansions)):
-            made = meta.get("config", {}).get(key, _MADE_BEFORE_THE_KEY.get(key))
-            if made is not None and made != ours:
-                return _fail(f"checkpoint was made with {flag} {made}, not {ours}")
-        explorer.load_state_dict(arrays, meta)
-        budget = meta.get("budget", budget) if args.budget is None else budget
+def _start_sinks(args):
+    """The live view and the rerun recording the flags ask for."""
     sinks = []
     try:
         if args.viz:
@@ -201,12 +155,76 @@ def cmd_explore(args) -> int:
             from rtguide_jax.viz import RerunRecorder
 
             sinks.append(RerunRecorder(args.rerun))
-    except (ImportError, OSError) as e:
+    except (ImportError, OSError):
         for sink in sinks:
             sink.close()
+        raise
+    return sinks
+
+
+def cmd_explore(args) -> int:
+    if args.budget is not None and not (math.isfinite(args.budget) and args.budget > 0):
+        return _fail("--budget must be a finite, positive number of simulated seconds")
+    if args.devices < 1:
+        return _fail(f"--devices must be >= 1, got {args.devices}")
+    try:
+        cfg = _explore_config(args)
+    except ValueError as e:
+        return _fail(str(e))
+    out = args.resume or args.out
+    ckpt_dir = os.path.join(out, "checkpoint")
+    if args.resume and not os.path.exists(os.path.join(ckpt_dir, "state.json")):
+        return _fail(f"no checkpoint to resume in {args.resume!r}")
+    if err := _writable(out):
+        return _fail(err)
+    if args.rerun and (err := _writable(os.path.dirname(os.path.abspath(args.rerun)))):
+        return _fail(err)
+    from rtguide_jax import io as rio
+
+    meta = None
+    if args.resume:
+        try:
+            arrays, meta = rio.load_checkpoint(ckpt_dir)
+        except (OSError, ValueError, KeyError) as e:
+            return _fail(f"cannot read the checkpoint in {args.resume!r}: {e}")
+        if err := _resume_error(meta, cfg, args.seed):
+            return _fail(err)
+    from rtguide_jax import parallel
+
+    if args.devices > 1:  # before the scene's first array
+        from rtguide_jax.explore import config
+
+        cfg = config.replace(cfg, "mapper.devices", parallel.split_cpu(args.devices))
+    try:
+        scene = _load_scene(args)
+    except ValueError as e:
+        return _fail(str(e))
+    from rtguide_jax import explore, report
+
+    explorer = explore.Explorer(scene, cfg, seed=args.seed)
+    budget = args.budget if args.budget is not None else DEFAULT_BUDGET
+    if meta is not None:
+        explorer.load_state_dict(arrays, meta)
+        budget = meta.get("budget", budget) if args.budget is None else budget
+    try:
+        sinks = _start_sinks(args)
+    except (ImportError, OSError) as e:
         return _fail(str(e))
     t0 = time.perf_counter()
-    bar = tqdm(total=round(budget, 1), unit="sim s", desc="explore", disable=args.quiet)
+    _run_with_progress(explorer, budget, sinks, ckpt_dir, quiet=args.quiet)
+    result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0)
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
+    print(_summary(result, out), file=sys.stderr)
+    return 0
+
+
+def _run_with_progress(explorer, budget, sinks, ckpt_dir, *, quiet):
+    """Runs the explorer to ``budget`` with a progress bar, the sinks and a checkpoint after each step."""
+    from tqdm import tqdm
+
+    from rtguide_jax import io as rio
+
+    bar = tqdm(total=round(budget, 1), unit="sim s", desc="explore", disable=quiet)
     bar.update(round(min(explorer.sim_time, budget), 1))
 
     def progress(row):
@@ -230,9 +248,15 @@ def cmd_explore(args) -> int:
         bar.close()
         for sink in sinks:
             sink.close()
-    result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0)
-    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
-    return 0
+
+
+def _summary(result: dict, out: str) -> str:
+    """The run in a few lines for a person (the JSON line above is for scripts)."""
+    return (f"rtguide: explored {result.get('scene')} for {result['sim_time_s']:.0f} simulated s in "
+            f"{result['wall_time_s']:.0f} s of wall time ({result['steps']} steps, {result['n_gaussians']} Gaussians)\n"
+            f"  PSNR {result['psnr']:.2f} dB, SSIM {result['ssim']:.3f}, depth RMSE {result['depth_rmse']:.3f} m, "
+            f"coverage {result['coverage']:.3f}, collisions {result['collisions']}\n"
+            f"  map, trajectory, metrics and plots in {out}/ (map.ply opens in 3DGS viewers)")
 
 
 def cmd_evaluate(args) -> int:
@@ -340,19 +364,17 @@ def cmd_plan(args) -> int:
     return 0 if reached else 1
 
 
-# Simulated seconds of `rtguide explore` by default: the quick start must end within 10 minutes of
-# wall time on a 2-core CPU.  150 until session 13 (13:30 there), 100 until session 16 (11:19 alone
-# on session 16's machine, experiments/results/compile_profile_s16_quickstart_b100.json).
-DEFAULT_BUDGET = 90.0
-# Settings a checkpoint made before they were saved in it was made with: distance_scale came into
-# the checkpoint in session 12, when its default was 4 m (8 m since session 13).
-# check_column came in session 15 (before it, the planner checked a ball at 0.3 m: column 0).
-# The A*'s limits came in session 17 (1 s of wall time, 1200 expansions, unchanged since session 8).
-_MADE_BEFORE_THE_KEY = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200}
+# `rtguide explore` with no arguments (the quick start: a few minutes on a 2-core CPU): a two-room
+# apartment for 40 simulated seconds.  The longer run: --scene apartment0 --budget 300.
+QUICKSTART_SCENE = "apartment3"
+DEFAULT_BUDGET = 40.0
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rtguide", description="RT-GuIDE in JAX")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="do not use JAX's persistent compilation cache (default: kept in "
+                        "$XDG_CACHE_HOME/rtguide_jax/jax, or $RTGUIDE_CACHE_DIR)")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render a demo map (Gaussians on the walls of a room) to a PNG")
     r.add_argument("--gaussians", type=int, default=50_000)
@@ -363,32 +385,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_render)
     e = sub.add_parser("explore", help="explore a scene with RT-GuIDE and write the map and its metrics")
     src = e.add_mutually_exclusive_group()
-    src.add_argument("--scene", default="apartment0", help="built-in scene (box_room, apartment0..4, apartment)")
+    src.add_argument("--scene", default=QUICKSTART_SCENE,
+                     help=f"built-in scene (box_room, apartment0..4, room0..4, apartment; default {QUICKSTART_SCENE})")
     src.add_argument("--scene-file", default=None, help="a mesh file Panda3D loads (extra 'mesh')")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--budget", type=float, default=None, help=f"simulated seconds (default {DEFAULT_BUDGET:g})")
-    e.add_argument("--policy", default="rtguide", choices=["rtguide", "frontier", "fisherrf", "gt"])
-    e.add_argument("--uncertainty-rule", default="per_step", choices=["per_step", "displacement", "touched"],
-                   help="RT-GuIDE's uncertainty bookkeeping: per_step (default: displacement per gradient step), "
-                        "displacement (the paper's), touched")
-    e.add_argument("--commitment", type=float, default=None, metavar="H",
-                   help="keep the last guidance target unless a new one is (1 + H) times better, giving it up "
-                        "after 10 steps without progress (ExploreConfig.target_hysteresis, its default when "
-                        "not given; 0: the paper's fresh choice at every replanning)")
-    e.add_argument("--distance-scale", type=float, default=None, metavar="D",
-                   help="metres of the guidance's cost-benefit Omega / e^(d / D) (ExploreConfig.distance_scale, "
-                        "its default when not given): larger weighs far regions more")
-    e.add_argument("--check-column", type=float, default=None, metavar="H",
-                   help="check the planner's robot as a vertical capsule from its check height (0.3 m) up by H "
-                        "metres (PlannerConfig.check_column, the explorer's default when not given; 0: a ball "
-                        "at 0.3 m, which drives under table tops)")
-    e.add_argument("--plan-time-limit", type=float, default=None, metavar="S",
-                   help="seconds of wall time each A* search may take (PlannerConfig.time_limit, the explorer's "
-                        "default 1 when not given); 'inf' leaves only --max-expansions, so that a run's path "
-                        "does not depend on the machine's speed or load")
-    e.add_argument("--max-expansions", type=int, default=None, metavar="N",
-                   help="nodes each A* search may expand (PlannerConfig.max_expansions, the explorer's default "
-                        "1200 when not given)")
+    from rtguide_jax.explore import config
+
+    config.add_flags(e)
     e.add_argument("--out", default="out")
     e.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -420,12 +424,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def compile_cache_dir() -> str:
+    """Where the CLI keeps JAX's persistent compilation cache: $RTGUIDE_CACHE_DIR, else
+    $XDG_CACHE_HOME/rtguide_jax/jax (default ~/.cache/rtguide_jax/jax)."""
+    if os.environ.get("RTGUIDE_CACHE_DIR"):
+        return os.environ["RTGUIDE_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "rtguide_jax", "jax")
+
+
+def _use_compile_cache() -> None:
+    """Turns on JAX's persistent compilation cache, so a second run skips most compilation."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", compile_cache_dir())
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse: usage errors exit 2 with its one-line message
         return int(e.code or 0)
+    if not args.no_compile_cache:
+        _use_compile_cache()
     try:
         return args.func(args)
     except KeyboardInterrupt:

@@ -66,7 +66,7 @@ def snapshot(explorer, *, max_gaussians: int | None = 200_000) -> Snapshot:
 
     ex = explorer
     cfg = ex.cfg
-    h = cfg.camera_height
+    h = cfg.camera.height_m
     centers, radii, colors, opac = _gaussian_arrays(ex.mapper.gaussians, max_gaussians)
     traj = np.array([[r["x"], r["y"], h] for r in ex.log], np.float32).reshape(-1, 3)
     # The primitives from the robot's state, each checked as the planner checks it.
@@ -75,7 +75,7 @@ def snapshot(explorer, *, max_gaussians: int | None = 200_000) -> Snapshot:
     samples = np.asarray(samples)  # (K, S, 3)
     moving = ~((ex.controls[:, 0] == 0) & (ex.controls[:, 1] == 0))
     samples = samples[moving]
-    idx = getattr(ex, "last_index", None)
+    idx = ex.last_index
     if idx is not None:
         pts = search.sample_points(samples, pc.check_heights)
         hit = np.asarray(idx.check(pts)).reshape(len(samples), -1).any(axis=1)

@@ -14,11 +14,10 @@ import pytest
 
 import rtguide_jax as rg
 from rtguide_jax import cli, explore, io as rio, sim
+from rtguide_jax.explore import config
+from rtguide_jax.policies import Commitment, RTGuide
+from configs import SMALL
 from reference import brute_dijkstra
-
-# Expansions, not wall time, bound the planner here, so runs are deterministic.
-SMALL = explore.ExploreConfig(width=48, height=36, test_views=3, coverage_samples=2000, accuracy_samples=50_000,
-                              planner=dataclasses.replace(explore.ExploreConfig().planner, time_limit=1e9, max_expansions=300))
 
 
 def test_short_run_explores_without_collisions(tmp_path):
@@ -41,12 +40,12 @@ def test_resume_equals_running_through(tmp_path, hysteresis):
     # the checkpoint then holds a target and a given-up one.  A strong commitment (10: a new
     # viewpoint must be 11x better) holds each target until it is given up, with the distance
     # scale of 4 m and of 8 m alike (with 0.5 and 8 m the targets changed before any was given up).
-    cfg = dataclasses.replace(SMALL, target_hysteresis=hysteresis, target_patience=2, target_progress=10.0)
+    cfg = config.from_dict({"commitment": {"hysteresis": hysteresis, "patience": 2, "progress": 10.0}}, SMALL)
     straight = explore.Explorer(scene, cfg, seed=2).run(7.0)
     first = explore.Explorer(scene, cfg, seed=2).run(4.0)
     arrays, meta = first.state_dict()
     if hysteresis:
-        assert meta["target"] is not None and meta["abandoned"]  # both cross the checkpoint
+        assert meta["policy"]["target"] is not None and meta["policy"]["abandoned"]  # both cross the checkpoint
     rio.save_checkpoint(str(tmp_path / "ck"), arrays, meta)
     arrays, meta = rio.load_checkpoint(str(tmp_path / "ck"))
     resumed = explore.Explorer(scene, cfg, seed=2)
@@ -168,7 +167,7 @@ def test_cli_resume_with_other_settings_fails_and_keeps_the_checkpoint(tmp_path,
     del meta["config"]["distance_scale"]
     old = tmp_path / "old" / "checkpoint"
     rio.save_checkpoint(str(old), {"x": np.zeros(3)}, meta)
-    assert explore.ExploreConfig.distance_scale != 4.0
+    assert explore.ExploreConfig().guidance.distance_scale != 4.0
     code = cli.main(["explore", "--resume", str(tmp_path / "old"), "--quiet", "--uncertainty-rule", "displacement"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--distance-scale 4.0" in err[0]
@@ -316,10 +315,10 @@ def test_a_contact_is_stopped_counted_and_explained():
         ex = explore.Explorer(scene, SMALL, seed=0, start=(3.3, 1.5, 0.0))
         if observed:
             ex.observe()
-        ex.last_index = ex._index()
+        ex.last_index = ex.planning_map().index
         v = ex.cfg.planner.v_max
         assert 3.3 + v * ex.cfg.planner.dt > 3.75  # a full-speed second reaches the wall
-        assert not ex._execute(np.array([v, 0.0], np.float32))
+        assert not ex.execute(np.array([v, 0.0], np.float32))
         assert ex.collisions == 1 and len(ex.contacts) == 1
         contact = ex.contacts[0]
         assert not scene.is_free(np.array([contact["at"]]), SMALL.robot_radius)[0]
@@ -328,72 +327,52 @@ def test_a_contact_is_stopped_counted_and_explained():
         # The bump is remembered: the planner's check now refuses the contact position (though the
         # unobserved map holds nothing there); on the empty map the robot's own position stays free.
         here, there = np.array([[*ex.state[:2], 0.3]]), np.array([[*contact["at"], 0.3]])
-        collides = ex._collides(ex._index())
+        collides = ex.planning_map().collides
         assert bool(np.asarray(collides(there))[0])
-        assert bool(np.asarray(ex._index().check(there))[0]) is observed
+        assert bool(np.asarray(ex.planning_map().index.check(there))[0]) is observed
         assert observed or not bool(np.asarray(collides(here))[0])
         assert contact["obstacle"][0] == pytest.approx(contact["at"][0] + SMALL.planner.robot_radius, abs=1e-6)
         t = ex.sim_time
-        ex._execute(np.array([v, 0.0], np.float32))  # into the wall again: time still advances
+        ex.execute(np.array([v, 0.0], np.float32))  # into the wall again: time still advances
         assert ex.sim_time > t and ex.collisions == 2
 
 
-def test_known_space_refuses_only_unseen_space():
-    """With known_space, a robot position whose footprint holds a floor cell no ray has crossed is
-    in collision: behind the camera yes, ahead in free view and where the robot stands no; the
-    grid survives a checkpoint."""
-    scene = sim.make_scene("box_room")  # 4 x 3 m, walls at x = 0.05 / 3.95
-    cfg = dataclasses.replace(SMALL, known_space=True)
-    ex = explore.Explorer(scene, cfg, seed=0, start=(1.5, 1.5, 0.0))
-    ex.observe()
-    ahead, behind, here = (np.array([[x, 1.5, 0.3]], np.float32) for x in (2.6, 0.6, 1.5))
-    idx = ex._index()
-    assert not any(bool(np.asarray(idx.check(p))[0]) for p in (ahead, behind, here))  # the map: all free
-    collides = ex._collides(idx)
-    assert not bool(np.asarray(collides(ahead))[0]) and not bool(np.asarray(collides(here))[0])
-    assert bool(np.asarray(collides(behind))[0])
-    plain = explore.Explorer(scene, SMALL, seed=0, start=(1.5, 1.5, 0.0))
-    plain.observe()
-    assert not bool(np.asarray(plain._collides(plain._index())(behind))[0])
-    arrays, meta = ex.state_dict()
-    back = explore.Explorer(scene, cfg, seed=0, start=(1.5, 1.5, 0.0))
-    back.load_state_dict(arrays, meta)
-    np.testing.assert_array_equal(back._seen.grid, ex._seen.grid)
-
-
-def test_unknown_policy_or_uncertainty_rule_fails_clearly():
+def test_unknown_policy_uncertainty_rule_or_setting_fails_clearly():
     scene = sim.make_scene("box_room")
     with pytest.raises(ValueError, match="unknown policy"):
-        explore.Explorer(scene, dataclasses.replace(SMALL, policy="greedy"))
+        explore.Explorer(scene, config.replace(SMALL, "policy", "greedy"))
     with pytest.raises(ValueError, match="uncertainty rule"):
-        explore.Explorer(scene, dataclasses.replace(SMALL, uncertainty_rule="gradient"))
-    with pytest.raises(ValueError, match="mapper option"):
-        explore.Explorer(scene, dataclasses.replace(SMALL, mapper_options=(("lr_mean", 1e-3),)))
-    ex = explore.Explorer(scene, dataclasses.replace(SMALL, mapper_options=(("per_view_pairs", True),)))
-    assert ex.mapper.cfg.per_view_pairs and ex.mapper.cfg.iterations == SMALL.iterations
+        explore.Explorer(scene, config.replace(SMALL, "uncertainty.rule", "gradient"))
+    with pytest.raises(ValueError, match="guidance links"):
+        explore.Explorer(scene, config.replace(SMALL, "guidance.links", "rrt"))
+    with pytest.raises(ValueError, match="unknown setting 'mapper.lr_mean'"):
+        config.from_dict({"mapper": {"lr_mean": 1e-3}})
+    ex = explore.Explorer(scene, config.replace(SMALL, "mapper.iterations", 3))
+    assert ex.mapper.cfg.iterations == 3 and ex.mapper.cfg.densify_stride == SMALL.mapper.densify_stride
 
 
 def test_gt_survey_records_when_its_path_is_done(tmp_path):
     """survey_done_at (the GT survey's duration, issue 6's budget unit) is the simulated time at
     which the last survey point was reached, and survives a checkpoint."""
     scene = sim.make_scene("box_room")
-    ex = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
-    ex._survey_goal()
-    assert ex._survey and ex.survey_done_at is None
-    far = np.asarray(ex._survey[-1])
-    ex._survey = [ex.state[:2] + 0.1, far]  # the first point is reached, the second not yet
+    ex = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
+    gt = ex.policy
+    gt.next_goal(ex)
+    assert gt.points and gt.survey_done_at is None
+    far = np.asarray(gt.points[-1])
+    gt.points = [ex.state[:2] + 0.1, far]  # the first point is reached, the second not yet
     ex.sim_time = 12.5
-    ex._survey_goal()
-    assert np.allclose(ex._survey[0], far) and ex.survey_done_at is None
+    gt.next_goal(ex)
+    assert np.allclose(gt.points[0], far) and gt.survey_done_at is None
     ex.state[:2] = far
     ex.sim_time = 30.0
-    assert ex._survey_goal() is None and ex.survey_done_at == 30.0
+    assert gt.next_goal(ex) is None and gt.survey_done_at == 30.0
     ex.sim_time = 40.0
-    assert ex._survey_goal() is None and ex.survey_done_at == 30.0  # the first completion counts
+    assert gt.next_goal(ex) is None and gt.survey_done_at == 30.0  # the first completion counts
     arrays, meta = ex.state_dict()
-    again = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
+    again = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
     again.load_state_dict(arrays, meta)
-    assert again.survey_done_at == 30.0
+    assert again.policy.survey_done_at == 30.0 and again.policy.summary() == {"survey_done_at_s": 30.0}
 
 
 def test_gt_survey_is_planned_on_the_true_free_floor():
@@ -406,9 +385,9 @@ def test_gt_survey_is_planned_on_the_true_free_floor():
     from rtguide_jax.baselines import FREE
 
     scene = sim.make_scene("apartment0")
-    ex = explore.Explorer(scene, dataclasses.replace(SMALL, policy="gt"), seed=0)
-    goal = ex._survey_goal()
-    grid = ex._survey_grid()
+    ex = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
+    goal = ex.policy.next_goal(ex)
+    grid = ex.policy.grid()
     centres = grid.origin + (np.indices(grid.shape).reshape(2, -1).T + 0.5) * grid.res
     free = scene.is_free(centres, SMALL.robot_radius + 0.05).reshape(grid.shape)
     assert np.array_equal(grid.grid == FREE, free)
@@ -420,13 +399,13 @@ def test_gt_survey_is_planned_on_the_true_free_floor():
     lawn = lawn[scene.is_free(lawn, SMALL.robot_radius + 0.1)]
     ij = grid.cell(lawn)
     want = {tuple(np.round(p, 6)) for p in lawn[labels[ij[:, 0], ij[:, 1]] == home]}
-    survey = np.asarray(ex._survey)
+    survey = np.asarray(ex.policy.points)
     assert {tuple(np.round(p, 6)) for p in survey} == want and len(want) > 10
     dist = grid.distances(ex.state[:2])
     sij = grid.cell(survey)
     assert dist[tuple(sij[0])] == dist[sij[:, 0], sij[:, 1]].min()
     assert free[tuple(grid.cell(goal))]
-    assert np.linalg.norm(goal - ex.state[:2]) <= SMALL.frontier_horizon + grid.res
+    assert np.linalg.norm(goal - ex.state[:2]) <= SMALL.guidance.frontier_horizon + grid.res
     # Some survey point is behind a wall: the straight segment to it leaves the free floor.
     f = np.linspace(0, 1, 200)[:, None]
     blocked = [not free[tuple(grid.cell(ex.state[:2] + f * (p - ex.state[:2])).T)].all() for p in survey]
@@ -446,12 +425,13 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     fm.grid[30, :] = OCCUPIED  # a wall at x = 1.5 m (the grid is indexed x, y) ...
     fm.grid[30, 25:45] = FREE  # ... with a 1 m door at y = 1.25-2.25
     fm.grid[41:, :] = UNKNOWN  # and unseen space beyond x = 2.05 m, traversable as in the Gaussian map
-    stub = SimpleNamespace(_seen=fm, state=np.array([0.5, 0.5, 0.0]), cfg=explore.ExploreConfig(distance_scale=4.0))
+    stub = SimpleNamespace(floor=fm, state=np.array([0.5, 0.5, 0.0]),
+                           cfg=config.replace(explore.ExploreConfig(), "guidance.distance_scale", 4.0))
     vps = np.array([[2.5, 0.5, 0.0], [0.8, 0.6, 0.0], [2.5, 2.8, 0.0]])
     om = np.array([3e-4, 1e-4, 2e-4])
     tree = np.array([0.0, 1e-4 * np.exp(-0.32 / 4), 0.0])  # the tree reaches only the near one
-    best, path, on_grid = explore.Explorer._grid_links(stub, vps, om, 1, [(0.5, 0.5), (0.8, 0.6)], tree,
-                                                       fm.distances(stub.state[:2], unknown=True))
+    best, path, on_grid = RTGuide.grid_links(stub, stub.state, vps, om, 1, [(0.5, 0.5), (0.8, 0.6)], tree,
+                                             fm.distances(stub.state[:2], unknown=True))
     # Passable by brute force: not occupied and farther than the robot radius from every occupied cell.
     ii, jj = np.indices(fm.shape)
     occ = np.argwhere(fm.grid == OCCUPIED)
@@ -474,61 +454,61 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     assert arc == pytest.approx(dist[ij[0, 0], ij[0, 1]], abs=1e-6)
     # The tree's viewpoint wins where it scores best: nothing changes.
     tree2 = np.array([0.0, 1.0, 0.0])
-    assert explore.Explorer._grid_links(stub, vps, om, 1, ["tree"], tree2,
-                                        fm.distances(stub.state[:2], unknown=True)) == (1, ["tree"], False)
+    assert RTGuide.grid_links(stub, stub.state, vps, om, 1, ["tree"], tree2,
+                              fm.distances(stub.state[:2], unknown=True)) == (1, ["tree"], False)
 
 
-def test_unknown_guidance_links_fail_clearly():
-    with pytest.raises(ValueError, match="guidance_links"):
-        explore.Explorer(sim.make_scene("box_room"), dataclasses.replace(SMALL, guidance_links="rrt"))
+def _commitment(**kwargs):
+    """A Commitment (no inner policy needed for keep_target), a stub world and its straight-line travel."""
+    wrapper = Commitment(SimpleNamespace(name="inner"), explore.CommitmentConfig(**kwargs),
+                         goal_radius=explore.ExploreConfig().planner.goal_radius)
+    world = SimpleNamespace(state=np.zeros(3), step_count=0)
+    return wrapper, world, lambda x, y: math.hypot(x - world.state[0], y - world.state[1])
 
 
 def test_target_hysteresis_keeps_the_last_target_until_reached():
-    cfg = explore.ExploreConfig(target_hysteresis=0.25)
+    c, world, travel = _commitment(hysteresis=0.25)
     held = (3.0, 1.0, 0.5, 2, math.inf, 0)
-    stub = SimpleNamespace(cfg=cfg, state=np.array([0.0, 0.0, 0.0]), _target=held, _abandoned=[], step_count=0,
-                           _travel=lambda x, y, dist=None: math.hypot(x - stub.state[0], y - stub.state[1]))
+    c.target = held
     vps, om, rid = np.array([[1.0, 1.0, 0.0]]), np.array([4.0]), np.array([0])
     omega = np.array([4.0, 0.0, 2.0])
-    keep = explore.Explorer._keep_target
-    v2, o2, r2 = keep(stub, vps, om, rid, omega)
+    v2, o2, r2 = c.keep_target(world, vps, om, rid, omega, travel)
     np.testing.assert_allclose(v2[-1], [3.0, 1.0, 0.5])
     assert o2[-1] == pytest.approx(2.5) and r2[-1] == 2 and len(v2) == 2  # Omega 2 x (1 + 0.25)
-    assert stub._target is not None and stub._target[4] == pytest.approx(math.hypot(3.0, 1.0))
+    assert c.target is not None and c.target[4] == pytest.approx(math.hypot(3.0, 1.0))
     # Reached (within the goal radius) or its region emptied: dropped, the candidates unchanged.
-    for state, om_k in (([3.0, 1.0 - 0.5 * cfg.planner.goal_radius, 0.0], 2.0), ([0.0, 0.0, 0.0], 0.0)):
-        stub.state, stub._target = np.array(state), held
-        v3, o3, _ = keep(stub, vps, om, rid, np.array([4.0, 0.0, om_k]))
-        assert len(v3) == 1 and stub._target is None
-    # Off: nothing is added.
-    stub.cfg, stub._target, stub.state = explore.ExploreConfig(target_hysteresis=0.0), held, np.zeros(3)
-    assert len(keep(stub, vps, om, rid, omega)[0]) == 1
+    for state, om_k in (([3.0, 1.0 - 0.5 * c.goal_radius, 0.0], 2.0), ([0.0, 0.0, 0.0], 0.0)):
+        world.state, c.target = np.array(state), held
+        v3, o3, _ = c.keep_target(world, vps, om, rid, np.array([4.0, 0.0, om_k]), travel)
+        assert len(v3) == 1 and c.target is None
+    # Off: no wrapper (the inner policy alone), and none can be made.
+    assert not isinstance(explore.Explorer(sim.make_scene("box_room"), config.replace(
+        SMALL, "commitment.hysteresis", 0.0)).policy, Commitment)
+    assert isinstance(explore.Explorer(sim.make_scene("box_room"), SMALL).policy, Commitment)
+    with pytest.raises(ValueError, match="hysteresis"):
+        _commitment(hysteresis=0.0)
 
 
 def test_a_target_without_progress_is_given_up_and_its_neighbourhood_avoided():
-    cfg = explore.ExploreConfig(target_hysteresis=0.5, target_patience=3, target_progress=0.3,
-                                target_abandon_radius=1.0, target_abandon_steps=5)
-    stub = SimpleNamespace(cfg=cfg, state=np.array([0.0, 0.0, 0.0]), _target=(4.0, 0.0, 0.0, 1, math.inf, 0),
-                           _abandoned=[], step_count=0,
-                           _travel=lambda x, y, dist=None: math.hypot(x - stub.state[0], y - stub.state[1]))
-    keep = explore.Explorer._keep_target
+    c, world, travel = _commitment(hysteresis=0.5, patience=3, progress=0.3, abandon_radius=1.0, abandon_steps=5)
+    c.target = (4.0, 0.0, 0.0, 1, math.inf, 0)
     vps = np.array([[4.5, 0.5, 0.0], [0.0, 3.0, 0.0]])
     om, rid, omega = np.array([1.0, 1.0]), np.array([1, 0]), np.array([1.0, 1.0])
     # Progress of >= 0.3 m per step keeps the target however long it takes.
     for step in range(6):
-        stub.state, stub.step_count = np.array([0.35 * step, 0.0, 0.0]), step
-        v, _, _ = keep(stub, vps, om, rid, omega)
-        assert len(v) == 3 and stub._target[5] == 0
+        world.state, world.step_count = np.array([0.35 * step, 0.0, 0.0]), step
+        v, _, _ = c.keep_target(world, vps, om, rid, omega, travel)
+        assert len(v) == 3 and c.target[5] == 0
     # Circling at a fixed distance: given up on the third step without progress.
     for k in range(1, 4):
-        stub.state, stub.step_count = np.array([2.0, 0.1 * k, 0.0]), 5 + k
-        v, _, _ = keep(stub, vps, om, rid, omega)
+        world.state, world.step_count = np.array([2.0, 0.1 * k, 0.0]), 5 + k
+        v, _, _ = c.keep_target(world, vps, om, rid, omega, travel)
         if k < 3:
-            assert len(v) == 3 and stub._target[5] == k
-    assert stub._target is None and stub._abandoned == [(4.0, 0.0, 8 + 5)]
+            assert len(v) == 3 and c.target[5] == k
+    assert c.target is None and c.abandoned == [(4.0, 0.0, 8 + 5)]
     # The candidate within 1 m of it is dropped until the abandonment expires, the other kept.
     np.testing.assert_allclose(v, vps[1:])
-    stub.step_count = 12
-    assert len(keep(stub, vps, om, rid, omega)[0]) == 1
-    stub.step_count = 13
-    assert len(keep(stub, vps, om, rid, omega)[0]) == 2 and not stub._abandoned
+    world.step_count = 12
+    assert len(c.keep_target(world, vps, om, rid, omega, travel)[0]) == 1
+    world.step_count = 13
+    assert len(c.keep_target(world, vps, om, rid, omega, travel)[0]) == 2 and not c.abandoned

@@ -99,7 +99,7 @@ def test_sharded_information_scores_equal_single_device():
     np.testing.assert_allclose(np.asarray(got), fisher, rtol=1e-5)
     # The information sum over the Gaussian axis, sharded, against float64.
     ref = sum(np.sum(np.asarray(getattr(var, f), np.float64) * np.asarray(getattr(h, f), np.float64))
-              for f in info._FIELDS)
+              for f in info.PARAMETER_FIELDS)
     assert float(parallel.tree_dot(var, h, mesh=parallel.make_mesh(1))) == pytest.approx(ref, rel=1e-5)
 
 
@@ -128,21 +128,20 @@ def test_sharded_occlusion_aware_utility_equals_single_device(cand):
 
 
 def test_sharded_explorer_follows_the_same_trajectory():
-    import dataclasses
-
     from rtguide_jax import explore, sim
-    from test_explore import SMALL
+    from rtguide_jax.explore import config
+    from configs import SMALL
 
     scene = sim.make_scene("apartment3")
     a = explore.Explorer(scene, SMALL, seed=4).run(2.0)
-    b = explore.Explorer(scene, dataclasses.replace(SMALL, shard=True), seed=4).run(2.0)
-    assert b._mesh is not None and b._mesh.devices.size == 4
+    b = explore.Explorer(scene, config.replace(SMALL, "shard", True), seed=4).run(2.0)
+    assert b.device_mesh is not None and b.device_mesh.devices.size == 4
     xa = np.array([[r["x"], r["y"], r["theta"]] for r in a.log])
     xb = np.array([[r["x"], r["y"], r["theta"]] for r in b.log])
     np.testing.assert_allclose(xa, xb, atol=1e-5)
-    # The mapper's tiles over two devices too (ExploreConfig.devices): its map feeds the kernels
+    # The mapper's tiles over two devices too (MapperConfig.devices): its map feeds the kernels
     # over all four, which take no array committed to one device.
-    c = explore.Explorer(scene, dataclasses.replace(SMALL, shard=True, devices=2), seed=4).run(2.0)
+    c = explore.Explorer(scene, config.replace(config.replace(SMALL, "shard", True), "mapper.devices", 2), seed=4).run(2.0)
     assert c.mapper.cfg.devices == 2
     xc = np.array([[r["x"], r["y"], r["theta"]] for r in c.log])
     np.testing.assert_allclose(xa, xc, atol=1e-4)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rtguide_jax import explore, sim, viz
-from test_explore import SMALL
+from configs import SMALL
 
 
 @pytest.fixture(scope="module")

@@ -98,114 +98,129 @@ def sample_points(samples, heights):
     return np.concatenate([xy, z], -1).reshape(-1, 3)
 
 
+class _Search:
+    """The A*'s open list, closed set and node store (nodes: (state, g, parent, control))."""
+
+    def __init__(self, start, goal_xy, cfg: PlannerConfig):
+        if cfg.heuristic not in ("min_time", "min_cost"):
+            raise ValueError(f"unknown heuristic {cfg.heuristic!r}")
+        self.cfg = cfg
+        self.controls = primitives.control_set(cfg.n_v, cfg.v_max, cfg.n_omega, cfg.omega_max)
+        self.costs = np.asarray(primitives.control_cost(self.controls, cfg.dt, cfg.time_weight))
+        self.goal = np.asarray(goal_xy, np.float64)[:2]
+        self.h_scale = cost_per_metre(cfg)
+        self.nodes = [(start, 0.0, -1, -1)]
+        self.heap = [(self.h(start), 0, 0)]
+        self.closed: set = set()
+        self.found: list[int] = []
+        self.best_partial, self.best_h = 0, self.h(start)
+        self.tie = 1
+
+    def h(self, s) -> float:
+        return self.h_scale * max(0.0, float(np.linalg.norm(s[:2] - self.goal)) - self.cfg.goal_radius)
+
+    def key(self, s):
+        if self.cfg.resolution is None:
+            return None
+        r, a = self.cfg.resolution
+        return (int(math.floor(s[0] / r)), int(math.floor(s[1] / r)), int(math.floor((s[2] % (2 * math.pi)) / a)))
+
+    def pop_batch(self) -> tuple[list[int], bool]:
+        """Up to ``batch`` nodes in f order, and whether a goal node was accepted instead.  A goal
+        node is accepted only when it is the first of its batch (nothing popped before it could
+        lead to a cheaper goal); otherwise it goes back and the batch ends, so batching never
+        changes the optimum."""
+        batch = []
+        while self.heap and len(batch) < self.cfg.batch:
+            item = heapq.heappop(self.heap)
+            idx = item[2]
+            state = self.nodes[idx][0]
+            if np.linalg.norm(state[:2] - self.goal) <= self.cfg.goal_radius:
+                if batch:
+                    heapq.heappush(self.heap, item)
+                    break
+                self.found.append(idx)
+                return [], True
+            k = self.key(state)
+            if k is not None:
+                if k in self.closed:
+                    continue
+                self.closed.add(k)
+            batch.append(idx)
+        return batch, False
+
+    def expand(self, batch: list[int], collides: Callable) -> int:
+        """Pushes the collision-free moving children of ``batch`` (one batched check); returns the
+        points checked."""
+        cfg, controls = self.cfg, self.controls
+        ends, samples = _children(np.stack([self.nodes[i][0] for i in batch]).astype(np.float32), controls, cfg)
+        points = sample_points(samples.reshape((-1,) + samples.shape[2:]), cfg.check_heights)
+        # One shape per planner configuration: a partial batch is padded (no recompilation).
+        full = cfg.batch * len(controls) * cfg.samples_per_primitive * len(cfg.check_heights)
+        padded = np.concatenate([points, np.repeat(points[:1], full - len(points), 0)])
+        hit = np.asarray(collides(padded))[: len(points)].reshape(len(batch), len(controls), -1).any(axis=-1)
+        for b, idx in enumerate(batch):
+            g_cost = self.nodes[idx][1]
+            for c in range(len(controls)):
+                if hit[b, c] or (controls[c, 0] == 0.0 and controls[c, 1] == 0.0):
+                    continue  # in collision, or standing still (never helps a shortest path)
+                child = ends[b, c].astype(np.float64)
+                ck = self.key(child)
+                if ck is not None and ck in self.closed:
+                    continue
+                g_child = g_cost + float(self.costs[c])
+                self.nodes.append((child, g_child, idx, c))
+                hc = self.h(child)
+                heapq.heappush(self.heap, (g_child + hc, self.tie, len(self.nodes) - 1))
+                self.tie += 1
+                if hc < self.best_h:
+                    self.best_partial, self.best_h = len(self.nodes) - 1, hc
+        return len(points)
+
+    def unwind(self, i: int) -> Trajectory:
+        ctrl, states = [], []
+        cost = self.nodes[i][1]
+        while i >= 0:
+            s, _, parent, c = self.nodes[i]
+            states.append(s)
+            if c >= 0:
+                ctrl.append(self.controls[c])
+            i = parent
+        return Trajectory(np.asarray(ctrl[::-1], np.float32).reshape(-1, 2), np.asarray(states[::-1]), float(cost))
+
+
 def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig()):
     """A* over the primitive tree.  ``collides(points (M, 3)) -> (M,) bool``.
 
     Returns (status, list of goal trajectories (best first), best partial trajectory, expansions,
     checked points).
     """
-    controls = primitives.control_set(cfg.n_v, cfg.v_max, cfg.n_omega, cfg.omega_max)
-    costs = np.asarray(primitives.control_cost(controls, cfg.dt, cfg.time_weight))
-    goal = np.asarray(goal_xy, np.float64)[:2]
     start = np.asarray(start, np.float64)
-    if cfg.heuristic not in ("min_time", "min_cost"):
-        raise ValueError(f"unknown heuristic {cfg.heuristic!r}")
-    h_scale = cost_per_metre(cfg)
-
-    def h(s):
-        return h_scale * max(0.0, float(np.linalg.norm(s[:2] - goal)) - cfg.goal_radius)
-
-    def key(s):
-        if cfg.resolution is None:
-            return None
-        r, a = cfg.resolution
-        return (int(math.floor(s[0] / r)), int(math.floor(s[1] / r)), int(math.floor((s[2] % (2 * math.pi)) / a)))
-
+    search = _Search(start, goal_xy, cfg)
     start_points = sample_points(start[None, None, :], cfg.check_heights)
     checked = len(start_points)
     if bool(np.any(collides(start_points))):
         return "start_in_collision", [], None, 0, checked
-    nodes = [(start, 0.0, -1, -1)]  # state, g, parent, control
-    heap = [(h(start), 0, 0)]
-    closed = set()
-    found = []
-    best_partial, best_h = 0, h(start)
-    expansions = 0
+    expansions, status = 0, "no_path"
     t0 = time.perf_counter()
-    status = "no_path"
-    tie = 1
-    while heap:
+    while search.heap:
         if expansions >= cfg.max_expansions or time.perf_counter() - t0 > cfg.time_limit:
             status = "timeout"
             break
-        # Pop up to `batch` nodes in f order.  A goal node is accepted only when it is the first
-        # of its batch (nothing popped before it could lead to a cheaper goal); otherwise it goes
-        # back and the batch ends, so batching never changes the optimum.
-        batch = []
-        accepted = False
-        while heap and len(batch) < cfg.batch:
-            item = heapq.heappop(heap)
-            idx = item[2]
-            state = nodes[idx][0]
-            if np.linalg.norm(state[:2] - goal) <= cfg.goal_radius:
-                if batch:
-                    heapq.heappush(heap, item)
-                    break
-                found.append(idx)
-                accepted = True
-                break
-            k = key(state)
-            if k is not None:
-                if k in closed:
-                    continue
-                closed.add(k)
-            batch.append(idx)
+        batch, accepted = search.pop_batch()
         if accepted:
-            if len(found) >= cfg.n_traj:
+            if len(search.found) >= cfg.n_traj:
                 status = "ok"
                 break
             continue
         if not batch:
             continue
         expansions += len(batch)
-        ends, samples = _children(np.stack([nodes[i][0] for i in batch]).astype(np.float32), controls, cfg)
-        points = sample_points(samples.reshape((-1,) + samples.shape[2:]), cfg.check_heights)
-        checked += len(points)
-        # One shape per planner configuration: a partial batch is padded (no recompilation).
-        full = cfg.batch * len(controls) * cfg.samples_per_primitive * len(cfg.check_heights)
-        padded = np.concatenate([points, np.repeat(points[:1], full - len(points), 0)])
-        hit = np.asarray(collides(padded))[: len(points)].reshape(len(batch), len(controls), -1).any(axis=-1)
-        for b, idx in enumerate(batch):
-            g_cost = nodes[idx][1]
-            for c in range(len(controls)):
-                if hit[b, c] or (controls[c, 0] == 0.0 and controls[c, 1] == 0.0):
-                    continue  # in collision, or standing still (never helps a shortest path)
-                child = ends[b, c].astype(np.float64)
-                ck = key(child)
-                if ck is not None and ck in closed:
-                    continue
-                g_child = g_cost + float(costs[c])
-                nodes.append((child, g_child, idx, c))
-                hc = h(child)
-                heapq.heappush(heap, (g_child + hc, tie, len(nodes) - 1))
-                tie += 1
-                if hc < best_h:
-                    best_partial, best_h = len(nodes) - 1, hc
-    if found and status != "ok":
-        status = "ok" if status == "no_path" else status
-
-    def unwind(i):
-        ctrl, states = [], []
-        cost = nodes[i][1]
-        while i >= 0:
-            s, _, parent, c = nodes[i]
-            states.append(s)
-            if c >= 0:
-                ctrl.append(controls[c])
-            i = parent
-        return Trajectory(np.asarray(ctrl[::-1], np.float32).reshape(-1, 2), np.asarray(states[::-1]), float(cost))
-
-    return status, [unwind(i) for i in found], unwind(best_partial), expansions, checked
+        checked += search.expand(batch, collides)
+    if search.found and status == "no_path":
+        status = "ok"
+    return (status, [search.unwind(i) for i in search.found], search.unwind(search.best_partial), expansions,
+            checked)
 
 
 def goal_on_path(path_xy, robot_xy, horizon: float):

@@ -1,0 +1,265 @@
+"""Every setting of an exploration run, written once.
+
+:class:`ExploreConfig` is a tree of frozen dataclasses: the sensor, the mapper
+(:class:`rtguide_jax.mapping.MapperConfig`), the planner (:class:`rtguide_jax.plan.search.PlannerConfig`),
+the policy's guidance and commitment, the uncertainty bookkeeping and the evaluation.  Everything
+else derives from it: the CLI flags (:data:`FLAGS` names which settings are flags, the defaults
+come from the dataclasses), the checkpoint's saved config (:func:`to_dict`), the resume check
+(:func:`differences`) and the experiment scripts' run keys (:func:`run_key`).  Checkpoints made
+before the tree existed load through :data:`V1_KEYS` and :data:`V1_MISSING`, the one migration table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any, Callable, NamedTuple
+
+from rtguide_jax import mapping, metrics
+from rtguide_jax.plan import search
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    width: int = 160  # pixels
+    height: int = 120  # pixels
+    hfov: float = 90.0  # degrees
+    height_m: float = 0.5  # metres above the floor (the camera rides on the robot)
+
+
+@dataclasses.dataclass(frozen=True)
+class GuidanceConfig:
+    """RT-GuIDE's high level (paper Sec. IV-B): regions, viewpoints, the guidance tree."""
+
+    region_size: float = 2.5  # metres: the edge of a region's cuboid
+    viewpoints_per_region: int = 8
+    top_regions: int = 4  # regions (by Omega) that get viewpoints
+    # Metres: cost-benefit Omega / e^(d / distance_scale) (the paper: Omega / e^d, d in metres).
+    distance_scale: float = 8.0
+    lambda_xi: float = 1.0  # eq. 10's weight of the low-uncertainty class
+    # How viewpoints join the guidance tree: "straight" (the paper: a collision-free straight link
+    # to one of the nearest odometry nodes) or "grid" (besides, the travel distance over the 5 cm
+    # floor grid built from the depth images; the shorter counts and the path follows the grid).
+    links: str = "grid"
+    # Metres of a grid path the baselines' primitives aim along (their goal is the furthest point
+    # of the path within it).
+    frontier_horizon: float = 2.5
+
+
+@dataclasses.dataclass(frozen=True)
+class CommitmentConfig:
+    """Commitment to the current guidance target (ours; the paper picks afresh at each replanning).
+
+    The last target stays a candidate, scored with its region's current Omega times
+    (1 + hysteresis), until it is reached, its region's Omega is gone, or it is given up: a target
+    whose travel distance has not shrunk by ``progress`` metres within ``patience`` steps is
+    dropped, and viewpoints within ``abandon_radius`` of it are no candidates for ``abandon_steps``.
+    """
+
+    hysteresis: float = 0.5  # 0: off (the paper)
+    patience: int = 10  # steps; 0: never give up
+    progress: float = 0.3  # metres
+    abandon_radius: float = 1.0  # metres
+    abandon_steps: int = 60
+
+
+@dataclasses.dataclass(frozen=True)
+class UncertaintyConfig:
+    """Per-Gaussian uncertainty u from the displacement of the means (info.update_uncertainty)."""
+
+    kind: str = "l2"  # displacement norm
+    # Which Gaussians record a new displacement after a round: "displacement" (the paper: any that
+    # moved) or "per_step" (those a gradient reached, displacement per touched iteration: with
+    # Adam a round's displacement grows with the iterations a Gaussian was drawn in).
+    rule: str = "per_step"
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationConfig:
+    test_views: int = 20  # held-out poses for PSNR / SSIM / LPIPS / depth RMSE
+    coverage_samples: int = 20000  # observable surface samples for coverage
+    accuracy_samples: int = metrics.ACCURACY_SAMPLES  # dense surface sample for accuracy_cm
+
+
+# The planner's robot: its radius equals the body's, so its margin (robot radius + 3 r) always
+# covers the body; the body is a vertical capsule from 0.3 m up by 0.7 m (the camera mast).
+_PLANNER = search.PlannerConfig(robot_radius=0.2, radius_scale=3.0, time_limit=1.0, max_expansions=1200,
+                                resolution=(0.2, 2 * math.pi / 16), check_column=0.7)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExploreConfig:
+    policy: str = "rtguide"  # a name in rtguide_jax.policies.POLICIES
+    camera: CameraConfig = CameraConfig()
+    mapper: mapping.MapperConfig = mapping.MapperConfig(iterations=10, densify_stride=2)
+    # The map's first capacity (Gaussian slots; it doubles when full): each capacity compiles the
+    # kernels anew, and a map passes 8k Gaussians in its first step.
+    capacity: int = 1 << 15
+    planner: search.PlannerConfig = _PLANNER
+    guidance: GuidanceConfig = GuidanceConfig()
+    commitment: CommitmentConfig = CommitmentConfig()
+    uncertainty: UncertaintyConfig = UncertaintyConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    robot_radius: float = 0.2  # metres: the body's footprint for the ground-truth collision check
+    ground_band: float = 0.1  # metres: Gaussians below are floor (no obstacle, no utility)
+    # Spread collision checks and view utilities over every local device (same answers).
+    shard: bool = False
+
+
+def replace(cfg, path: str, value):
+    """``cfg`` with the setting at the dotted ``path`` (e.g. "planner.time_limit") set to ``value``."""
+    head, _, rest = path.partition(".")
+    if not rest:
+        return dataclasses.replace(cfg, **{head: value})
+    return dataclasses.replace(cfg, **{head: replace(getattr(cfg, head), rest, value)})
+
+
+def get(cfg, path: str):
+    for name in path.split("."):
+        cfg = getattr(cfg, name)
+    return cfg
+
+
+def to_dict(cfg) -> dict:
+    """The config as JSON-ready nested dicts (tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def from_dict(d: dict, base=None):
+    """The config whose settings are ``d`` (nested, as :func:`to_dict` writes); settings it lacks
+    keep ``base``'s (the defaults); an unknown setting is an error."""
+    cfg = ExploreConfig() if base is None else base
+    for path, value in flatten(d).items():
+        try:
+            old = get(cfg, path)
+        except AttributeError:
+            raise ValueError(f"unknown setting {path!r}") from None
+        cfg = replace(cfg, path, tuple(value) if isinstance(old, tuple) and value is not None else value)
+    return cfg
+
+
+# Settings that change how fast a run goes, not where it goes: a resumed run may differ in them.
+NOT_CHECKED_ON_RESUME = frozenset({"shard", "mapper.devices"})
+
+
+def differences(saved: dict, cfg) -> list[str]:
+    """The dotted paths of the settings in which ``saved`` (:func:`to_dict` form) and ``cfg`` differ."""
+    a, b = flatten(saved), flatten(to_dict(cfg))
+    return sorted(p for p in set(a) | set(b) if p not in NOT_CHECKED_ON_RESUME and a.get(p) != b.get(p))
+
+
+def run_key(cfg, *, ignore=("capacity",)) -> str:
+    """A stable text key of ``cfg`` for experiment checkpoints (settings in ``ignore`` left out)."""
+    d = {k: v for k, v in flatten(to_dict(cfg)).items() if k not in ignore}
+    return json.dumps(d, sort_keys=True)
+
+
+# ---------------------------------------------------------------- command-line flags
+def _positive(x):
+    return None if x > 0 else "must be > 0"
+
+
+def _finite_nonnegative(x):
+    return None if math.isfinite(x) and x >= 0 else "must be a finite number >= 0"
+
+
+def _finite_positive(x):
+    return None if math.isfinite(x) and x > 0 else "must be a finite number > 0"
+
+
+def _at_least_one(x):
+    return None if x >= 1 else "must be >= 1"
+
+
+class Flag(NamedTuple):
+    flag: str  # the option, e.g. "--plan-time-limit"
+    path: str  # the setting it sets, e.g. "planner.time_limit"
+    type: Callable
+    check: Callable[[Any], str | None] | None  # value -> error text or None
+    help: str
+    choices: tuple | None = None
+
+
+# The settings `rtguide explore` takes as flags; their defaults are the config's.
+FLAGS = (
+    Flag("--policy", "policy", str, None, "exploration method", ("rtguide", "frontier", "fisherrf", "gt")),
+    Flag("--uncertainty-rule", "uncertainty.rule", str, None,
+         "RT-GuIDE's uncertainty bookkeeping: per_step (displacement per gradient step) or displacement "
+         "(the paper's)", ("per_step", "displacement")),
+    Flag("--commitment", "commitment.hysteresis", float, _finite_nonnegative,
+         "keep the last guidance target unless a new one is (1 + H) times better, giving it up after "
+         "commitment.patience steps without progress (0: the paper's fresh choice at every replanning)"),
+    Flag("--distance-scale", "guidance.distance_scale", float, _finite_positive,
+         "metres D of the guidance's cost-benefit Omega / e^(d / D): larger weighs far regions more"),
+    Flag("--check-column", "planner.check_column", float, _finite_nonnegative,
+         "check the planner's robot as a vertical capsule from its check height (0.3 m) up by H metres "
+         "(0: a ball at 0.3 m, which drives under table tops)"),
+    Flag("--plan-time-limit", "planner.time_limit", float, _positive,
+         "seconds of wall time each A* search may take; 'inf' leaves only --max-expansions, so that a "
+         "run's path does not depend on the machine's speed or load"),
+    Flag("--max-expansions", "planner.max_expansions", int, _at_least_one, "nodes each A* search may expand"),
+    Flag("--iterations", "mapper.iterations", int, _at_least_one, "mapping iterations per frame"),
+    Flag("--width", "camera.width", int, _at_least_one, "image width in pixels"),
+    Flag("--height", "camera.height", int, _at_least_one, "image height in pixels"),
+    Flag("--test-views", "evaluation.test_views", int, _at_least_one, "held-out views of the evaluation"),
+)
+
+
+def add_flags(parser) -> None:
+    """Adds :data:`FLAGS` to an argparse parser; each defaults to None (the config's default)."""
+    default = ExploreConfig()
+    for f in FLAGS:
+        metavar = None if f.choices else f.path.rsplit(".", 1)[-1].upper()
+        parser.add_argument(f.flag, type=f.type, default=None, choices=f.choices, metavar=metavar,
+                            help=f"{f.help} (default {get(default, f.path)})")
+
+
+def from_flags(args, base=None):
+    """The config with the flags given in ``args`` applied to ``base``; raises ValueError with a
+    one-line message for a bad value."""
+    cfg = ExploreConfig() if base is None else base
+    for f in FLAGS:
+        value = getattr(args, f.flag[2:].replace("-", "_"))
+        if value is None:
+            continue
+        if f.check is not None and (err := f.check(value)):
+            raise ValueError(f"{f.flag} {err}, got {value:g}" if isinstance(value, float) else
+                             f"{f.flag} {err}, got {value}")
+        cfg = replace(cfg, f.path, value)
+    return cfg
+
+
+def flag_of(path: str) -> str:
+    """The flag that sets ``path``, or the path itself when no flag does."""
+    return next((f.flag for f in FLAGS if f.path == path), path)
+
+
+# ---------------------------------------------------------------- old checkpoints
+# Checkpoints of version 1 saved a flat config of these keys (new path for each) ...
+V1_KEYS = {"policy": "policy", "uncertainty_rule": "uncertainty.rule", "target_hysteresis": "commitment.hysteresis",
+           "distance_scale": "guidance.distance_scale", "check_column": "planner.check_column",
+           "time_limit": "planner.time_limit", "max_expansions": "planner.max_expansions"}
+# ... and a checkpoint that lacks one of them was made with this value (the default of its time).
+V1_MISSING = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200}
+
+
+def from_v1(flat: dict) -> dict:
+    """A version-1 checkpoint's config as a version-2 (nested) one; what it did not save is
+    taken to be today's default."""
+    cfg = ExploreConfig()
+    for key, path in V1_KEYS.items():
+        value = flat.get(key, V1_MISSING.get(key))
+        if value is not None:
+            cfg = replace(cfg, path, value)
+    return to_dict(cfg)

@@ -1,0 +1,219 @@
+"""Closed-loop active mapping (paper Fig. 2) in simulation: the receding-horizon loop.
+
+Each step: build the planning map -> ask the policy for a goal -> primitive A* -> execute the
+chosen trajectory's first 1 s segment on the simulated unicycle -> observe one RGB-D frame and map
+it (10 iterations) -> update the uncertainty; until the simulated-time budget is spent.  Without a
+plan the robot turns in place (a recovery step) and observes.  The loop prints nothing: drivers
+draw progress through ``run``'s ``callback``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rtguide_jax import info, mapping, parallel, policies
+from rtguide_jax.explore import checkpoint, evaluation
+from rtguide_jax.explore.config import ExploreConfig
+from rtguide_jax.explore.planning_map import PlanningMap
+from rtguide_jax.plan import primitives, search
+from rtguide_jax.types import Intrinsics, camera_pose
+
+UNCERTAINTY_RULES = ("displacement", "per_step")
+
+
+class Explorer:
+    """The stateful shell: the robot, the mapper, the uncertainty and the policy.
+
+    Public state: ``state`` (x, y, theta), ``sim_time``, ``step_count``, ``collisions`` (primitives
+    stopped by a ground-truth contact), ``contacts`` (one row each: where, what was planned, whether
+    the planner's map knew the obstacle), ``stuck`` (failed plans in a row), ``log`` (one row per
+    observation), ``history`` (one row per step), ``last_plan`` / ``last_decision`` / ``last_index``.
+    """
+
+    def __init__(self, scene, cfg: ExploreConfig = ExploreConfig(), *, seed: int = 0, start=None):
+        if cfg.uncertainty.rule not in UNCERTAINTY_RULES:
+            raise ValueError(f"unknown uncertainty rule {cfg.uncertainty.rule!r}; use {' or '.join(UNCERTAINTY_RULES)}")
+        self.scene, self.cfg, self.seed = scene, cfg, seed
+        self.intr = Intrinsics.from_fov(cfg.camera.width, cfg.camera.height, cfg.camera.hfov)
+        self.mapper = mapping.OnlineMapper(self.intr, cfg.mapper, seed=seed, capacity=cfg.capacity)
+        self.uncertainty = info.init_uncertainty(self.mapper.gaussians.capacity)
+        self.policy = policies.make(cfg, scene, seed=seed)
+        if start is None:
+            xy = scene.sample_free(1, np.random.default_rng(seed), cfg.robot_radius, clearance=0.3)[0]
+            start = (float(xy[0]), float(xy[1]), float(np.random.default_rng(seed + 7).uniform(-math.pi, math.pi)))
+        self.state = np.asarray(start, np.float64)
+        self.sim_time, self.step_count, self.collisions, self.stuck = 0.0, 0, 0, 0
+        self.contacts: list[dict] = []
+        self.log: list[dict] = []
+        self.history: list[dict] = []
+        self.last_plan = self.last_decision = self.last_index = None
+        self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
+                                               cfg.planner.omega_max)
+        self.evaluator = evaluation.Evaluator(scene, cfg.evaluation, self.intr, seed=seed)
+        self.device_mesh = parallel.make_mesh() if cfg.shard else None
+        self._map_s, self._frames = 0.0, 0  # mapping time and frames of the step in flight
+
+    @property
+    def last_regions(self):
+        """The regions' Omega of the last decision (RT-GuIDE), for plots."""
+        return None if self.last_decision is None else self.last_decision.regions
+
+    # ------------------------------------------------------------ sensing
+    def pose(self, state=None):
+        s = self.state if state is None else state
+        return camera_pose(float(s[0]), float(s[1]), float(s[2]), self.cfg.camera.height_m)
+
+    def observe(self, event: str = "observe"):
+        """Renders the RGB-D frame at the robot's pose, maps it, updates the uncertainty."""
+        pose = self.pose()
+        rgb, depth = self.scene.render(self.intr, pose, key=jax.random.PRNGKey(self.seed * 100003 + len(self.log)))
+        t_map = time.perf_counter()
+        upd = self.mapper.add_frame(rgb, depth, pose)
+        self._map_s += time.perf_counter() - t_map
+        self._frames += 1
+        rule = self.cfg.uncertainty.rule
+        self.uncertainty = info.update_uncertainty(self.uncertainty, upd.means_before, upd.means_after, upd.active,
+                                                   kind=self.cfg.uncertainty.kind,
+                                                   touched=None if rule == "displacement" else upd.touched,
+                                                   per_step=rule == "per_step")
+        self.policy.observe(self, depth, pose)
+        self.log.append({"t": self.sim_time, "x": float(self.state[0]), "y": float(self.state[1]),
+                         "theta": float(self.state[2]), "step": self.step_count, "event": event})
+        return upd
+
+    # ----------------------------------------------------------- planning
+    def planning_map(self) -> PlanningMap:
+        return PlanningMap(self.mapper.gaussians, self.uncertainty, self.intr, self.cfg, bumps=self.bumps(),
+                           mesh=self.device_mesh)
+
+    def plan(self):
+        """The policy's decision and the A*'s plan towards its goal (None without a goal)."""
+        pmap = self.planning_map()
+        self.last_index = pmap.index
+        decision = self.policy.decide(self, pmap)
+        self.last_decision = decision
+        if decision.goal is None:
+            self.last_plan = None
+            return None, decision
+        utility = pmap.utility if decision.use_utility else None
+        res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner)
+        if res.status == "start_in_collision":
+            # The robot sits inside the inflated map (an obstacle seen late): escape with the bare
+            # footprint for this step, then the full margin again.
+            tight = pmap.escape()
+            res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner)
+            self.last_index = tight.index  # the index this plan was checked against (contacts)
+        self.last_plan = res
+        return res, decision
+
+    def bumps(self) -> np.ndarray:
+        """(B, 2) obstacle points found by contacts: the robot's front at its radius along the
+        heading of the blocked motion (what a bumper reports)."""
+        return np.asarray([c["obstacle"] for c in self.contacts if "obstacle" in c], np.float64).reshape(-1, 2)
+
+    # ------------------------------------------------------------ execution
+    def execute(self, control) -> bool:
+        """Runs one primitive on the simulated robot; stops before a ground-truth collision."""
+        dt = self.cfg.planner.dt
+        samples = np.asarray(primitives.sample_states(jnp.asarray(self.state, jnp.float32), jnp.asarray(control), dt, 8),
+                             np.float64)
+        free = self.scene.is_free(samples[:, :2], self.cfg.robot_radius)
+        if not free.all():
+            self.collisions += 1
+            k = int(np.argmin(free))  # first colliding sample: stop just before it (a bumper)
+            self._record_contact(samples[k], control)
+            if k > 0:
+                self.state = samples[k - 1]
+            # The bump takes time (at least one sample's), so a plan repeated into the same
+            # obstacle cannot stall the budget.
+            self.sim_time += dt * max(k, 1) / 8
+            return False
+        self.state = samples[-1]
+        self.state[2] = math.atan2(math.sin(self.state[2]), math.cos(self.state[2]))
+        self.sim_time += dt
+        return True
+
+    def _record_contact(self, sample, control):
+        mapped = None
+        if self.last_index is not None:
+            pts = search.sample_points(np.asarray(sample, np.float64)[None, None], self.cfg.planner.check_heights)
+            mapped = bool(np.asarray(self.last_index.check(pts)).any())
+        plan, r = self.last_plan, self.cfg.planner.robot_radius
+        self.contacts.append({"step": self.step_count, "t": self.sim_time, "state": [float(x) for x in self.state],
+                              "at": [float(sample[0]), float(sample[1])], "control": [float(c) for c in control],
+                              "obstacle": [float(sample[0] + r * math.cos(sample[2])),
+                                           float(sample[1] + r * math.sin(sample[2]))],
+                              "status": None if plan is None else plan.status, "in_planning_map": mapped,
+                              "policy": self.cfg.policy})
+
+    def recover(self):
+        """No plan: turn in place (the other way after every four failures) and observe."""
+        self.stuck += 1
+        w = self.cfg.planner.omega_max * (1 if (self.stuck // 4) % 2 == 0 else -1)
+        self.execute(np.array([0.0, w], np.float32))
+        self.observe("recover")
+
+    # ------------------------------------------------------------ the loop
+    def step(self) -> dict:
+        """One receding-horizon iteration; returns its history row."""
+        t0 = time.perf_counter()
+        self._map_s, self._frames = 0.0, 0
+        if self.step_count == 0 and not self.log:
+            self.observe("start")
+        t_plan = time.perf_counter()
+        res, decision = self.plan()
+        plan_s = time.perf_counter() - t_plan
+        if res is None or res.chosen is None or len(res.chosen.controls) == 0:
+            branch = "recover_no_goal" if decision.goal is None else "recover_no_path"
+            self.policy.no_plan(self, decision)
+            self.recover()
+        else:
+            branch = "plan"
+            self.stuck = 0
+            self.execute(res.chosen.controls[0])
+            self.observe("segment")
+        self.policy.after_step(self)
+        self.step_count += 1
+        row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
+               "plan_s": plan_s, "map_s": self._map_s, "frames": self._frames, "max_pairs": self.mapper.last_pairs,
+               "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "branch": branch,
+               "segments": int(branch == "plan"), "status": None if res is None else res.status,
+               "expansions": None if res is None else int(res.expansions), "collisions": self.collisions}
+        self.history.append(row)
+        return row
+
+    def run(self, budget: float, callback: Callable | None = None, checkpoint: Callable | None = None):
+        """Steps until ``sim_time`` reaches ``budget``; ``callback(row)`` and ``checkpoint(self)`` after each."""
+        while self.sim_time < budget:
+            row = self.step()
+            if callback:
+                callback(row)
+            if checkpoint:
+                checkpoint(self)
+        return self
+
+    # ------------------------------------------------------------ evaluation and checkpoints
+    def coverage(self, n: int | None = None) -> dict:
+        """Coverage of the observable surface (``n``: a quick look on n samples, no accuracy)."""
+        return self.evaluator.coverage(self.mapper.gaussians, n)
+
+    def evaluate(self, n_views: int | None = None):
+        """(metrics dict, a few (gt rgb, rendered rgb, gt depth, rendered depth) shots)."""
+        result, shots = self.evaluator.evaluate(self.mapper, n_views)
+        result.update(collisions=self.collisions,
+                      collisions_unmapped=sum(c["in_planning_map"] is False for c in self.contacts),
+                      sim_time_s=self.sim_time, steps=self.step_count, **self.policy.summary(),
+                      recovery_fraction=evaluation.recovery_fraction(self.history))
+        return result, shots
+
+    def state_dict(self):
+        return checkpoint.state_dict(self)
+
+    def load_state_dict(self, arrays, meta):
+        checkpoint.load_state_dict(self, arrays, meta)

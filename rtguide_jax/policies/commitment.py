@@ -1,0 +1,95 @@
+"""Commitment to the current guidance target, as a wrapper around a viewpoint policy.
+
+``Commitment(RTGuide(...), cfg.commitment)`` behaves as the inner policy except that the last
+target viewpoint stays a candidate, with its region's current Omega times (1 + hysteresis),
+until the robot is within the planner's goal radius of it, its region's Omega is gone, or it is
+given up (no progress of ``progress`` metres in travel distance within ``patience`` steps; then
+viewpoints within ``abandon_radius`` of it are no candidates for ``abandon_steps`` steps).  At 1 Hz
+replanning the best viewpoint can swap between rooms from one step to the next, and the robot then
+dithers between them; the commitment holds it to one.  The inner policy must offer
+``candidates(world, pmap)`` and ``choose(world, pmap, candidates)``
+(:class:`rtguide_jax.policies.rtguide.RTGuide` does).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rtguide_jax.policies.base import Decision, PolicyBase
+
+
+class Commitment(PolicyBase):
+    def __init__(self, inner, cfg, *, goal_radius: float):
+        if cfg.hysteresis <= 0:
+            raise ValueError("Commitment needs hysteresis > 0 (0 is the inner policy alone)")
+        self.inner = inner
+        self.name = inner.name
+        self.cfg = cfg
+        self.goal_radius = goal_radius
+        # (x, y, yaw, region, best travel distance so far, steps since it last shrank)
+        self.target: tuple | None = None
+        self.abandoned: list = []  # given-up targets (x, y, until step)
+
+    def decide(self, world, pmap) -> Decision:
+        c = self.inner.candidates(world, pmap)
+        vps, om, rid = self.keep_target(world, c.viewpoints, c.omega, c.region, c.region_omega, c.travel)
+        choice = self.inner.choose(world, pmap, c._replace(viewpoints=vps, omega=om, region=rid))
+        if choice.chosen is None:
+            if choice.reason != "no_candidates":
+                self.target = None
+        elif self.target is None or tuple(self.target[:4]) != choice.chosen:  # a new target: progress starts now
+            self.target = choice.chosen + (c.travel(choice.chosen[0], choice.chosen[1]), 0)
+        return choice.decision
+
+    def keep_target(self, world, vps, om, rid, omega, travel):
+        """Appends the held target to the candidates with its bonus, unless it is reached, its region
+        no longer holds any Omega, or it is given up; drops the candidates near given-up targets."""
+        cfg, state, step = self.cfg, world.state, world.step_count
+        self.abandoned = [a for a in self.abandoned if a[2] > step]
+        if self.target is not None:
+            x, y, yaw, k, best, since = self.target
+            if math.hypot(x - state[0], y - state[1]) <= self.goal_radius or omega[k] <= 0:
+                self.target = None
+            else:
+                d = travel(x, y)
+                best, since = (d, 0) if d <= best - cfg.progress else (best, since + 1)
+                self.target = (x, y, yaw, k, best, since)
+                if cfg.patience > 0 and since >= cfg.patience:
+                    self.abandoned.append((x, y, step + cfg.abandon_steps))
+                    self.target = None
+        if self.abandoned and len(vps):
+            a = np.asarray(self.abandoned, np.float64)[:, :2]
+            far = np.min(np.linalg.norm(vps[:, None, :2] - a[None], axis=-1), 1) > cfg.abandon_radius
+            vps, om, rid = vps[far], om[far], rid[far]
+        if self.target is None:
+            return vps, om, rid
+        x, y, yaw, k = self.target[:4]
+        return (np.vstack([vps, [[x, y, yaw]]]), np.append(om, (1.0 + cfg.hysteresis) * float(omega[k])),
+                np.append(rid, k))
+
+    # ------------------------------------------------------------ the rest is the inner policy's
+    def observe(self, world, depth, pose) -> None:
+        self.inner.observe(world, depth, pose)
+
+    def no_plan(self, world, decision) -> None:
+        self.inner.no_plan(world, decision)
+
+    def after_step(self, world) -> None:
+        self.inner.after_step(world)
+
+    def summary(self) -> dict:
+        return self.inner.summary()
+
+    def state_dict(self):
+        arrays, meta = self.inner.state_dict()
+        return arrays, {**meta, "target": None if self.target is None else list(self.target),
+                        "abandoned": [list(a) for a in self.abandoned]}
+
+    def load_state_dict(self, arrays, meta):
+        self.inner.load_state_dict(arrays, meta)
+        t = meta.get("target")
+        self.target = None if t is None else (float(t[0]), float(t[1]), float(t[2]), int(t[3]),
+                                              float(t[4]) if len(t) > 4 else math.inf, int(t[5]) if len(t) > 5 else 0)
+        self.abandoned = [(float(a[0]), float(a[1]), int(a[2])) for a in meta.get("abandoned", [])]

@@ -1,0 +1,148 @@
+"""RT-GuIDE's high-level guidance (paper Sec. IV-B): regions -> viewpoints -> guidance tree.
+
+Omega per 2.5 m region from the uncertain Gaussians (eq. 8), viewpoints facing the top regions,
+the odometry/viewpoint tree's Dijkstra, the cost-benefit Omega / e^(d / scale); the A* then goes
+towards the guidance path's point at its horizon and ranks its top trajectories by the view
+utility (eq. 11).  The selection is split in two (:meth:`RTGuide.candidates`, :meth:`RTGuide.choose`)
+so that a wrapper such as :class:`rtguide_jax.policies.commitment.Commitment` can edit the
+candidate viewpoints in between.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, NamedTuple
+
+import numpy as np
+
+from rtguide_jax import info
+from rtguide_jax.baselines import FrontierMap
+from rtguide_jax.plan import graph, regions, search
+from rtguide_jax.policies.base import Decision, PolicyBase, arc_length
+
+
+class Candidates(NamedTuple):
+    viewpoints: np.ndarray  # (V, 3) x, y, yaw
+    omega: np.ndarray  # (V,) the Omega each viewpoint is scored with
+    region: np.ndarray  # (V,) int, each viewpoint's region
+    region_omega: np.ndarray  # (R,) Omega of every region
+    travel: Callable  # (x, y) -> the robot's travel distance there (metres)
+    regions: regions.RegionUtilities
+
+
+class Choice(NamedTuple):
+    decision: Decision
+    chosen: tuple | None  # (x, y, yaw, region) of the chosen viewpoint
+    reason: str  # "ok", "no_candidates", "blocked" (none collision-free) or "unreachable"
+
+
+class RTGuide(PolicyBase):
+    name = "rtguide"
+
+    def __init__(self, cfg, scene, *, seed: int):
+        if cfg.guidance.links not in ("straight", "grid"):
+            raise ValueError(f"unknown guidance links {cfg.guidance.links!r}; use straight or grid")
+        self.cfg = cfg
+        self.bounds = scene.bounds
+        self.graph = graph.GuidanceGraph(spacing=0.5)
+        self.rng = np.random.default_rng(seed)
+        # The floor grid of the "grid" links (FrontierMap: seen free / occupied / unknown cells).
+        self.floor = new_floor_grid(scene, cfg) if cfg.guidance.links == "grid" else None
+
+    # ------------------------------------------------------------ the loop's hooks
+    def observe(self, world, depth, pose) -> None:
+        if self.floor is not None:
+            self.floor.integrate(np.asarray(depth), pose, world.intr)
+
+    def decide(self, world, pmap) -> Decision:
+        return self.choose(world, pmap, self.candidates(world, pmap)).decision
+
+    def candidates(self, world, pmap) -> Candidates:
+        """Regions' Omega and the viewpoints around the best; adds the robot's odometry node."""
+        self.graph.add_odometry(world.state[:2], pmap.segment_free)
+        g, gc = world.mapper.gaussians, self.cfg.guidance
+        mask = info.planning_mask(g, ground_band=self.cfg.ground_band)
+        reg = regions.region_utilities(g.means, world.uncertainty.value, mask, self.bounds, size=gc.region_size)
+        vps, om, rid = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, world.intr,
+                                               size=gc.region_size, n_per_region=gc.viewpoints_per_region,
+                                               top_regions=gc.top_regions, rng=self.rng, return_regions=True)
+        # Unknown cells count as traversable, as the Gaussian map's free space does (the A* then
+        # plans against the map); cells near a seen obstacle (robot radius) do not.
+        dist = self.floor.distances(world.state[:2], unknown=True) if self.floor is not None else None
+        self._dist = dist
+        return Candidates(vps, om, rid, np.asarray(reg.omega), lambda x, y: self.travel(world.state, x, y, dist), reg)
+
+    def choose(self, world, pmap, c: Candidates) -> Choice:
+        """The best viewpoint by cost-benefit over the tree (and the floor grid) and the A*'s goal."""
+        vps, om, rid, reg = c.viewpoints, c.omega, c.region, c.regions
+        if len(vps) == 0:
+            return Choice(Decision(None, [], True, reg), None, "no_candidates")
+        lo, hi = self.bounds
+        inside = np.all((vps[:, :2] >= lo[:2]) & (vps[:, :2] <= hi[:2]), 1)
+        heights = self.cfg.planner.check_heights
+        pts = np.c_[vps[:, :2], np.full(len(vps), heights[0])].astype(np.float32)
+        free = ~np.asarray(pmap.collides(pts)) & inside
+        vps, om, rid = vps[free], om[free], rid[free]
+        if len(vps) == 0:
+            return Choice(Decision(None, [], True, reg), None, "blocked")
+        state = world.state
+        best, path, scores = self.graph.plan(state[:2], vps, om, pmap.segment_free,
+                                             scale=self.cfg.guidance.distance_scale)
+        along = path
+        if self.floor is not None:
+            best, path, on_grid = self.grid_links(state, vps, om, best, path, scores, self._dist)
+            if on_grid:  # a grid path may wind back near the robot behind a wall: cut it by arc length
+                pts = np.asarray(path, np.float64)
+                along = pts[arc_length(pts) <= self.cfg.planner.horizon]
+        if best < 0:
+            return Choice(Decision(None, [], True, reg), None, "unreachable")
+        goal = search.goal_on_path(np.asarray(along), state[:2], self.cfg.planner.horizon)
+        chosen = (float(vps[best, 0]), float(vps[best, 1]), float(vps[best, 2]), int(rid[best]))
+        return Choice(Decision(goal, path, True, reg), chosen, "ok")
+
+    def travel(self, state, x, y, dist=None) -> float:
+        """The robot's travel distance to (x, y): over the floor grid's distances ``dist`` where
+        given and finite there, else straight."""
+        if dist is not None:
+            i, j = self.floor.cell(np.array([[x, y]]))[0]
+            if np.isfinite(dist[i, j]):
+                return float(dist[i, j])
+        return math.hypot(x - state[0], y - state[1])
+
+    def grid_links(self, state, vps, om, best, path, scores, dist):
+        """Viewpoints scored by the shorter of their tree distance and their travel distance over
+        the floor grid (``dist``, from the robot); returns (best viewpoint, guidance path, whether
+        the path is the grid's)."""
+        fm = self.floor
+        ij = fm.cell(vps[:, :2])
+        grid = graph.cost_benefit(om, dist[ij[:, 0], ij[:, 1]], scale=self.cfg.guidance.distance_scale)
+        k = int(np.argmax(grid))
+        if grid[k] <= 0 or (best >= 0 and grid[k] <= scores[best]):
+            return best, path, False  # the tree's path is as good (or nothing is reachable)
+        cells = fm.path(dist, vps[k, :2])
+        return k, [tuple(state[:2])] + [tuple(c) for c in cells] + [tuple(vps[k, :2])], True
+
+    # ------------------------------------------------------------ checkpoints
+    def state_dict(self):
+        arrays = {} if self.floor is None else {"floor_grid": self.floor.grid}
+        meta = {"graph": {"odom": self.graph.odom, "edges": {str(k): v for k, v in self.graph.odom_edges.items()}},
+                "rng": rng_state(self.rng)}
+        return arrays, meta
+
+    def load_state_dict(self, arrays, meta):
+        self.graph.odom = [tuple(p) for p in meta["graph"]["odom"]]
+        self.graph.odom_edges = {int(k): [tuple(e) for e in v] for k, v in meta["graph"]["edges"].items()}
+        self.rng.bit_generator.state = meta["rng"]
+        if self.floor is not None and "floor_grid" in arrays:
+            self.floor.grid = np.array(arrays["floor_grid"])
+
+
+def new_floor_grid(scene, cfg) -> FrontierMap:
+    """The 5 cm floor grid over the scene's bounds, built from the depth images."""
+    return FrontierMap(scene.bounds, resolution=0.05, max_range=5.0, robot_radius=cfg.planner.robot_radius)
+
+
+def rng_state(rng) -> dict:
+    import json
+
+    return json.loads(json.dumps(rng.bit_generator.state))
