@@ -9,3 +9,9 @@ if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
 
 # The NumPy references live beside the tests.
 sys.path.insert(0, os.path.dirname(__file__))
+
+# The CLI keeps JAX's persistent compilation cache; tests that call it use a cache of their own.
+if "RTGUIDE_CACHE_DIR" not in os.environ:
+    import tempfile
+
+    os.environ["RTGUIDE_CACHE_DIR"] = tempfile.mkdtemp(prefix="rtguide_test_cache_")

@@ -512,3 +512,24 @@ def test_a_target_without_progress_is_given_up_and_its_neighbourhood_avoided():
     assert len(c.keep_target(world, vps, om, rid, omega, travel)[0]) == 1
     world.step_count = 13
     assert len(c.keep_target(world, vps, om, rid, omega, travel)[0]) == 2 and not c.abandoned
+
+
+def test_cli_keeps_a_persistent_compilation_cache_unless_told_not_to(tmp_path):
+    """The CLI writes compiled kernels to its cache directory, and a second run reads them back
+    instead of compiling; --no-compile-cache writes none."""
+    def render(cache, *extra):
+        env = {**os.environ, "JAX_PLATFORMS": "cpu", "RTGUIDE_CACHE_DIR": str(cache), "JAX_LOG_COMPILES": "1"}
+        run = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", *extra, "render", "--gaussians", "300",
+                              "--width", "32", "--height", "24", "--out", str(tmp_path / "r")],
+                             env=env, capture_output=True, text=True, timeout=600)
+        assert run.returncode == 0, run.stderr[-2000:]
+        return run.stderr
+
+    render(tmp_path / "cache")
+    entries = os.listdir(tmp_path / "cache")
+    assert entries
+    second = render(tmp_path / "cache")
+    assert "cache hit" in second.lower() or "persistent compilation cache hit" in second.lower()
+    assert sorted(os.listdir(tmp_path / "cache")) == sorted(entries)  # nothing new to compile
+    render(tmp_path / "off", "--no-compile-cache")
+    assert not (tmp_path / "off").exists() or not os.listdir(tmp_path / "off")
