@@ -6,7 +6,7 @@ Scenes:
   cloud    Gaussians filling a volume in front of the camera (depth-complexity stress).
 
 Baselines measured in the same run:
-  dense    the NumPy dense reference of the tests (every Gaussian at every pixel), small N.
+  dense    the NumPy dense reference (render.reference, every Gaussian at every pixel), small N.
   topk     a plain JAX tile renderer: each tile picks its Gaussians by ``lax.top_k`` over all
            Gaussians, composites them densely (cumprod) and differentiates by plain autodiff,
            with a capacity large enough to drop nothing.
@@ -27,14 +27,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+sys.path.insert(0, os.path.dirname(__file__))
 
 import rtguide_jax as rg  # noqa: E402
-import timing  # noqa: E402  (beside this script)
-from reference import render_dense  # noqa: E402
-from rtguide_jax.render._binning import tile_grid  # noqa: E402
-from rtguide_jax.render._composite import tile_pixels, untile  # noqa: E402
-from rtguide_jax.render._project import ALPHA_MAX, ALPHA_MIN, project  # noqa: E402
+import common  # noqa: E402  (beside this script)
+from rtguide_jax.render.binning import tile_grid  # noqa: E402
+from rtguide_jax.render.compositing import tile_pixels, untile  # noqa: E402
+from rtguide_jax.render.projection import ALPHA_MAX, ALPHA_MIN, project  # noqa: E402
+from rtguide_jax.render.reference import render_dense  # noqa: E402
+from rtguide_jax.render.renderer import default_max_pairs  # noqa: E402
 
 RESOLUTIONS = [(160, 120), (320, 240), (640, 480)]
 SIZES = [1_000, 10_000, 50_000, 200_000, 1_000_000]
@@ -105,7 +106,7 @@ def make_topk_renderer(intr, tile_size, capacity):
 # ------------------------------------------------------------------ timing
 
 def median_time(fn, *args, reps=5):
-    times = timing.run_times(lambda: fn(*args), reps)  # after one warm-up (compile)
+    times = common.run_times(lambda: fn(*args), reps)  # after one warm-up (compile)
     return float(np.median(times)), float(np.min(times)), float(np.max(times))
 
 
@@ -128,7 +129,7 @@ def bench_config(scene, n, res, reps, baselines):
     # The candidate buffer the automatic mode would settle on: the default, doubled until
     # every candidate is examined (fixed here so that jit sees one static size).
     ntiles = int(np.prod(tile_grid(res[0], res[1], 8)))
-    max_pairs = rg.render._api.default_max_pairs(g.capacity, ntiles, 1024)
+    max_pairs = default_max_pairs(g.capacity, ntiles, 1024)
     while int(rg.render.render(g, intr, pose, max_pairs=max_pairs).candidates_unexamined) > 0:
         max_pairs *= 2
     fwd = jax.jit(lambda g, p: rg.render.render(g, intr, p, max_pairs=max_pairs))

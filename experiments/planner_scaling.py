@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import rtguide_jax as rg
-import timing  # beside this script
+import common  # beside this script
 from rtguide_jax.plan import collision, primitives, search
 
 ROBOT_RADIUS = 0.25
@@ -81,7 +81,7 @@ def numpy_loop(points, means, reach_sq, keep):
 
 
 def timed(fn, reps):
-    ts = timing.run_times(fn, reps)
+    ts = common.run_times(fn, reps)
     return {"median_s": float(np.median(ts)), "min_s": float(np.min(ts)), "max_s": float(np.max(ts))}
 
 
@@ -95,63 +95,75 @@ def main():
     if args.quick:
         sizes = sizes[:3]
     pts = horizon_points()
-    rows = []
-    for n in sizes:
-        rng = np.random.default_rng(0)
-        g = parking_lot(n, rng)
-        means = np.asarray(g.means, np.float64)
-        reach_sq = (ROBOT_RADIUS + 3.0 * np.asarray(g.radii, np.float64)) ** 2
-        keep = means[:, 2] > 0.1
-        row = {"n": n, "points": len(pts)}
-        reps_np = 3 if n >= 1_000_000 else args.reps
-        row["numpy_loop"] = timed(lambda: numpy_loop(pts, means, reach_sq, keep), reps_np)
-        row["dense_jax"] = timed(lambda: collision.check(pts, g, ROBOT_RADIUS), args.reps)
-        t0 = time.perf_counter()
-        idx = collision.CollisionIndex.build(g, ROBOT_RADIUS)
-        jax.block_until_ready(idx.order)
-        row["index_build_first_s"] = time.perf_counter() - t0
-        row["index_build"] = timed(lambda: collision.CollisionIndex.build(g, ROBOT_RADIUS).order, 3)
-        row["culled_jax"] = timed(lambda: idx.check(pts), args.reps)
-        expected = numpy_loop(pts, means, reach_sq, keep)
-        row["dense_agrees"] = bool(np.array_equal(np.asarray(collision.check(pts, g, ROBOT_RADIUS)), expected))
-        row["culled_agrees"] = bool(np.array_equal(np.asarray(idx.check(pts)), expected))
-        slab = collision.CollisionIndex.build(g, ROBOT_RADIUS, heights=(0.3,))
-        row["slab_build"] = timed(lambda: collision.CollisionIndex.build(g, ROBOT_RADIUS, heights=(0.3,)).order, 3)
-        row["slab_jax"] = timed(lambda: slab.check(pts), args.reps)
-        row["slab_agrees"] = bool(np.array_equal(np.asarray(slab.check(pts)), expected))
-        row["collisions"] = int(expected.sum())
-        row["cell_capacity"] = idx.capacity
-        cfg = search.PlannerConfig(time_limit=10.0)
-        search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), idx.check, None, cfg)  # compile
-        res = search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), idx.check, None, cfg)
-        row["astar"] = {"status": res.status, "time_s": res.time_s, "expansions": res.expansions,
-                        "checked_points": res.checked_points}
-        search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), slab.check, None, cfg)  # compile
-        res = search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), slab.check, None, cfg)
-        row["astar_slab"] = {"status": res.status, "time_s": res.time_s, "expansions": res.expansions,
-                             "checked_points": res.checked_points}
-        row["speedup_culled_vs_numpy"] = row["numpy_loop"]["median_s"] / row["culled_jax"]["median_s"]
-        row["speedup_dense_vs_numpy"] = row["numpy_loop"]["median_s"] / row["dense_jax"]["median_s"]
-        rows.append(row)
-        print(f"n={n:>8d}: numpy {row['numpy_loop']['median_s']*1e3:9.2f} ms  dense {row['dense_jax']['median_s']*1e3:8.2f} ms"
-              f"  culled {row['culled_jax']['median_s']*1e3:7.3f} ms (x{row['speedup_culled_vs_numpy']:.0f})"
-              f"  build {row['index_build']['median_s']*1e3:7.1f} ms  A* {res.status} {res.time_s*1e3:.0f} ms"
-              f"  agree {row['dense_agrees']}/{row['culled_agrees']}"
-              f"  | slab {row['slab_jax']['median_s']*1e3:7.3f} ms build {row['slab_build']['median_s']*1e3:7.1f} ms"
-              f"  A* {row['astar_slab']['time_s']*1e3:.0f} ms agree {row['slab_agrees']}", flush=True)
-    big = rows[-1]
-    summary = {"n": big["n"], "culled_ms": big["culled_jax"]["median_s"] * 1e3,
-               "slab_ms": big["slab_jax"]["median_s"] * 1e3, "slab_build_s": big["slab_build"]["median_s"],
-               "astar_s": big["astar"]["time_s"], "astar_slab_s": big["astar_slab"]["time_s"],
-               "speedup_vs_numpy": big["speedup_culled_vs_numpy"], "index_build_s": big["index_build"]["median_s"],
-               "targets": {"speedup>=100": big["speedup_culled_vs_numpy"] >= 100,
-                           "plan_query<100ms": big["culled_jax"]["median_s"] < 0.1,
-                           "index_build<1s": big["index_build"]["median_s"] < 1.0}}
+    rows = [measure_size(n, pts, args.reps) for n in sizes]
+    summary = summarise(rows[-1])
     out = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
                        "backend": jax.default_backend()}, "summary": summary, "rows": rows}
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "planner_scaling.json"), "w") as f:
         json.dump(out, f, indent=2)
+    plot(rows, args.out)
+    print(json.dumps(summary, indent=2))
+
+
+def measure_size(n, pts, reps):
+    """One row: every kernel's times on an ``n``-Gaussian parking lot, their agreement, the A*."""
+    rng = np.random.default_rng(0)
+    g = parking_lot(n, rng)
+    means = np.asarray(g.means, np.float64)
+    reach_sq = (ROBOT_RADIUS + 3.0 * np.asarray(g.radii, np.float64)) ** 2
+    keep = means[:, 2] > 0.1
+    row = {"n": n, "points": len(pts)}
+    reps_np = 3 if n >= 1_000_000 else reps
+    row["numpy_loop"] = timed(lambda: numpy_loop(pts, means, reach_sq, keep), reps_np)
+    row["dense_jax"] = timed(lambda: collision.check(pts, g, ROBOT_RADIUS), reps)
+    t0 = time.perf_counter()
+    idx = collision.CollisionIndex.build(g, ROBOT_RADIUS)
+    jax.block_until_ready(idx.order)
+    row["index_build_first_s"] = time.perf_counter() - t0
+    row["index_build"] = timed(lambda: collision.CollisionIndex.build(g, ROBOT_RADIUS).order, 3)
+    row["culled_jax"] = timed(lambda: idx.check(pts), reps)
+    expected = numpy_loop(pts, means, reach_sq, keep)
+    row["dense_agrees"] = bool(np.array_equal(np.asarray(collision.check(pts, g, ROBOT_RADIUS)), expected))
+    row["culled_agrees"] = bool(np.array_equal(np.asarray(idx.check(pts)), expected))
+    slab = collision.CollisionIndex.build(g, ROBOT_RADIUS, heights=(0.3,))
+    row["slab_build"] = timed(lambda: collision.CollisionIndex.build(g, ROBOT_RADIUS, heights=(0.3,)).order, 3)
+    row["slab_jax"] = timed(lambda: slab.check(pts), reps)
+    row["slab_agrees"] = bool(np.array_equal(np.asarray(slab.check(pts)), expected))
+    row["collisions"] = int(expected.sum())
+    row["cell_capacity"] = idx.capacity
+    cfg = search.PlannerConfig(time_limit=10.0)
+    search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), idx.check, None, cfg)  # compile
+    res = search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), idx.check, None, cfg)
+    row["astar"] = {"status": res.status, "time_s": res.time_s, "expansions": res.expansions,
+                    "checked_points": res.checked_points}
+    search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), slab.check, None, cfg)  # compile
+    res = search.plan(np.array([3.0, 9.0, 0.0]), np.array([7.5, 9.5]), slab.check, None, cfg)
+    row["astar_slab"] = {"status": res.status, "time_s": res.time_s, "expansions": res.expansions,
+                         "checked_points": res.checked_points}
+    row["speedup_culled_vs_numpy"] = row["numpy_loop"]["median_s"] / row["culled_jax"]["median_s"]
+    row["speedup_dense_vs_numpy"] = row["numpy_loop"]["median_s"] / row["dense_jax"]["median_s"]
+    print(f"n={n:>8d}: numpy {row['numpy_loop']['median_s']*1e3:9.2f} ms  dense {row['dense_jax']['median_s']*1e3:8.2f} ms"
+          f"  culled {row['culled_jax']['median_s']*1e3:7.3f} ms (x{row['speedup_culled_vs_numpy']:.0f})"
+          f"  build {row['index_build']['median_s']*1e3:7.1f} ms  A* {res.status} {res.time_s*1e3:.0f} ms"
+          f"  agree {row['dense_agrees']}/{row['culled_agrees']}"
+          f"  | slab {row['slab_jax']['median_s']*1e3:7.3f} ms build {row['slab_build']['median_s']*1e3:7.1f} ms"
+          f"  A* {row['astar_slab']['time_s']*1e3:.0f} ms agree {row['slab_agrees']}", flush=True)
+    return row
+
+
+def summarise(big):
+    """The largest map's figures against the targets."""
+    return {"n": big["n"], "culled_ms": big["culled_jax"]["median_s"] * 1e3,
+            "slab_ms": big["slab_jax"]["median_s"] * 1e3, "slab_build_s": big["slab_build"]["median_s"],
+            "astar_s": big["astar"]["time_s"], "astar_slab_s": big["astar_slab"]["time_s"],
+            "speedup_vs_numpy": big["speedup_culled_vs_numpy"], "index_build_s": big["index_build"]["median_s"],
+            "targets": {"speedup>=100": big["speedup_culled_vs_numpy"] >= 100,
+                        "plan_query<100ms": big["culled_jax"]["median_s"] < 0.1,
+                        "index_build<1s": big["index_build"]["median_s"] < 1.0}}
+
+
+def plot(rows, out_dir):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -174,8 +186,7 @@ def main():
     ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8)
     ax.set_title(f"Collision checks of a 5 m plan ({jax.default_backend()}, {os.cpu_count()} cores)")
     fig.tight_layout()
-    fig.savefig(os.path.join(args.out, "planner_scaling.png"), dpi=120)
-    print(json.dumps(summary, indent=2))
+    fig.savefig(os.path.join(out_dir, "planner_scaling.png"), dpi=120)
 
 
 if __name__ == "__main__":

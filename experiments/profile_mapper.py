@@ -1,4 +1,4 @@
-"""Where a mapping frame's time goes, and how the render's pair buffer size drives it (issue 3).
+"""Where a mapping frame's time goes, and how the render's pair buffer size drives it.
 
 Maps the first ``--frames`` frames of the apartment survey (``map_survey.py``'s path) and times,
 per frame after ``--skip`` frames, densification, the optimisation iterations (each train step
@@ -31,10 +31,10 @@ from rtguide_jax import mapping, parallel, sim
 
 sys.path.insert(0, os.path.dirname(__file__))
 from map_survey import survey_poses  # noqa: E402
-from timing import machine_info  # noqa: E402
+from common import machine_info  # noqa: E402
 
 
-def main():
+def parse_args():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="apartment0")
     ap.add_argument("--frames", type=int, default=60)
@@ -51,7 +51,11 @@ def main():
                     help="MapperConfig.devices; on a CPU, split into that many devices (parallel.split_cpu)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main():
+    args = parse_args()
     if args.devices > 1 and parallel.split_cpu(args.devices) < args.devices:  # before the first array
         raise SystemExit(f"--devices {args.devices}: only {jax.local_device_count()} devices")
     intr = rg.Intrinsics.from_fov(160, 120, 90.0)
@@ -67,6 +71,26 @@ def main():
                                                               min_spacing=args.min_spacing,
                                                               spacing_factor=args.spacing_factor,
                                                               tile_size=args.tile_size, devices=args.devices))
+    per_frame = time_frames(m, frames, args.skip)
+    by_pairs = grad_by_pairs(m, intr, frames[-8:], args.pairs)
+    parts = iteration_parts(m, intr, frames[-1])
+    print("one iteration by part (ms, median over the window):", json.dumps(parts), flush=True)
+    walk = walk_profile(m, intr, frames[-8:])
+    print("where the compositing walk goes (means over the last 8 views):", json.dumps(walk), flush=True)
+    out = {"machine": machine_info(),
+           "settings": {k: v for k, v in vars(args).items() if k != "out"},
+           "code": os.path.dirname(rg.__file__),
+           "gaussians": int(np.asarray(m.gaussians.num_active())), "mapper_max_pairs": int(m.max_pairs),
+           "per_frame_median_s": per_frame, "value_and_grad_8_views_s_by_max_pairs": by_pairs,
+           "iteration_parts_ms": parts, "walk": walk}
+    print(json.dumps(out["per_frame_median_s"]), "mapper max_pairs", m.max_pairs)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, f"profile_mapper{args.tag}.json"), "w") as f:
+        json.dump(out, f, indent=2)
+
+
+def time_frames(m, frames, skip):
+    """Maps ``frames`` with ``m``, timing its parts; medians (s) per frame after the first ``skip``."""
     times = {"densify": [], "iterations": [], "window": [], "prune": [], "total": []}
     step_times = []
 
@@ -90,19 +114,22 @@ def main():
 
     m._step = timed_step
     m._densify, m._window, m._prune = timed(m._densify, "densify"), timed(m._window, "window"), timed(m._prune, "prune")
-    for i, (rgb, depth, pose) in enumerate(frames):
+    for rgb, depth, pose in frames:
         n0 = len(step_times)
         t0 = time.perf_counter()
         m.add_frame(rgb, depth, pose)
         jax.block_until_ready(m.gaussians.means)
         times["total"].append(time.perf_counter() - t0)
         times["iterations"].append(sum(step_times[n0:]))
-    per_frame = {k: float(np.median(v[args.skip:])) for k, v in times.items()}
-    # value_and_grad of the loss on the last views against the pair-buffer size.
+    return {k: float(np.median(v[skip:])) for k, v in times.items()}
+
+
+def grad_by_pairs(m, intr, frames, pairs):
+    """Seconds of value_and_grad of the loss summed over ``frames``, per log2 pair-buffer size."""
     cfg = m.cfg
-    views = [mapping.Frame(jnp.asarray(r), jnp.asarray(d), p) for r, d, p in frames[-8:]]
+    views = [mapping.Frame(jnp.asarray(r), jnp.asarray(d), p) for r, d, p in frames]
     by_pairs = {}
-    for lg in args.pairs:
+    for lg in pairs:
         f = jax.jit(jax.value_and_grad(lambda g, fr, mp=1 << lg: mapping.mapping_loss(g, intr, fr, cfg, mp)))
         total = 0.0
         for fr in views:
@@ -114,21 +141,8 @@ def main():
                 ts.append(time.perf_counter() - t0)
             total += float(np.median(ts))
         by_pairs[str(1 << lg)] = total
-        print(f"max_pairs 2^{lg}: value_and_grad on 8 views {total:.3f} s", flush=True)
-    parts = iteration_parts(m, intr, frames[-1])
-    print("one iteration by part (ms, median over the window):", json.dumps(parts), flush=True)
-    walk = walk_profile(m, intr, frames[-8:])
-    print("where the compositing walk goes (means over the last 8 views):", json.dumps(walk), flush=True)
-    out = {"machine": machine_info(),
-           "settings": {k: v for k, v in vars(args).items() if k != "out"},
-           "code": os.path.dirname(rg.__file__),
-           "gaussians": int(np.asarray(m.gaussians.num_active())), "mapper_max_pairs": int(m.max_pairs),
-           "per_frame_median_s": per_frame, "value_and_grad_8_views_s_by_max_pairs": by_pairs,
-           "iteration_parts_ms": parts, "walk": walk}
-    print(json.dumps(out["per_frame_median_s"]), "mapper max_pairs", m.max_pairs)
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, f"profile_mapper{args.tag}.json"), "w") as f:
-        json.dump(out, f, indent=2)
+        print(f"max_pairs 2^{lg}: value_and_grad on {len(views)} views {total:.3f} s", flush=True)
+    return by_pairs
 
 
 def walk_profile(m, intr, frames, chunk: int = 8, groups: int = 16):
@@ -137,14 +151,14 @@ def walk_profile(m, intr, frames, chunk: int = 8, groups: int = 16):
     Per tile the composite walks its depth-sorted list in chunks until every pixel of the tile's
     group is saturated (T < 1e-4) or the group's longest list ends.  Reported (means over views):
     pixels saturated by the end of their list, the tile list length, chunks walked per group
-    (``_grouped_loop``'s 16 groups of tiles sorted by list length) against the chunks the
+    (``compositing.TILE_GROUPS`` groups of tiles sorted by list length) against the chunks the
     longest list alone would need, and the share of walked (pixel, Gaussian) pairs that come
     after the pixel's transmittance fell below 0.01 (contributions that change it by < 1%) or
     that a saturated pixel skips.
     """
-    from rtguide_jax.render._binning import bin_gaussians
-    from rtguide_jax.render._composite import tile_pixels
-    from rtguide_jax.render._project import ALPHA_MAX, ALPHA_MIN, T_MIN, project
+    from rtguide_jax.render.binning import bin_gaussians
+    from rtguide_jax.render.compositing import tile_pixels
+    from rtguide_jax.render.projection import ALPHA_MAX, ALPHA_MIN, T_MIN, project
 
     cfg = m.cfg
     out = {"saturated_pixels": [], "list_length_mean": [], "list_length_max": [], "chunks_walked_per_group": [],
@@ -198,8 +212,8 @@ def walk_profile(m, intr, frames, chunk: int = 8, groups: int = 16):
 def iteration_parts(m, intr, last):
     """Times (ms) of an iteration's parts on the window the mapper would use for ``last``."""
     from rtguide_jax import render
-    from rtguide_jax.render._binning import bin_gaussians
-    from rtguide_jax.render._project import project
+    from rtguide_jax.render.binning import bin_gaussians
+    from rtguide_jax.render.projection import project
 
     g, cfg = m.gaussians, m.cfg
     window = m._window(mapping.Frame(jnp.asarray(last[0]), jnp.asarray(last[1]), last[2]))

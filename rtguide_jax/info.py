@@ -12,7 +12,8 @@
 * ``jacobian_sq_norms``: diag(J^T J) exactly, J the Jacobian of the rendered colour and depth
   (4 channels per pixel) with respect to all 8 parameters of every Gaussian.  Each pixel
   depends only on its tile's Gaussians, so a replay of the blend accumulates, per Gaussian,
-  the 5x5 second moment of d a / d(2-D parameters) over its pixels, which the per-Gaussian
+  the 5x5 second moment of d a / d(2-D parameters) over its pixels
+  (``render.compositing.jacobian_moments``), which the per-Gaussian
   projection Jacobian then maps to the 8 parameters: exact, in one pass, no per-pixel VJPs.
 * ``exact_trace`` = Tr(J Var J^T) = sum(Var * diag(J^T J)) for diagonal Var (eq. 9);
   ``hutchinson_trace`` estimates it with VJPs of random output-space probes;
@@ -29,10 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rtguide_jax.render._api import _check_inputs, default_max_pairs
-from rtguide_jax.render._binning import bin_gaussians
-from rtguide_jax.render._composite import _blend_step, _chunk_alpha, _gather_chunk, _loop, composite, tile_pixels
-from rtguide_jax.render._project import ALPHA_MAX, project
+from rtguide_jax.render.binning import bin_gaussians
+from rtguide_jax.render.compositing import composite, jacobian_moments, tile_pixels
+from rtguide_jax.render.projection import project
+from rtguide_jax.render.renderer import check_inputs, default_max_pairs
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
 
 HIGH, OTHER, LOW, EXCLUDED = 2, 1, 0, -1
@@ -69,7 +70,7 @@ def update_uncertainty(state: Uncertainty, means_before, means_after, active, *,
         when it was touched: one out of every view of the round keeps its value although Adam's
         momentum still drifts it (the paper's "Gaussians that remain unchanged ... retain their
         previously computed displacement values", read as "not updated by a gradient").
-        None: moved means displaced by more than ``eps`` (the default, as before).
+        None: moved means displaced by more than ``eps`` (the default).
       per_step: with ``touched``, record the displacement per touched iteration (Adam's steps
         are about lr long whatever the gradient, so a round's displacement otherwise counts how
         often a Gaussian was drawn rather than how unsettled it is).
@@ -172,8 +173,10 @@ class Occlusion(NamedTuple):
     tolerance: float = 0.2
 
 
-def _zbuffer_parts(g, intr, pose, max_range, occ: Occlusion):
-    """(block ids (N,), centre depths (N,), on-image (N,), visible (N,), n_blocks) for one pose."""
+def zbuffer_parts(g, intr, pose, max_range, occ: Occlusion):
+    """What :func:`zbuffer` takes, for one pose: (block ids (N,), centre depths (N,), on-image (N,),
+    visible (N,), n_blocks): the ``occ.cell``-pixel block each centre projects into, and whether
+    it projects into the image at all."""
     proj = project(g, intr, pose, near=0.01)
     vis = visible(g, intr, pose, max_range=max_range)
     u, v = proj.means2d[:, 0], proj.means2d[:, 1]
@@ -185,15 +188,20 @@ def _zbuffer_parts(g, intr, pose, max_range, occ: Occlusion):
     return bi * bw + bj, proj.depths, on, vis, bw * bh
 
 
-def _zbuffer(block, depth, on, n_blocks):
+def zbuffer(block, depth, on, n_blocks):
+    """(n_blocks,) nearest centre depth per block over the Gaussians marked ``on`` (inf: none)."""
     return jnp.full((n_blocks,), jnp.inf).at[jnp.where(on, block, n_blocks)].min(depth, mode="drop")
 
 
-def _occluded_visible(block, depth, on, vis, zbuf, occ: Occlusion):
+def occluded_visible(block, depth, on, vis, zbuf, occ: Occlusion):
+    """(N,) bool: visible and, when its centre is in the image, no farther than its block's
+    z-buffer depth + ``occ.tolerance`` (:class:`Occlusion`)."""
     return vis & (~on | (depth <= zbuf[block] + occ.tolerance))
 
 
-def _count(vis, cls, u, lambda_xi, mode):
+def count_utility(vis, cls, u, lambda_xi, mode):
+    """() xi of one view from its visibility mask: |H| - lambda_xi |L| over the visible
+    Gaussians (``mode`` "count", eq. 10), or the sum of their u (``mode`` "sum")."""
     if mode == "sum":
         return jnp.sum(jnp.where(vis & (cls != EXCLUDED), u, 0.0))
     high = jnp.sum((vis & (cls == HIGH)).astype(jnp.float32))
@@ -201,16 +209,18 @@ def _count(vis, cls, u, lambda_xi, mode):
     return high - lambda_xi * low
 
 
-def _utility_one(pose: Pose, g, cls, u, intr, lambda_xi, mode, max_range, occlusion=None):
+def pose_utility(pose: Pose, g, cls, u, intr, lambda_xi, mode, max_range, occlusion=None):
+    """() xi of one pose (the kernel :func:`view_utility` vmaps): ``cls`` from :func:`classify`,
+    ``u`` the uncertainty (N,); with ``occlusion`` Gaussians behind nearer ones do not count."""
     if occlusion is None:
-        return _count(visible(g, intr, pose, max_range=max_range), cls, u, lambda_xi, mode)
-    block, depth, on, vis, nb = _zbuffer_parts(g, intr, pose, max_range, occlusion)
-    zbuf = _zbuffer(block, depth, on & (cls != EXCLUDED), nb)  # the floor hides nothing
-    return _count(_occluded_visible(block, depth, on, vis, zbuf, occlusion), cls, u, lambda_xi, mode)
+        return count_utility(visible(g, intr, pose, max_range=max_range), cls, u, lambda_xi, mode)
+    block, depth, on, vis, nb = zbuffer_parts(g, intr, pose, max_range, occlusion)
+    zbuf = zbuffer(block, depth, on & (cls != EXCLUDED), nb)  # the floor hides nothing
+    return count_utility(occluded_visible(block, depth, on, vis, zbuf, occlusion), cls, u, lambda_xi, mode)
 
 
-def _utility_inputs(g, uncertainty, poses, mode):
-    """Checks the view-utility arguments; returns u as float32 and poses batched (P, ...)."""
+def utility_inputs(g, uncertainty, poses, mode):
+    """Checks :func:`view_utility`'s arguments; returns u as float32 (N,) and poses batched (P, ...)."""
     if mode not in ("count", "sum"):
         raise ValueError(f"unknown utility mode {mode!r}; use 'count' or 'sum'")
     uncertainty = jnp.asarray(uncertainty, jnp.float32)
@@ -225,7 +235,7 @@ def _utility_inputs(g, uncertainty, poses, mode):
 def _view_utility(g, uncertainty, intr, poses, lambda_xi, mode, max_range, ground_band, occlusion):
     mask = planning_mask(g, ground_band=ground_band)
     cls = classify(uncertainty, mask)
-    fn = lambda R, t: _utility_one(Pose(R, t), g, cls, uncertainty, intr, lambda_xi, mode, max_range,  # noqa: E731
+    fn = lambda R, t: pose_utility(Pose(R, t), g, cls, uncertainty, intr, lambda_xi, mode, max_range,  # noqa: E731
                                    occlusion)
     return jax.vmap(fn)(poses.R, poses.t)
 
@@ -242,7 +252,7 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, la
       occlusion: None (v(x, g) as the paper: in front, in range, in the image) or an
         :class:`Occlusion` (also not hidden behind nearer Gaussians).
     """
-    uncertainty, poses = _utility_inputs(g, uncertainty, poses, mode)
+    uncertainty, poses = utility_inputs(g, uncertainty, poses, mode)
     return _view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range),
                          float(ground_band), occlusion)
 
@@ -259,54 +269,11 @@ def _project_one(theta, intr, pose, near):
                       intr.fx * r / d, intr.fy * r / d, jax.nn.sigmoid(logit), p[2]])
 
 
-def _moments(params, ids, n_steps, pixels, chunk, outputs, width, height):
-    """Per-Gaussian second moments over the image's pixels: M (N,5,5), b (N,5), c (N,)."""
-    n = params[2].shape[0]
-    # Partial tiles hang over the image's edge: their outside pixels are no measurement.
-    inside = ((pixels[..., 0] < width) & (pixels[..., 1] < height)).astype(jnp.float32)[:, None, :]  # (T, 1, P)
-    num_tiles, num_pix = pixels.shape[:2]
-    col, dep = outputs  # (T, P, 3), (T, P)
-    final = jnp.concatenate([col, dep[..., None]], -1)  # (T, P, 4)
-
-    def body(state):
-        step, T, done, pre, acc = state
-        cid, ok, m2, r2, alpha, color, depth = _gather_chunk(ids, step * chunk, chunk, params)
-        a, gauss, raw, zu, zv = _chunk_alpha(pixels, ok, m2, r2, alpha)
-        value = jnp.concatenate([color, depth[..., None]], -1)  # (T, C, 4)
-        ws, dydas = [], []
-        for c in range(chunk):
-            a_c = a[:, c]
-            T_before = T
-            w, use, T, done = _blend_step(a_c, T, done)
-            pre = pre + w[..., None] * value[:, c, None, :]
-            live = (use & (raw[:, c] < ALPHA_MAX))[..., None]
-            dyda = jnp.where(live, T_before[..., None] * value[:, c, None, :] - (final - pre) / (1.0 - a_c[..., None]), 0.0)
-            ws.append(w)
-            dydas.append(dyda)
-        w = jnp.stack(ws, 1) * inside  # (T, C, P)
-        dyda = jnp.stack(dydas, 1) * inside[..., None]  # (T, C, P, 4)
-        inv = 1.0 / r2  # (T, C, 2)
-        q = jnp.stack([a * zu * inv[..., 0:1], a * zv * inv[..., 1:2], a * zu * zu * inv[..., 0:1],
-                       a * zv * zv * inv[..., 1:2], gauss], -1)  # d a / d(u, v, rx, ry, alpha), (T, C, P, 5)
-        s2 = jnp.sum(dyda * dyda, -1)
-        # Written out: XLA's CPU dot is a poor kernel for these tiny batched contractions (an
-        # einsum took 1.1 ms a chunk against 0.7 ms at 48 tiles x 16 x 64 pixels).
-        sq = s2[..., None] * q
-        M = jnp.sum(sq[..., :, None] * q[..., None, :], 2)  # (T, C, 5, 5)
-        b = jnp.sum((dyda[..., 3] * w)[..., None] * q, 2)  # (T, C, 5)
-        cw = jnp.sum(w * w, -1)
-        target = jnp.where(ok, cid, n).reshape(-1)
-        acc = tuple(x.at[target].add(y.reshape((-1,) + y.shape[2:]), mode="drop") for x, y in zip(acc, (M, b, cw)))
-        return step + 1, T, done, pre, acc
-
-    init = (jnp.int32(0), jnp.ones((num_tiles, num_pix)), jnp.zeros((num_tiles, num_pix), bool),
-            jnp.zeros((num_tiles, num_pix, 4)), (jnp.zeros((n, 5, 5)), jnp.zeros((n, 5)), jnp.zeros((n,))))
-    *_, acc = _loop(n_steps, 2, body, init)
-    return acc
-
-
 @functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near"))
-def _sq_norms(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
+def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
+    """The jitted kernel of :func:`jacobian_sq_norms` for a fixed candidate-pair buffer
+    ``max_pairs``: returns (diag(J^T J) as a Gaussians-shaped pytree, () candidate pairs left
+    unexamined, 0 when the buffer sufficed).  Runs under ``vmap`` / ``shard_map`` (``parallel``)."""
     proj = project(g, intr, pose, near=near)
     tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity,
                           max_pairs=max_pairs)
@@ -314,7 +281,7 @@ def _sq_norms(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near
     pixels = tile_pixels(intr.width, intr.height, tile_size)
     params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
     col, dep, _ = composite(*params, tiles.ids, n_steps, chunk, pixels)
-    M, b, c = _moments(params, tiles.ids, n_steps, pixels, chunk, (col, dep), intr.width, intr.height)
+    M, b, c = jacobian_moments(params, tiles.ids, n_steps, pixels, chunk, (col, dep), intr.width, intr.height)
     valid = g.valid_mask()
     theta = jnp.concatenate([jnp.where(valid[:, None], g.means, 0.0), jnp.where(valid, g.log_radii, 0.0)[:, None],
                              jnp.where(valid, g.logit_opacities, 0.0)[:, None]], -1)  # (N, 5): colour enters linearly
@@ -337,28 +304,30 @@ def jacobian_sq_norms(g: Gaussians, intr: Intrinsics, pose: Pose, *, tile_size: 
     Returns a Gaussians-shaped pytree (``active`` is zero).  Exact, up to float32 rounding, wherever
     no tile list overflows (as the renderer).
     """
-    _check_inputs(g, intr, pose)
+    check_inputs(g, intr, pose)
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
     ntiles = (-(-intr.width // tile_size)) * (-(-intr.height // tile_size))
     budget = int(max_pairs) if max_pairs is not None else default_max_pairs(g.capacity, ntiles, tile_capacity)
     while True:
-        out, missing = _sq_norms(g, intr, pose, tile_size=int(tile_size), tile_capacity=tile_capacity,
+        out, missing = jacobian_sq_norms_kernel(g, intr, pose, tile_size=int(tile_size), tile_capacity=tile_capacity,
                                  max_pairs=budget, chunk=int(chunk), near=float(near))
         if max_pairs is not None or isinstance(missing, jax.core.Tracer) or int(missing) == 0:
             return out
         budget = 1 << (budget + int(missing) - 1).bit_length()
 
 
-_FIELDS = ("means", "colors", "log_radii", "logit_opacities")
+# The Gaussians fields that hold parameters (per-parameter pytrees: variances, diag(J^T J)).
+PARAMETER_FIELDS = ("means", "colors", "log_radii", "logit_opacities")
 
 
-def _tree_dot(a: Gaussians, b: Gaussians):
-    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in _FIELDS)
+def tree_dot(a: Gaussians, b: Gaussians):
+    """() sum over Gaussians and parameters of a * b, for Gaussians-shaped per-parameter pytrees."""
+    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in PARAMETER_FIELDS)
 
 
 def exact_trace(g: Gaussians, var: Gaussians, intr: Intrinsics, pose: Pose, **kwargs) -> jax.Array:
     """Tr(J Var J^T) at ``pose`` (paper eq. 9), Var diagonal, given as a Gaussians-shaped pytree."""
-    return _tree_dot(var, jacobian_sq_norms(g, intr, pose, **kwargs))
+    return tree_dot(var, jacobian_sq_norms(g, intr, pose, **kwargs))
 
 
 def variance_from_uncertainty(g: Gaussians, u) -> Gaussians:
@@ -371,13 +340,15 @@ def variance_from_uncertainty(g: Gaussians, u) -> Gaussians:
 
 def fisher_score(g: Gaussians, h_train: Gaussians, intr: Intrinsics, pose: Pose, *, lam: float = 1e-6, **kwargs):
     """FisherRF's acquisition: sum(diag(J^T J) at the candidate / (H_train + lambda))."""
-    return _fisher_sum(g, jacobian_sq_norms(g, intr, pose, **kwargs), h_train, lam)
+    return fisher_sum(g, jacobian_sq_norms(g, intr, pose, **kwargs), h_train, lam)
 
 
-def _fisher_sum(g: Gaussians, h: Gaussians, h_train: Gaussians, lam):
+def fisher_sum(g: Gaussians, h: Gaussians, h_train: Gaussians, lam):
+    """() FisherRF's score from a candidate's diag(J^T J) ``h``: sum over the map's valid slots of
+    h / (h_train + lam)."""
     mask = g.valid_mask()
     total = 0.0
-    for f in _FIELDS:
+    for f in PARAMETER_FIELDS:
         ratio = getattr(h, f) / (getattr(h_train, f) + lam)
         m = mask.reshape((-1,) + (1,) * (ratio.ndim - 1))
         total = total + jnp.sum(jnp.where(m, ratio, 0.0))
@@ -432,7 +403,7 @@ def hutchinson_trace(key, g: Gaussians, var: Gaussians, intr: Intrinsics, pose: 
 
     def one(z):
         (jt,) = vjp(z)
-        return _tree_dot(jax.tree_util.tree_map(lambda a, b: a * b * b, var, jt), jax.tree_util.tree_map(jnp.ones_like, var))
+        return tree_dot(jax.tree_util.tree_map(lambda a, b: a * b * b, var, jt), jax.tree_util.tree_map(jnp.ones_like, var))
 
     vals = jax.lax.map(one, zs)
     return jnp.mean(vals), jnp.std(vals) / np.sqrt(samples)
@@ -442,4 +413,6 @@ __all__ = [
     "Uncertainty", "Occlusion", "init_uncertainty", "update_uncertainty", "planning_mask", "classify", "visible",
     "view_utility", "jacobian_sq_norms", "exact_trace", "variance_from_uncertainty", "fisher_score",
     "add_views", "conform", "hutchinson_trace", "HIGH", "OTHER", "LOW", "EXCLUDED",
+    "PARAMETER_FIELDS", "tree_dot", "fisher_sum", "jacobian_sq_norms_kernel", "utility_inputs", "pose_utility",
+    "count_utility", "zbuffer_parts", "zbuffer", "occluded_visible",
 ]

@@ -29,87 +29,69 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rtguide_jax import render as _render
+from rtguide_jax import render as rendering
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
 
 
 @dataclasses.dataclass(frozen=True)
 class MapperConfig:
-    iterations: int = 10  # per frame: 10 for real time, 50 for view-selection experiments
-    # SplaTAM's TUM learning rates (means, colours, log radii, opacity logits).  Tuning on the
-    # room2 survey (10 iterations; experiments/results/map_survey_lr*_room2.json), PSNR / coverage
-    # at 5 cm: defaults 24.60 / 0.948; lr_means 1.5e-4 25.09 / 0.933; 2e-4 25.44 / 0.919 (with
-    # min_spacing 3.5 cm 25.46 / 0.925); lr_colors 5e-3 24.29 / 0.949.  Faster means sharpen the
-    # images but let the geometry drift (accuracy 1.8 -> 2.2-2.5 cm), so the defaults stay.
+    """Every setting of the mapper and its default (frozen: hashed as a static jit argument)."""
+
+    iterations: int = 10  # optimiser steps per frame: 10 for real time, 50 for view-selection experiments
+    # Adam learning rates of means, colours, log radii and opacity logits: SplaTAM's TUM values.
+    # Faster means sharpen the images but let the geometry drift (room surveys).
     lr_means: float = 1e-4
     lr_colors: float = 2.5e-3
     lr_log_radii: float = 1e-3
     lr_opacities: float = 0.05
-    color_weight: float = 0.4  # lambda_1
-    ssim_weight: float = 0.1  # lambda_2
-    silhouette_threshold: float = 0.5
-    depth_error_factor: float = 50.0
-    new_opacity: float = 0.5
-    prune_opacity: float = 0.005
+    color_weight: float = 0.4  # lambda_1 of the loss (eq. 4): weight of the colour L1
+    ssim_weight: float = 0.1  # lambda_2 of the loss (eq. 4): weight of 1 - SSIM
+    silhouette_threshold: float = 0.5  # densify where the rendered silhouette is below this
+    depth_error_factor: float = 50.0  # ... or where the depth lies behind by this x the median depth error
+    new_opacity: float = 0.5  # opacity of a new Gaussian
+    prune_opacity: float = 0.005  # Gaussians below this opacity are pruned
     max_radius: float = 0.5  # metres; larger Gaussians are pruned
-    keyframe_window: int = 8
+    keyframe_window: int = 8  # views per round: the frame and the keyframes that overlap it most
     densify_stride: int = 1  # 1: a Gaussian per pixel (SplaTAM); 2: every other pixel, twice the radius
-    # Spacing rule (ours; SplaTAM densifies only where the silhouette or the depth says the map
-    # is missing).  A surface first seen from afar is seeded with centres ~stride x depth / f
-    # apart (10 cm at 4 m for stride 2) and keeps that spacing when later seen from close by,
-    # since its silhouette is already full: coverage at 5 cm stayed at 0.52-0.59 on the room
-    # surveys with 86-92% of the missed samples within two radii of a Gaussian.  With the rule
-    # a new Gaussian also goes at every seeding pixel whose back-projected point has no active
-    # centre within max(min_spacing, spacing_factor x stride x depth / f): where this view
-    # resolves the surface finer than the map holds it.  min_spacing = 0 turns it off.
-    # 4 cm / 0.5 from a sweep on the room0 survey (coverage at 5 cm, Gaussians): off 0.53 / 39k;
-    # 3 cm / 1.5 0.78 / 68k; 5 cm / 1.0 0.84 / 51k; 5 cm / 0.75 0.89 / 52k; 4.5 cm / 0.5 0.94 / 58k;
-    # 4 cm / 0.5 0.95 / 64k (experiments/results/map_survey_sp_*.json).
+    # Spacing rule (ours; SplaTAM densifies only where the silhouette or the depth says the map is
+    # missing): a surface first seen from afar keeps its coarse spacing when seen from close by,
+    # since its silhouette is already full.  So a new Gaussian also goes at every seeding pixel
+    # whose back-projected point has no active centre within
+    # max(min_spacing, spacing_factor x stride x depth / f).  min_spacing in metres; 0 turns the
+    # rule off.  Chosen by a sweep of coverage at 5 cm against map size on the room surveys.
     min_spacing: float = 0.04
     spacing_factor: float = 0.5
-    keyframe_every: int = 1
-    tile_capacity: int = 1024
-    # Gaussians composited per loop step in the iterations' renders.  8, not the renderer's 16:
-    # the gradient on the room0 survey's views is 17% faster (727 vs 873 ms over 8 views; 4: 983,
-    # 32: 1365; experiments/results/composite_ab_chunks2.json): less work past saturated pixels.
+    keyframe_every: int = 1  # every keyframe_every-th frame is kept as a keyframe
+    tile_capacity: int = 1024  # Gaussians kept per tile in the iterations' renders (the nearest)
+    # Gaussians composited per loop step in the iterations' renders; 8, not the renderer's 16: less
+    # work past saturated pixels (a 17% faster gradient on survey views).
     chunk: int = 8
-    tile_size: int = 8  # tile edge of the iterations' renders (the renderer's default)
-    # Early end of the iterations' renders (render's t_stop): a pixel stops once its
-    # transmittance is below this, leaving out contributions that weigh less than t_stop in
-    # total.  0: 3DGS's rule alone.  The renders that densify and evaluate keep 3DGS's rule.
-    # Off: on apartment0 survey views the gradient took 520 ms (8 views) with 0, 519 / 510 / 496
-    # with 1e-3 / 1e-2 / 3e-2 (experiments/results/composite_ab_tstop.json).  A group of tiles
-    # walks until all its pixels stop, and in nearly every group some pixel still sees T > 0.03
-    # at the end of its list (1-3 Gaussians of a few cm per surface layer leave T ~ 0.01-0.1).
+    tile_size: int = 8  # tile edge in pixels of the iterations' renders (the renderer's default)
+    # Early end of the iterations' renders (render's t_stop): a pixel stops once its transmittance
+    # is below this.  0: 3DGS's rule alone, which the renders that densify and evaluate always
+    # keep.  Off: it saves little, since in nearly every group of tiles some pixel still sees
+    # T > 0.03 at the end of its list.
     t_stop: float = 0.0
-    # Each iteration renders only the Gaussians whose footprint (+ cull_margin pixels, a margin
-    # for what moves during the round) touches the view, gathered into a power-of-two buffer:
-    # the same image and gradients (the others contribute nothing), less sorting and projecting,
-    # but one more compiled train step per buffer size.  Off: in closed loop on apartment0 (300 s,
-    # session 9, closed_loop_cull_s9.md) mapping took 1.75 s per frame with it against 1.63 s
-    # without (session 8): the gather / scatter and the extra compiles eat what the smaller
-    # projection and depth sort save (the pair sort, sized by max_pairs, stays as large).
+    # True: each iteration renders only the Gaussians whose footprint, grown by cull_margin pixels
+    # (what moves during the round), touches the view, gathered into a power-of-two buffer: the same
+    # image and gradients, one more compiled train step per buffer size.  Off: the gather, scatter
+    # and extra compiles cost what the smaller projection and depth sort save (closed loop).
     cull: bool = False
     cull_margin: float = 8.0
-    # SplaTAM re-initialises Adam before every frame's mapping; False keeps the moments across
-    # frames (new slots start from zero moments either way).
+    # True: Adam's moments are re-initialised before every frame's mapping (SplaTAM); False keeps
+    # them across frames (new slots start from zero moments either way).
     reset_optimizer: bool = False
     # The iterations' candidate-pair buffer covers every window view: before each round it grows
     # (in powers of two, never shrinking: few compiled train steps) to pair_headroom x the most
     # crowded window view's candidate count, the headroom for what grows during the round.
     pair_headroom: float = 1.25
     # True: each window view gets its own buffer (the next power of two above pair_headroom x its
-    # count; more compiled train steps, smaller sorts for the sparse views).  Measured within the
-    # noise of the shared buffer: 1.83 vs 1.93 s/frame on apartment0 survey frames 40-60 back to
-    # back (profile_mapper_per_view / _window.json), so it stays off.  In closed loop on apartment0
-    # (300 s, session 8, closed_loop_pv_s8.md) it was slower, 2.00 against 1.63 s per frame (more
-    # compiled sizes), and the largest window buffer stayed at 2^18 pairs all run long: the shared
-    # buffer's growth is not what makes the apartment's frames dearer than the rooms' (1.1 s).
+    # count): smaller sorts for sparse views, more compiled train steps.  Off: no faster on survey
+    # frames, slower in closed loop (more compiled sizes).
     per_view_pairs: bool = False
-    # Local devices the renders composite their tiles over (render's ``devices``; on a CPU split
-    # by parallel.split_cpu).  1: one device.  2 on this project's 2-core CPU: a train step 1.11x
-    # faster on room0's 64k-Gaussian survey map (experiments/results/devices_ab_s14_room0.json),
-    # a forward render 0.80x, so it stays off.
+    # Local devices the renders composite their tiles over (render's ``devices``; on a CPU split by
+    # parallel.split_cpu).  1: one device; 2 on a 2-core CPU makes a train step 1.11x faster but a
+    # forward render 0.80x as fast.
     devices: int = 1
 
 
@@ -174,8 +156,8 @@ def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig
 
 
 def _loss_and_render(g, intr, frame, cfg, max_pairs):
-    out = _render.render(g, intr, frame.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
-                         max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop, devices=cfg.devices)
+    out = rendering.render(g, intr, frame.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
+                           max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop, devices=cfg.devices)
     valid = frame.depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
@@ -356,7 +338,7 @@ class OnlineMapper:
             return tree
         from jax.sharding import NamedSharding, PartitionSpec
 
-        from rtguide_jax.render._api import tile_mesh
+        from rtguide_jax.render.renderer import tile_mesh
 
         return jax.device_put(tree, NamedSharding(tile_mesh(self.cfg.devices), PartitionSpec()))
 
@@ -506,7 +488,7 @@ def _take(g: Gaussians, idx) -> Gaussians:
 def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0):
     """(N,) bool: active Gaussians whose footprint, grown by ``margin`` pixels, touches the image
     in front of the camera (a superset of every slot the renderer draws at ``pose``)."""
-    from rtguide_jax.render._project import project
+    from rtguide_jax.render.projection import project
 
     proj = project(g, intr, pose, near=0.005)
     u, v = proj.means2d[:, 0], proj.means2d[:, 1]
@@ -534,15 +516,15 @@ def _kernels(intr: Intrinsics, cfg: MapperConfig):
     step = jax.jit(functools.partial(_train_step, intr=intr, cfg=cfg, optimizer=optimizer), static_argnames="max_pairs")
     count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr, tile_size=cfg.tile_size), in_axes=(None, 0, 0)))
     render = jax.jit(
-        lambda g, pose, max_pairs: _render.render(g, intr, pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
-                                                  max_pairs=max_pairs, devices=cfg.devices),
+        lambda g, pose, max_pairs: rendering.render(g, intr, pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
+                                                    max_pairs=max_pairs, devices=cfg.devices),
         static_argnames="max_pairs")
     return optimizer, step, count, render
 
 
 def _candidates(g, R, t, *, intr, tile_size: int = 8):
-    from rtguide_jax.render._binning import candidate_pairs
-    from rtguide_jax.render._project import project
+    from rtguide_jax.render.binning import candidate_pairs
+    from rtguide_jax.render.projection import project
 
     return candidate_pairs(project(g, intr, Pose(R, t)), intr.width, intr.height, tile_size)
 

@@ -37,7 +37,7 @@ from jax.sharding import PartitionSpec as P
 
 from rtguide_jax import info
 from rtguide_jax.plan import collision
-from rtguide_jax.render._api import _check_inputs, default_max_pairs
+from rtguide_jax.render.renderer import check_inputs, default_max_pairs
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
 
 CAND, GAUSS = "cand", "gauss"
@@ -111,7 +111,7 @@ def _pad_gaussians(g: Gaussians, multiple: int) -> Gaussians:
 @functools.partial(jax.jit, static_argnames=("mesh", "chunk"))
 def _sharded_dense(points, centres, reach_sq, valid, *, mesh, chunk):
     def local(pts, c, r, v):
-        counts = collision._dense_counts(pts, c, r, v, min(chunk, c.shape[0]))
+        counts = collision.dense_counts(pts, c, r, v, min(chunk, c.shape[0]))
         return jax.lax.psum(counts, GAUSS)
 
     return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(CAND), P(GAUSS), P(GAUSS), P(GAUSS)),
@@ -125,7 +125,7 @@ def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 
     chex.assert_rank(points, 2)
     chex.assert_axis_dimension(points, 1, 3)
     m = points.shape[0]
-    centres, reach_sq, valid = collision._obstacles(g, robot_radius, radius_scale, ground_band)
+    centres, reach_sq, valid = collision.obstacles(g, robot_radius, radius_scale, ground_band)
     ng = _size(mesh, GAUSS)
     centres, reach_sq, valid = _pad(centres, ng), _pad(reach_sq, ng), _pad(valid, ng, False)
     counts = _sharded_dense(_pad(points, _size(mesh, CAND)), centres, reach_sq, valid, mesh=mesh,
@@ -145,7 +145,7 @@ def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, 
 def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, span,
                    column=0.0):
     def local(pts, *rest):
-        counts, total = collision._query(pts, *rest, span=span, column=column)
+        counts, total = collision.query(pts, *rest, span=span, column=column)
         return counts, jax.lax.pmax(total, ALL)
 
     rep = P()
@@ -181,12 +181,13 @@ def _sharded_utility(g, uncertainty, intr, R, t, lambda_xi, *, mode, max_range, 
 
     def one(pose, g_l, cls_l, u_l):
         if occlusion is None:
-            return info._utility_one(pose, g_l, cls_l, u_l, intr, lambda_xi, mode, max_range)
+            return info.pose_utility(pose, g_l, cls_l, u_l, intr, lambda_xi, mode, max_range)
         # The z-buffer needs every Gaussian: each device's nearest depths, then the minimum
         # over the Gaussian axis.
-        block, depth, on, vis, nb = info._zbuffer_parts(g_l, intr, pose, max_range, occlusion)
-        zbuf = jax.lax.pmin(info._zbuffer(block, depth, on & (cls_l != info.EXCLUDED), nb), GAUSS)
-        return info._count(info._occluded_visible(block, depth, on, vis, zbuf, occlusion), cls_l, u_l, lambda_xi, mode)
+        block, depth, on, vis, nb = info.zbuffer_parts(g_l, intr, pose, max_range, occlusion)
+        zbuf = jax.lax.pmin(info.zbuffer(block, depth, on & (cls_l != info.EXCLUDED), nb), GAUSS)
+        vis = info.occluded_visible(block, depth, on, vis, zbuf, occlusion)
+        return info.count_utility(vis, cls_l, u_l, lambda_xi, mode)
 
     def local(g_l, cls_l, u_l, R_l, t_l):
         fn = lambda R1, t1: one(Pose(R1, t1), g_l, cls_l, u_l)  # noqa: E731
@@ -200,7 +201,7 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, me
                  mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1,
                  occlusion: info.Occlusion | None = None) -> jax.Array:
     """(P,) xi of P candidate poses: :func:`rtguide_jax.info.view_utility` spread over ``mesh``."""
-    uncertainty, poses = info._utility_inputs(g, uncertainty, poses, mode)
+    uncertainty, poses = info.utility_inputs(g, uncertainty, poses, mode)
     p = poses.R.shape[0]
     ng, nc = _size(mesh, GAUSS), _size(mesh, CAND)
     gp = _pad_gaussians(g, ng)
@@ -213,13 +214,9 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, me
 
 # ------------------------------------------------------------------ information metrics
 
-def _tree_dot_local(a: Gaussians, b: Gaussians):
-    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in info._FIELDS)
-
-
 @functools.partial(jax.jit, static_argnames=("mesh",))
 def _sharded_tree_dot(a, b, *, mesh):
-    local = lambda x, y: jax.lax.psum(_tree_dot_local(x, y), ALL)  # noqa: E731
+    local = lambda x, y: jax.lax.psum(info.tree_dot(x, y), ALL)  # noqa: E731
     return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(ALL), P(ALL)), out_specs=P())(a, b)
 
 
@@ -240,11 +237,12 @@ _SCORE_BUDGET: dict = {}
 def _sharded_scores(g, weights, intr, R, t, lam, *, metric, tile_size, tile_capacity, max_pairs, chunk, near, mesh):
     def local(g_l, w_l, R_l, t_l):
         def one(pose):
-            h, missing = info._sq_norms(g_l, intr, Pose(*pose), tile_size=tile_size, tile_capacity=tile_capacity,
-                                        max_pairs=max_pairs, chunk=chunk, near=near)
+            h, missing = info.jacobian_sq_norms_kernel(g_l, intr, Pose(*pose), tile_size=tile_size,
+                                                       tile_capacity=tile_capacity, max_pairs=max_pairs,
+                                                       chunk=chunk, near=near)
             if metric == "trace":
-                return _tree_dot_local(w_l, h), missing
-            return info._fisher_sum(g_l, h, w_l, lam), missing
+                return info.tree_dot(w_l, h), missing
+            return info.fisher_sum(g_l, h, w_l, lam), missing
 
         scores, missing = jax.lax.map(one, (R_l, t_l))
         return scores, jax.lax.pmax(jnp.max(missing), ALL)
@@ -265,7 +263,7 @@ def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses
         raise ValueError(f"unknown metric {metric!r}; use 'trace' or 'fisher'")
     if poses.R.ndim == 2:
         poses = Pose(poses.R[None], poses.t[None])
-    _check_inputs(g, intr, Pose(poses.R[0], poses.t[0]))
+    check_inputs(g, intr, Pose(poses.R[0], poses.t[0]))
     p = poses.R.shape[0]
     n = _size(mesh, ALL)
     R, t = _pad_poses(poses, n)

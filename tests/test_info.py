@@ -9,7 +9,7 @@ import pytest
 
 import rtguide_jax as rg
 from rtguide_jax import info
-from reference import depth_order, render_dense_jax
+from rtguide_jax.render.reference import depth_order, render_dense_jax
 
 FIELDS = ("means", "colors", "log_radii", "logit_opacities")
 

@@ -155,8 +155,8 @@ def test_a_query_of_many_chunks_equals_brute_force(heights, column):
     g = rg.Gaussians.create(means, rng.uniform(0.005, 0.03, n), np.zeros((n, 3)), np.full(n, 0.5))
     idx = collision.CollisionIndex.build(g, 0.2, heights=heights, column=column)
     pts = rng.uniform([0, 0, 0.3], [1.5, 1.5, 0.3], (301, 3)).astype(np.float32)
-    counts, total = collision._query(jnp.asarray(pts), idx.origin, idx.cell, idx.dims, idx.order, idx.cell_start,
-                                     idx.centres, idx.reach_sq, idx.big, idx.valid, span=idx.span, column=idx.column)
+    counts, total = collision.query(jnp.asarray(pts), idx.origin, idx.cell, idx.dims, idx.order, idx.cell_start,
+                                    idx.centres, idx.reach_sq, idx.big, idx.valid, span=idx.span, column=idx.column)
     assert int(total) > 3 * collision.QUERY_CHUNK and int(total) % collision.QUERY_CHUNK
     expected = brute_column_counts(pts, g, 0.2, 3.0, 0.1, column) if column else brute_counts(pts, g, 0.2, 3.0, 0.1)
     np.testing.assert_array_equal(np.asarray(counts), expected)
@@ -175,21 +175,21 @@ def test_queries_of_any_batch_size_share_one_compiled_shape():
     g = map_of(3, 400, 4.0)
     idx = collision.CollisionIndex.build(g, 0.2, heights=(0.3,), column=0.7)
     rng = np.random.default_rng(5)
-    before = collision._query._cache_size()
+    before = collision.query._cache_size()
     for m in (1, 64, 511, 1920, collision.QUERY_MIN_POINTS):
         pts = rng.uniform([-0.5, -0.5, 0.3], [4.5, 4.5, 0.3], (m, 3)).astype(np.float32)
         np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), brute_column_counts(pts, g, 0.2, 3.0, 0.1, 0.7))
-    assert collision._query._cache_size() - before <= 1
+    assert collision.query._cache_size() - before <= 1
     small = map_of(4, 150, 2.0)  # the same capacity, fewer Gaussians in a smaller box
     other = collision.CollisionIndex.build(small, 0.2, heights=(0.3,), column=0.7)
     assert g.capacity == small.capacity
     assert [a.shape for a in (idx.order, idx.cell_start, idx.big)] == [a.shape for a in (other.order, other.cell_start, other.big)]
     pts = rng.uniform([-0.5, -0.5, 0.3], [2.5, 2.5, 0.3], (700, 3)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(other.hit_counts(pts)), brute_column_counts(pts, small, 0.2, 3.0, 0.1, 0.7))
-    assert collision._query._cache_size() - before <= 1
+    assert collision.query._cache_size() - before <= 1
     wide = rng.uniform([0, 0, 0.3], [1, 1, 0.3], (collision.QUERY_MIN_POINTS + 1, 3)).astype(np.float32)
     assert idx.hit_counts(wide).shape == (len(wide),)
-    assert collision._query._cache_size() - before <= 2
+    assert collision.query._cache_size() - before <= 2
 
 
 def test_slab_index_refuses_points_off_its_heights():

@@ -1,7 +1,6 @@
 """The tiled renderer against the dense NumPy reference, finite differences and laws."""
 
 import dataclasses
-import functools
 
 import chex
 import jax
@@ -12,7 +11,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import rtguide_jax as rg
-from reference import render_dense
+from rtguide_jax.render import compositing
+from rtguide_jax.render.binning import bin_gaussians, candidate_pairs
+from rtguide_jax.render.projection import project
+from rtguide_jax.render.reference import render_dense
 
 SHAPES = [(32, 24, 8), (40, 30, 16), (33, 17, 8)]  # width, height, tile (partial tiles included)
 
@@ -323,10 +325,6 @@ def test_render_batch_matches_single():
 def test_grouped_walk_equals_lockstep(monkeypatch):
     """Tiles walked in groups of similar list length give what walking them all in lockstep
     (one group) gives: colour, depth, silhouette and every gradient, with one crowded corner."""
-    from rtguide_jax.render import _composite
-    from rtguide_jax.render._binning import bin_gaussians
-    from rtguide_jax.render._project import project
-
     rng = np.random.default_rng(0)
     crowd = rng.uniform([-1.6, -1.2, 2.0], [-1.0, -0.7, 4.0], (300, 3))
     rest = rng.uniform([-2.0, -1.5, 1.0], [2.0, 1.5, 5.0], (40, 3))
@@ -339,20 +337,20 @@ def test_grouped_walk_equals_lockstep(monkeypatch):
     counts = np.asarray(tiles.counts)
     assert counts.max() > 8 * max(np.median(counts), 1) and counts.max() <= 512
     n_steps = jnp.int32(-(-counts.max() // 16))
-    pixels = _composite.tile_pixels(intr.width, intr.height, 8)
+    pixels = compositing.tile_pixels(intr.width, intr.height, 8)
     params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
     cot = tuple(jnp.asarray(rng.normal(size=s), jnp.float32) for s in
                 ((pixels.shape[0], pixels.shape[1], 3), pixels.shape[:2], pixels.shape[:2]))
 
-    def run():  # a fresh jit: traced anew, with whatever _grouped_loop is at the time
+    def run():  # a fresh jit: traced anew, with whatever TILE_GROUPS is at the time
         def both(params, cot):
-            out, vjp = jax.vjp(lambda *p: _composite.composite(*p, tiles.ids, n_steps, 16, pixels), *params)
+            out, vjp = jax.vjp(lambda *p: compositing.composite(*p, tiles.ids, n_steps, 16, pixels), *params)
             return out, vjp(cot)
 
         return jax.jit(both)(params, cot)
 
     grouped = run()
-    monkeypatch.setattr(_composite, "_grouped_loop", functools.partial(_composite._grouped_loop, groups=1))
+    monkeypatch.setattr(compositing, "TILE_GROUPS", 1)
     lockstep = run()
     # Equal to float rounding: XLA may vectorise a chunk's sums differently for another group size.
     for a, b in zip(jax.tree_util.tree_leaves(grouped[0]), jax.tree_util.tree_leaves(lockstep[0])):
@@ -366,8 +364,6 @@ def test_grouped_walk_equals_lockstep(monkeypatch):
 def test_candidate_count_is_the_buffer_that_examines_everything(seed):
     """candidate_pairs = sum over Gaussians of their footprint's tile boxes (a NumPy loop), and a
     buffer of exactly that size leaves nothing unexamined while one fewer leaves one."""
-    from rtguide_jax.render._binning import candidate_pairs
-
     g = random_scene(seed, 60)
     intr = rg.Intrinsics.from_fov(40, 30, 90.0)
     proj = rg.render.project(g, intr, IDENTITY)

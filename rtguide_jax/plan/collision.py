@@ -21,7 +21,7 @@ axis from p_z up to p_z + column, and a Gaussian hits it when its centre lies wi
 of that segment (horizontal distance and the height outside [p_z, p_z + column]).  One query per
 point covers the robot's whole height band, where checking several heights takes one query per
 height (and leaves the gaps between the balls unchecked).  GS-Planner checks a ball; a column is
-our addition for ground robots whose body spans table-top heights (issue 6's one contact).
+our addition for ground robots whose body spans table-top heights.
 """
 
 from __future__ import annotations
@@ -37,8 +37,9 @@ import numpy as np
 from rtguide_jax.types import Gaussians, capacity_bucket
 
 
-def _obstacles(g: Gaussians, robot_radius, radius_scale, ground_band):
-    """Per Gaussian: centre (N, 3), squared influence radius (N,), obstacle mask (N,)."""
+def obstacles(g: Gaussians, robot_radius, radius_scale, ground_band):
+    """Per Gaussian: centre (N, 3), squared influence radius (N,), obstacle mask (N,): the arrays
+    the kernels (:func:`dense_counts`, :func:`query`) test points against."""
     valid = g.valid_mask() & (g.means[:, 2] > ground_band)
     reach = robot_radius + radius_scale * jnp.exp(jnp.where(valid, g.log_radii, -30.0))
     return jnp.where(valid[:, None], g.means, 0.0), reach**2, valid
@@ -62,7 +63,9 @@ def collides(point, centres, reach_sq, valid, column: float = 0.0):
 
 
 @functools.partial(jax.jit, static_argnames=("chunk", "column"))
-def _dense_counts(points, centres, reach_sq, valid, chunk, column=0.0):
+def dense_counts(points, centres, reach_sq, valid, chunk, column=0.0):
+    """(M,) int32 hits per point against every obstacle (arrays of :func:`obstacles`), the
+    obstacles scanned ``chunk`` at a time so memory stays bounded (the dense kernel)."""
     n = centres.shape[0]
     pad = (-n) % chunk
     centres = jnp.pad(centres, ((0, pad), (0, 0)))
@@ -91,9 +94,9 @@ def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 2)
     chex.assert_axis_dimension(points, 1, 3)
-    centres, reach_sq, valid = _obstacles(g, robot_radius, radius_scale, ground_band)
+    centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band)
     chunk = int(min(chunk, max(g.capacity, 1)))
-    return _dense_counts(points, centres, reach_sq, valid, chunk, _column(column))
+    return dense_counts(points, centres, reach_sq, valid, chunk, _column(column))
 
 
 def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
@@ -142,7 +145,7 @@ class CollisionIndex:
         column = _column(column)
         if column and heights is None:
             raise ValueError("a column check needs a slab index: build it with the check heights")
-        centres, reach_sq, valid = _obstacles(g, robot_radius, radius_scale, ground_band)
+        centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band)
         if heights is not None:
             return cls._build_slab(g, centres, reach_sq, valid, tuple(float(h) for h in heights), float(slab_cell),
                                    int(tolerance), column)
@@ -220,8 +223,8 @@ class CollisionIndex:
         (point, Gaussian) pairs are tested in fixed chunks, as many as they fill (one compiled
         shape for every map and query, traced or not)."""
         points, m = self.padded(points)
-        counts, _ = _query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
-                           self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
+        counts, _ = query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
+                          self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
         return counts[:m]
 
     def padded(self, points, multiple: int = 1):
@@ -283,7 +286,7 @@ def _build(centres, in_grid, origin, cell, dims):
 
 @functools.partial(jax.jit, static_argnames=("bucket",))
 def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
-    from rtguide_jax.render._sort import stable_argsort
+    from rtguide_jax.render.sort import stable_argsort
 
     n_cells = dims[0] * dims[1] * dims[2]
     ids, _ = _cell_ids(centres, origin, cell, dims)
@@ -299,7 +302,7 @@ def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
 QUERY_CHUNK = 1 << 13
 # Index queries run on a power of two of points, at least this many (padding costs little: the
 # padded points have no candidates): the explorer's point batches (1, 64, 512, 1920, ...) share
-# one compiled shape.  Its 100-s quick start compiled the query 4-5x per index shape before.
+# one compiled shape.
 QUERY_MIN_POINTS = 1 << 11
 # Floors of a slab index's shapes (see CollisionIndex._build_slab).
 SLAB_MIN_CELLS = 1 << 15
@@ -307,13 +310,13 @@ SLAB_ENTRIES_PER_SLOT = 64
 SLAB_MIN_BIG = 256
 
 
-
 @functools.partial(jax.jit, static_argnames=("span", "column", "chunk"))
-def _query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, span=1, column=0.0,
-           chunk=QUERY_CHUNK):
+def query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, span=1, column=0.0,
+          chunk=QUERY_CHUNK):
     """Hits per point from the cells around it (27 for span 1, its own for span 0) plus the big
     list; returns (counts, candidate pairs tested).  ``column`` > 0 (span 0): distances to each
-    point's vertical segment."""
+    point's vertical segment.  The arrays are a :class:`CollisionIndex`'s fields, passed one by
+    one so that the sharded query (``parallel.index_hit_counts``) can replicate them."""
     n = centres.shape[0]
     m = points.shape[0]
     near = tuple(range(-span, span + 1))

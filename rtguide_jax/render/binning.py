@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rtguide_jax.render._project import Projected
-from rtguide_jax.render._sort import sort_unique, stable_argsort
+from rtguide_jax.render.projection import Projected
+from rtguide_jax.render.sort import sort_unique, stable_argsort
 
 
 class TileLists(NamedTuple):
@@ -94,7 +94,7 @@ def bin_gaussians(
     host_sort: bool = True,
 ) -> TileLists:
     """The tile lists of ``proj``; ``host_sort`` False keeps the sorts in XLA on a CPU too
-    (``_sort.stable_argsort``)."""
+    (``sort.stable_argsort``)."""
     n = proj.depths.shape[0]
     ntx, nty = tile_grid(width, height, tile_size)
     num_tiles = ntx * nty
@@ -141,7 +141,7 @@ def bin_gaussians(
 
     # Stable sort by tile: slots are already in depth order.  One packed int32 key
     # (tile * max_pairs + slot, all distinct) when it fits: a single-operand integer sort is
-    # several times faster than a multi-operand one (and goes to NumPy on CPU, ``_sort``).
+    # several times faster than a multi-operand one (and goes to NumPy on CPU, ``render.sort``).
     if (num_tiles + 1) * max_pairs < 2**31:
         packed = sort_unique(key * max_pairs + slot, host=host_sort)
         gid_sorted = gid[packed % max_pairs]

@@ -9,9 +9,8 @@ For pixel p and the depth-sorted Gaussians of its tile (DESIGN.md):
 
 The forward pass walks the tile lists in chunks inside ``lax.while_loop``s that
 stop once every pixel is saturated or the lists are exhausted, so the work
-follows the map, not the capacity; tiles are walked in groups of similar list
-length (``_grouped_loop``), so one crowded tile does not make all tiles walk its
-length.  Within a chunk everything is computed vectorised (T, C, P): the
+follows the map, not the capacity; tiles are walked in ``TILE_GROUPS`` groups of
+similar list length, so one crowded tile does not make all tiles walk its length.  Within a chunk everything is computed vectorised (T, C, P): the
 transmittances as a cumulative product along the chunk,
 
     P_i = T_0 prod_{j<=i} (1 - a_j),   used_i = a_i > 0 and P_i >= 1e-4,   w_i = a_i P_{i-1},
@@ -28,6 +27,8 @@ the closed form
     dC/da_i = c_i T_i - (C - sum_{j<=i} c_j a_j T_j) / (1 - a_i)
 
 and likewise for D and S, so no per-pair intermediate is ever stored.
+:func:`jacobian_moments` replays the blend the same way for the exact information metrics
+(``info.jacobian_sq_norms``).
 """
 
 from __future__ import annotations
@@ -37,7 +38,12 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from rtguide_jax.render._project import ALPHA_MAX, ALPHA_MIN, T_MIN
+from rtguide_jax.render.projection import ALPHA_MAX, ALPHA_MIN, T_MIN
+
+# Groups of tiles (sorted by list length) that walk their lists apart; 1 walks every tile in
+# lockstep.  16: 7% less gradient wall time than 8 on the mapper's views (CPU).  Read when a
+# composite is traced.
+TILE_GROUPS = 16
 
 
 def tile_pixels(width: int, height: int, tile_size: int):
@@ -142,23 +148,23 @@ def _tile_steps(ids, n, chunk):
     return (jnp.sum(ids < n, axis=1, dtype=jnp.int32) + chunk - 1) // chunk
 
 
-def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups=16):
+def _grouped_loop(n_steps, steps, body, tile, targs, glob, *, done_index, groups=None):
     """Walks chunks as :func:`_loop`, but each group of tiles only as far as its own lists go.
 
     Tiles in lockstep all walk as many chunks as the longest list (a close wall in one corner
     of the view makes every tile walk its 1000 Gaussians).  Instead the tiles are sorted by
-    list length and cut into ``groups`` groups of equal (static) size; a loop over the groups
-    gathers each group's per-tile state, walks it as far as the group's longest list (or
-    until all its pixels are saturated) and scatters it back.  One compiled body serves all
-    groups.  A tile walking past the end of its list blends nothing, so the result is the
-    lockstep result (to float rounding: XLA may vectorise a chunk's sums differently for
-    another group size).  16 groups: 7% less gradient wall time (15% less CPU time) than 8 on
-    the mapper's views (experiments/composite_ab.py, results/composite_ab_groups.json).
+    list length and cut into ``groups`` (default ``TILE_GROUPS``) groups of equal (static)
+    size; a loop over the groups gathers each group's per-tile state, walks it as far as the
+    group's longest list (or until all its pixels are saturated) and scatters it back.  One
+    compiled body serves all groups.  A tile walking past the end of its list blends nothing,
+    so the result is the lockstep result (to float rounding: XLA may vectorise a chunk's sums
+    differently for another group size).
 
     body(step, tile, targs, glob) -> (tile, glob): ``tile`` and ``targs`` are tuples of
     per-tile arrays (leading axis T), ``glob`` anything carried whole (e.g. gradient sums).
     """
     tmap = jax.tree_util.tree_map
+    groups = TILE_GROUPS if groups is None else groups
     num = steps.shape[0]
     n_groups = max(1, min(groups, num))
     size = -(-num // n_groups)
@@ -296,6 +302,65 @@ def _composite_bwd(chunk, t_stop, res, cotangents):
 
 
 composite.defvjp(_composite_fwd, _composite_bwd)
+
+
+def jacobian_moments(params, ids, n_steps, pixels, chunk, outputs, width, height):
+    """Per-Gaussian second moments of the blend's Jacobian over the image: M (N,5,5), b (N,5), c (N,).
+
+    A replay of the forward blend (one contribution at a time, as the 3DGS loop) that gives
+    ``info.jacobian_sq_norms`` what it needs of each Gaussian i without a per-pixel VJP.  With,
+    per pixel p of i's tiles inside the ``width`` x ``height`` image, y_p = (C, D) (4 outputs),
+    w_p = a_p T_p, and q_p = d a_p / d(u, v, rx, ry, alpha) of i's 2-D quantities:
+
+        M = sum_p |dy_p/da_p|^2 q_p q_p^T,   b = sum_p (dD_p/da_p) w_p q_p,   c = sum_p w_p^2
+
+    (dy/da by the closed form of the module docstring; clamped and skipped contributions pass
+    nothing).  ``params`` = (means2d, radii2d, alphas, colors, depths) and ``ids``, ``n_steps``,
+    ``chunk``, ``pixels`` as for :func:`composite` (with t_stop 0); ``outputs`` = its colour
+    (T,P,3) and depth (T,P).
+    """
+    n = params[2].shape[0]
+    # Partial tiles hang over the image's edge: their outside pixels are no measurement.
+    inside = ((pixels[..., 0] < width) & (pixels[..., 1] < height)).astype(jnp.float32)[:, None, :]  # (T, 1, P)
+    num_tiles, num_pix = pixels.shape[:2]
+    col, dep = outputs  # (T, P, 3), (T, P)
+    final = jnp.concatenate([col, dep[..., None]], -1)  # (T, P, 4)
+
+    def body(state):
+        step, T, done, pre, acc = state
+        cid, ok, m2, r2, alpha, color, depth = _gather_chunk(ids, step * chunk, chunk, params)
+        a, gauss, raw, zu, zv = _chunk_alpha(pixels, ok, m2, r2, alpha)
+        value = jnp.concatenate([color, depth[..., None]], -1)  # (T, C, 4)
+        ws, dydas = [], []
+        for c in range(chunk):
+            a_c = a[:, c]
+            T_before = T
+            w, use, T, done = _blend_step(a_c, T, done)
+            pre = pre + w[..., None] * value[:, c, None, :]
+            live = (use & (raw[:, c] < ALPHA_MAX))[..., None]
+            dyda = jnp.where(live, T_before[..., None] * value[:, c, None, :] - (final - pre) / (1.0 - a_c[..., None]), 0.0)
+            ws.append(w)
+            dydas.append(dyda)
+        w = jnp.stack(ws, 1) * inside  # (T, C, P)
+        dyda = jnp.stack(dydas, 1) * inside[..., None]  # (T, C, P, 4)
+        inv = 1.0 / r2  # (T, C, 2)
+        q = jnp.stack([a * zu * inv[..., 0:1], a * zv * inv[..., 1:2], a * zu * zu * inv[..., 0:1],
+                       a * zv * zv * inv[..., 1:2], gauss], -1)  # d a / d(u, v, rx, ry, alpha), (T, C, P, 5)
+        s2 = jnp.sum(dyda * dyda, -1)
+        # Written out: XLA's CPU dot is a poor kernel for these tiny batched contractions (an
+        # einsum took 1.1 ms a chunk against 0.7 ms at 48 tiles x 16 x 64 pixels).
+        sq = s2[..., None] * q
+        M = jnp.sum(sq[..., :, None] * q[..., None, :], 2)  # (T, C, 5, 5)
+        b = jnp.sum((dyda[..., 3] * w)[..., None] * q, 2)  # (T, C, 5)
+        cw = jnp.sum(w * w, -1)
+        target = jnp.where(ok, cid, n).reshape(-1)
+        acc = tuple(x.at[target].add(y.reshape((-1,) + y.shape[2:]), mode="drop") for x, y in zip(acc, (M, b, cw)))
+        return step + 1, T, done, pre, acc
+
+    init = (jnp.int32(0), jnp.ones((num_tiles, num_pix)), jnp.zeros((num_tiles, num_pix), bool),
+            jnp.zeros((num_tiles, num_pix, 4)), (jnp.zeros((n, 5, 5)), jnp.zeros((n, 5)), jnp.zeros((n,))))
+    *_, acc = _loop(n_steps, 2, body, init)
+    return acc
 
 
 def deal_tiles(ids, n, chunk, devices: int):

@@ -1,4 +1,10 @@
-"""The public renderer: project -> bin -> composite."""
+"""The renderer: project -> bin -> composite, on one device or with the tiles split over several.
+
+``render`` and ``render_batch`` are the entry points; ``check_inputs`` (the checks at their door),
+``default_max_pairs`` (the candidate-pair buffer they start from) and ``tile_mesh`` (the devices a
+split render runs on) are public for the modules that run the same stages themselves
+(``info``, ``parallel``, ``mapping``).
+"""
 
 from __future__ import annotations
 
@@ -9,9 +15,9 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from rtguide_jax.render._binning import bin_gaussians
-from rtguide_jax.render._composite import composite, deal_tiles, tile_pixels, untile
-from rtguide_jax.render._project import project
+from rtguide_jax.render.binning import bin_gaussians
+from rtguide_jax.render.compositing import composite, deal_tiles, tile_pixels, untile
+from rtguide_jax.render.projection import project
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
 
 DEFAULT_TILE_CAPACITY = 1024
@@ -38,7 +44,9 @@ def default_max_pairs(capacity: int, num_tiles: int, tile_capacity: int) -> int:
     return int(max(2 * capacity, 64 * num_tiles))
 
 
-def _check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
+def check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
+    """Raises TypeError / ValueError unless ``g``, ``intr`` and ``pose`` are what :func:`render`
+    takes: a float32 Gaussians map of consistent shapes, a positive image size, R (3, 3), t (3,)."""
     if not isinstance(g, Gaussians):
         raise TypeError(f"render expects a Gaussians map, got {type(g).__name__}")
     if not isinstance(intr, Intrinsics):
@@ -97,13 +105,12 @@ def _on_devices(g, intr, pose, *, devices, **static):
     """The tiles split over the first ``devices`` local devices (``render``'s ``devices``).
 
     Every device projects and bins the whole map, with XLA's sorts (the NumPy sorts of
-    ``_sort`` are host callbacks, and a program over several CPU devices that calls back into
-    Python deadlocks, inside ``shard_map`` or not), and composites its share of the tiles; the
-    gradients of the map, which each device gets from its own tiles, are summed over the
+    ``render.sort`` are host callbacks, and a program over several CPU devices that calls back
+    into Python deadlocks, inside ``shard_map`` or not), and composites its share of the tiles;
+    the gradients of the map, which each device gets from its own tiles, are summed over the
     devices.  The image is the one-device image up to float rounding (other groups of tiles walk
-    together, see ``_composite._grouped_loop``).  Measured on a 2-core CPU split into 2 devices
-    (experiments/results/devices_ab_s14_room0.json, 64k Gaussians): a mapping train step 1.11x
-    faster, a forward render 0.80x; one device already keeps 1.7 cores busy.
+    together, see ``compositing.TILE_GROUPS``).  On a 2-core CPU split in two, a mapping train
+    step is 1.11x faster and a forward render 0.80x: one device already keeps 1.7 cores busy.
     """
     from jax.sharding import PartitionSpec as P
 
@@ -165,8 +172,8 @@ def render(
       intr: pinhole intrinsics (static: a new image size compiles anew).
       pose: camera-to-world pose, R (3, 3), t (3,).
       tile_size: tile edge in pixels.  8, not gsplat's 16: map Gaussians are a few
-        pixels wide, so smaller tiles halve the (pixel, Gaussian) work; measured 2x
-        faster on CPU (experiments/bench_render.py).
+        pixels wide, so smaller tiles halve the (pixel, Gaussian) work: 2x faster on CPU
+        (experiments/bench_render.py).
       tile_capacity: Gaussians kept per tile (the nearest); rounded up to a multiple of ``chunk``.
       max_pairs: size of the (tile, Gaussian) candidate buffer.  None: automatic, starting
         from ``default_max_pairs`` and growing in powers of two when an eager call finds
@@ -185,7 +192,7 @@ def render(
     Returns:
       RenderOutput with color (H, W, 3), depth (H, W), silhouette (H, W) and overflow counts.
     """
-    _check_inputs(g, intr, pose)
+    check_inputs(g, intr, pose)
     if g.capacity == 0:  # an empty map renders black; one free slot keeps the kernels' shapes non-empty
         g = g.with_capacity(1)
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)

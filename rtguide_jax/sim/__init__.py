@@ -4,7 +4,7 @@
     bounds -> (lo (3,), hi (3,))          a-priori known enclosing box
     is_free(xy (M,2), robot_radius) -> (M,) bool   against the ground truth
     reachable(xy (M,2), robot_radius) -> (M,) bool  free and on the walkable floor (the largest
-                                          connected piece of free floor; sim._floor)
+                                          connected piece of free floor; sim.floor)
     sample_free(n, rng, robot_radius, clearance=0) -> (n, 2)  uniform over the walkable floor
     surface_samples(n, seed) -> (n, 3)    points on observable surfaces, for coverage
     test_poses(n, seed) -> Pose batch     uniformly sampled reachable views

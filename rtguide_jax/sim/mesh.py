@@ -18,7 +18,7 @@ import os
 
 import numpy as np
 
-from rtguide_jax.sim._floor import on_walkable, sample_mask
+from rtguide_jax.sim.floor import on_walkable, sample_mask
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _BASE = None
@@ -265,7 +265,7 @@ class MeshScene:
 
     def reachable(self, xy, robot_radius: float):
         """(M, 2) -> (M,) bool: free and on the walkable floor, the largest connected piece of
-        free floor (``sim._floor``).  The assetcoop apartment's two western rooms have no
+        free floor (``sim.floor``).  The assetcoop apartment's two western rooms have no
         doorway from it: free, but no robot gets there."""
         return on_walkable(self, xy, robot_radius)
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rtguide_jax.sim._floor import on_walkable, sample_mask
+from rtguide_jax.sim.floor import on_walkable, sample_mask
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _INF = 1e9
@@ -185,7 +185,7 @@ class ProceduralScene:
 
     def reachable(self, xy, robot_radius: float):
         """(M, 2) -> (M,) bool: free and on the walkable floor (the largest connected piece of
-        free floor, ``sim._floor``); a pocket that furniture walls off is free but not reachable."""
+        free floor, ``sim.floor``); a pocket that furniture walls off is free but not reachable."""
         return on_walkable(self, xy, robot_radius)
 
     def sample_free(self, n: int, rng, robot_radius: float = 0.25, *, clearance: float = 0.0):
@@ -288,10 +288,9 @@ def make_apartment(seed: int = 0, *, rooms=(2, 2), room_size=(3.0, 5.0), height=
 
     No furniture goes into a doorway's clearance zone (``door_clearance`` = (metres beside the
     gap, metres into each room)): a piece drawn there is drawn again (up to 50 times, then left
-    out), so the free space stays one connected piece for a robot of radius 0.25 m (tested).
-    Before this rule apartment0's start room was sealed off by a cabinet in front of its only
-    door (free space in three separate pieces), apartment2 and apartment4 likewise.  Draws that
-    meet no doorway are unchanged, so scenes without doors (the single rooms) are as before.
+    out), so the free space stays one connected piece for a robot of radius 0.25 m (tested):
+    without it a cabinet can seal a room's only door.  Draws that meet no doorway are kept, so
+    scenes without doors (the single rooms) are those of the unconstrained draw.
     """
     rng = np.random.default_rng(seed)
     nx, ny = rooms
