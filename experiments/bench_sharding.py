@@ -41,14 +41,14 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
-import timing  # noqa: E402
+import common  # noqa: E402
 import rtguide_jax as rg  # noqa: E402
 from rtguide_jax import info, parallel  # noqa: E402
 from rtguide_jax.plan import collision  # noqa: E402
 
 
 def median_time(fn, repeats):
-    return timing.median_time(fn, repeats, warmup=2)  # compile + one more warm-up
+    return common.median_time(fn, repeats, warmup=2)  # compile + one more warm-up
 
 
 def room_map(n, rng):

@@ -1,6 +1,6 @@
 """Time per step of the view-utility metrics on one map, in one run: the heuristic (paper's v and
-occlusion-aware) against the exact trace and FisherRF, on the same candidates (issue 4's speed
-target, >= 100x), with nothing else measured beside them.
+occlusion-aware) against the exact trace and FisherRF, on the same candidates (the target: the
+heuristic >= 100x faster), with nothing else measured beside them.
 
 The map is built as in ``view_selection.py`` (0.5 m grid x 8 yaws, 50 mapping iterations per
 view, the per-step bookkeeping), walking ``--steps`` random steps; then the candidates of the
@@ -9,11 +9,8 @@ by each metric after a warm-up, medians reported.  ``view_selection.py`` times t
 inside its runs, where the map changes every step and other runs may share the CPU; this script
 gives the ratio on a quiet machine.
 
-A/B in the same run: ``Pose.to_camera`` / ``to_world`` as written-out multiply-adds (the code)
-against the matrix product ``(p - t) @ R`` they replaced (session 11), for the heuristic and the
-exact trace.
-
-    python experiments/info_timing.py --scenes room0 room1 --steps 30 --tag _s11
+    python experiments/info_timing.py --scenes room0 --steps 30 --reps 3 --tag _room0
+    -> experiments/results/info_timing_room0.json + .png
 """
 
 from __future__ import annotations
@@ -21,18 +18,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 
-import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from timing import median_time  # noqa: E402
+from common import machine_info, median_time  # noqa: E402
 from view_selection import Grid, pad_poses  # noqa: E402
 
 import rtguide_jax as rg  # noqa: E402
-from rtguide_jax import info, mapping, parallel, sim, types  # noqa: E402
+from rtguide_jax import info, mapping, parallel, sim  # noqa: E402
 
 
 def build_map(scene_name, args, intr, info_intr):
@@ -72,11 +67,6 @@ def metrics_times(g, u, h, poses, intr, info_intr, mesh, reps):
     return out
 
 
-def matmul_times(x, m):
-    """The transform as it was before session 11 (a matrix product)."""
-    return x @ m
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", nargs="+", default=["room0", "room1", "room2", "room3", "room4"])
@@ -86,7 +76,6 @@ def main():
     ap.add_argument("--height", type=int, default=72)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-ab", action="store_true", help="skip the matrix-product A/B")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
@@ -102,20 +91,9 @@ def main():
         for metric in ("exact_trace_s", "fisherrf_s"):
             for heur in ("heuristic_paper_s", "heuristic_occluded_s"):
                 row[f"ratio_{metric[:-2]}_{heur[10:-2]}"] = row[metric] / row[heur]
-        if not args.no_ab:
-            fast = types._times_3x3
-            try:
-                types._times_3x3 = matmul_times
-                jax.clear_caches()
-                before = metrics_times(g, u, h, poses, intr, info_intr, mesh, args.reps)
-            finally:
-                types._times_3x3 = fast
-                jax.clear_caches()
-            row.update({"matmul_" + k: v for k, v in before.items()})
         rows.append(row)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
-    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-               "backend": jax.default_backend()}
+    machine = machine_info()
     os.makedirs(args.out, exist_ok=True)
     base = os.path.join(args.out, f"info_timing{args.tag}")
     with open(base + ".json", "w") as f:

@@ -7,7 +7,7 @@ coverage (5 cm) / accuracy / completion against surface samples, Gaussians, and 
 per frame (median after the first, compiling, frames).
 
 Usage:  python experiments/map_survey.py [--quick] [--scenes apartment0 apartment1 ...]
-Writes experiments/results/map_survey.json and map_survey.png.
+Writes experiments/results/map_survey[_TAG].json and .png (true and rendered test views).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from tqdm import tqdm
 import rtguide_jax as rg
 from rtguide_jax import io as rio
 from rtguide_jax import mapping, metrics, sim
-from timing import machine_info  # beside this script
+from common import machine_info  # beside this script
 
 
 def survey_poses(scene, spacing: float, yaws: int, robot_radius: float = 0.25):
@@ -131,8 +131,8 @@ def main():
     ap.add_argument("--iterations", nargs="+", type=int, default=[10, 50])
     ap.add_argument("--width", type=int, default=160)
     ap.add_argument("--height", type=int, default=120)
-    # 1.1 m: the survey grid on which room0-2 meet all three targets at once (session 10,
-    # map_survey_s10_sp11_rooms.json); 1.25 m misses 25 dB / 0.95 on room2, 1.0 m takes 1.06-1.14 s.
+    # 1.1 m: room0-2 meet 25 dB, coverage 0.95 and 1 s per frame at once (results/map_survey_rooms_1.1m.json;
+    # docs/findings.md has 1.0 and 1.25 m).
     ap.add_argument("--spacing", type=float, default=1.1, help="survey grid spacing, metres")
     ap.add_argument("--yaws", type=int, default=8)
     ap.add_argument("--test-views", type=int, default=20)

@@ -33,7 +33,7 @@ Spearman rank correlation between the two is recorded.  The time per step is the
 time to score all candidates (median after two warm-up steps, results on the host).
 
 Usage:  python experiments/view_selection.py [--quick] [--scenes ...] [--methods ...] [--steps 100]
-Writes experiments/results/view_selection[_TAG].json / .md / .png; finished (scene, method) runs
+Writes experiments/results/table1_view_selection[_TAG].json / .md / .png; finished (scene, method) runs
 are kept in the JSON and skipped when the command is run again (``--fresh`` starts over).
 """
 
@@ -52,8 +52,10 @@ from tqdm import tqdm
 
 import rtguide_jax as rg
 from rtguide_jax import info, mapping, metrics, parallel, sim
-from pooling import pool_rows  # beside this script
-from timing import machine_info  # beside this script
+from common import machine_info, pool_rows  # beside this script
+
+# The result files: PREFIX{--tag}.json / .md / .png (Table I and the Table II ablation).
+PREFIX = "table1_view_selection"
 
 METHODS = {
     "rtguide": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, label="RT-GuIDE"),
@@ -277,7 +279,7 @@ def table(rows, methods, scenes):
 
 def write(out_dir, tag, payload):
     rows = payload["rows"]
-    base = os.path.join(out_dir, f"view_selection{tag}")
+    base = os.path.join(out_dir, f"{PREFIX}{tag}")
     with open(base + ".json", "w") as f:
         json.dump(payload, f, indent=2)
     scenes = sorted({r["scene"] for r in rows})
@@ -440,7 +442,7 @@ def main():
     info_intr = rg.Intrinsics.from_fov(64, 48, 90.0)
     mesh = parallel.make_mesh()  # every local device; one CPU device here
     os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, f"view_selection{args.tag}.json")
+    path = os.path.join(args.out, f"{PREFIX}{args.tag}.json")
     settings = {k: v for k, v in vars(args).items() if k not in ("out", "fresh", "report_only")}
     rows = []
     keep = ("steps", "iterations", "width", "height", "seed", "densify_stride", "test_views")
@@ -449,7 +451,7 @@ def main():
             old = json.load(f)
         if all(old["settings"].get(k) == settings[k] for k in keep):
             rows = old["rows"]
-    rows = pool_rows(rows, args.out, "view_selection", args.merge, settings, keep)
+    rows = pool_rows(rows, args.out, PREFIX, args.merge, settings, keep)
     machine = machine_info()
     for scene_name in [] if args.report_only else args.scenes:
         for method in args.methods:
