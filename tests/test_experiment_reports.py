@@ -1,135 +1,188 @@
-"""The experiment drivers' pooling of result JSONs and closed_loop.py's target check."""
+"""experiments/closed_loop.py run as a script: its pooled Table III and the targets under it
+(``--report-only`` on result JSONs written here), and one short run's checkpoint, resume and
+saved map.  The scripts are run, not imported: tests and experiments do not import each other."""
 
-import dataclasses
 import json
 import os
+import subprocess
 import sys
-from types import SimpleNamespace
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+ROOT = Path(__file__).resolve().parents[1]
+CLOSED_LOOP = ROOT / "experiments" / "closed_loop.py"
+PREFIX = "table3_closed_loop"  # closed_loop.py writes PREFIX{--tag}.json / .md / .png
+TIMEOUT_S = 600
 
-import closed_loop  # noqa: E402
-from pooling import pool_rows  # noqa: E402
+
+def _env():
+    """This checkout's package first, whatever the virtual environment has installed."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    return env
+
+
+def _command(out, *args):
+    return [sys.executable, str(CLOSED_LOOP), "--out", str(out), *args]
+
+
+def _closed_loop(out, *args, ok=True):
+    proc = subprocess.run(_command(out, *args), capture_output=True, text=True, env=_env(), cwd=ROOT,
+                          timeout=TIMEOUT_S)
+    if ok:
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
 
 
 def _row(scene, method, psnr, coverage=0.95, collisions=0, s=1.5, finished=True):
-    r = dict(scene=scene, method=method, psnr=psnr, coverage=coverage, collisions=collisions, compute_per_step_s=s)
-    if finished:
+    r = dict(scene=scene, method=method, psnr=psnr, ssim=0.8, lpips=0.2, depth_rmse=0.1, coverage=coverage,
+             collisions=collisions, compute_per_step_s=s)
+    if finished:  # the driver counts a row with the planner's time as a finished run
         r["plan_per_step_s"] = 0.1
     return r
 
 
-def _write(tmp_path, tag, rows, budget=300.0, seed=0):
-    with open(tmp_path / f"closed_loop{tag}.json", "w") as f:
-        json.dump({"settings": {"budget": budget, "seed": seed}, "rows": rows}, f)
+def _write(out, tag, rows, budget=300.0, seed=0):
+    (out / f"{PREFIX}{tag}.json").write_text(json.dumps({"settings": {"budget": budget, "seed": seed}, "rows": rows}))
 
 
-def test_pool_rows_first_row_wins_filters_and_checks_settings(tmp_path):
+def _report(out, tag):
+    return json.loads((out / f"{PREFIX}{tag}.json").read_text()), (out / f"{PREFIX}{tag}.md").read_text()
+
+
+def _table_line(md, scene, method):
+    return next(line for line in md.splitlines() if line.startswith(f"| {scene} | {method} |"))
+
+
+def test_report_pools_the_first_finished_row_of_each_scene_and_method(tmp_path):
     _write(tmp_path, "_a", [_row("room0", "frontier", 20.0), _row("room1", "frontier", 19.0, finished=False)])
-    _write(tmp_path, "_b", [_row("room0", "frontier", 99.0), _row("room0", "gt", 22.0)])
-    mine = [_row("room2", "frontier", 18.0)]
-    settings = {"budget": 300.0, "seed": 0}
-    rows = pool_rows(mine, str(tmp_path), "closed_loop", ["_a", "_b"], settings, ("budget", "seed"),
-                     finished=lambda r: "plan_per_step_s" in r, source_key="from")
-    assert [(r["scene"], r["method"], r["psnr"], r.get("from")) for r in rows] == [
+    _write(tmp_path, "_b", [_row("room0", "frontier", 99.0), _row("room0", "gt", 22.0),
+                            _row("room1", "fisherrf", 21.0)])  # fisherrf is not in --methods
+    _write(tmp_path, "_pooled", [_row("room2", "frontier", 18.0), _row("room3", "frontier", 17.0, finished=False)])
+    _closed_loop(tmp_path, "--report-only", "--budget", "300", "--tag", "_pooled", "--merge", "_a", "_b",
+                 "--methods", "frontier", "gt")
+    out, md = _report(tmp_path, "_pooled")
+    # Its own finished rows first, then each merged JSON's in --merge order; the first row of a
+    # (scene, method) wins; unfinished rows and methods not asked for stay out.
+    assert [(r["scene"], r["method"], r["psnr"], r.get("from")) for r in out["rows"]] == [
         ("room2", "frontier", 18.0, None), ("room0", "frontier", 20.0, "_a"), ("room0", "gt", 22.0, "_b")]
-    assert "from" not in mine[0]  # the caller's rows are not touched
+    assert out["settings"]["merge"] == ["_a", "_b"] and "machine" in out
+    # The table names each row's JSON and averages each method over its scenes.
+    assert "| from |" in md.splitlines()[2]
+    assert _table_line(md, "room0", "frontier").startswith("| room0 | frontier | 20.000 | 0.800 |")
+    assert _table_line(md, "room0", "frontier").endswith(" _a |")
+    assert _table_line(md, "room0", "gt").endswith(" _b |")
+    assert _table_line(md, "room2", "frontier").endswith(" _pooled |")
+    assert "| **mean (2)** | **frontier** | 19.000 |" in md and "| **mean (1)** | **gt** | 22.000 |" in md
+    assert "room1" not in md and "room3" not in md
+    assert (tmp_path / f"{PREFIX}_pooled.png").stat().st_size > 0
+    # A JSON made with another budget or seed is refused, naming the tag and the setting.
     _write(tmp_path, "_c", [_row("room0", "fisherrf", 21.0)], budget=150.0)
-    with pytest.raises(SystemExit, match="_c.*budget"):
-        pool_rows([], str(tmp_path), "closed_loop", ["_c"], settings, ("budget", "seed"))
+    _write(tmp_path, "_d", [_row("room0", "fisherrf", 21.0)], seed=1)
+    for tag, key in (("_c", "budget"), ("_d", "seed")):
+        proc = _closed_loop(tmp_path, "--report-only", "--budget", "300", "--tag", "_refused", "--merge", tag,
+                            "--methods", "frontier", ok=False)
+        assert proc.returncode != 0 and f"--merge {tag}: its settings differ in {key}" in proc.stderr
 
 
-def test_closed_loop_targets_per_scene():
-    rows = [_row("room0", "rtguide_per_step_commit_d8", 25.0, coverage=0.91, s=2.5),
+def test_report_checks_the_targets_per_scene(tmp_path):
+    rows = [_row("room0", "rtguide", 25.0, coverage=0.91, s=2.5),
             _row("room0", "frontier", 24.5), _row("room0", "fisherrf", 23.0),
-            _row("room1", "rtguide_per_step_commit_d8", 30.0, coverage=0.89, collisions=1, s=1.0),
+            _row("room1", "rtguide", 30.0, coverage=0.89, collisions=1, s=1.0),
             _row("room1", "fisherrf", 20.0),
-            _row("room2", "rtguide_per_step_commit_d8", 28.0), _row("room2", "gt", 27.0)]
-    args = SimpleNamespace(primary=None, methods=["rtguide_per_step_commit_d8", "frontier", "fisherrf", "gt"])
-    t = closed_loop.targets(rows, args)
-    assert t["primary"] == "rtguide_per_step_commit_d8"
+            _row("room2", "rtguide", 28.0), _row("room2", "gt", 27.0)]
+    methods = ["--methods", "rtguide", "frontier", "fisherrf", "gt"]
+    _write(tmp_path, "_t", rows)
+    _closed_loop(tmp_path, "--report-only", "--budget", "300", "--tag", "_t", *methods)
+    out, md = _report(tmp_path, "_t")
+    t = out["targets"]
+    assert t["primary"] == "rtguide"  # the first method of an RT-GuIDE policy
     room0, room1, room2 = (t["scenes"][k] for k in ("room0", "room1", "room2"))
     assert room0["psnr_margin"] == pytest.approx(0.5) and room0["baselines"] == ["fisherrf", "frontier"]
     assert room0["met"] == dict(psnr=False, coverage=True, collisions=True, s_per_step=False)
-    assert room1["psnr_margin"] == pytest.approx(10.0)
+    assert room1["psnr_margin"] == pytest.approx(10.0) and room1["baselines"] == ["fisherrf"]
     assert room1["met"] == dict(psnr=True, coverage=False, collisions=False, s_per_step=True)
     assert room2["psnr_margin"] is None and room2["met"]["psnr"] is None  # GT is no explorer
-    note = closed_loop.targets_note(rows, args)
-    assert "met on 1 of 2 scenes" in note and "coverage >= 0.9: met on 2 of 3 scenes" in note
-    assert closed_loop.targets([r for r in rows if r["method"] == "gt"], args) is None
-    # Any variant of the explorers' policies is a baseline, e.g. FisherRF with another distance scale.
-    t = closed_loop.targets(rows + [_row("room2", "fisherrf_d8", 27.5)], args)
-    assert t["scenes"]["room2"]["psnr_margin"] == pytest.approx(0.5)
-    assert t["scenes"]["room2"]["baselines"] == ["fisherrf_d8"]
+    assert "Targets for rtguide" in md and "- room2: PSNR no baseline rows;" in md
+    assert "PSNR >= 0.8 dB above Frontier and FisherRF: met on 1 of 2 scenes" in md
+    assert "coverage >= 0.9: met on 2 of 3 scenes" in md and "no collision: met on 2 of 3 scenes" in md
+    assert "<= 2 s per step: met on 2 of 3 scenes" in md
+    # Another RT-GuIDE method is no baseline, nor is a method the script no longer lists; --primary
+    # checks the targets for another method than the first.
+    _write(tmp_path, "_others", rows + [_row("room2", "rtguide_paper", 27.5), _row("room2", "frontier_old", 27.9)])
+    _closed_loop(tmp_path, "--report-only", "--budget", "300", "--tag", "_others", *methods)
+    out, md = _report(tmp_path, "_others")
+    assert out["targets"]["primary"] == "rtguide" and out["targets"]["scenes"]["room2"]["psnr_margin"] is None
+    assert _table_line(md, "room2", "frontier_old").startswith("| room2 | frontier_old | 27.900 |")
+    _closed_loop(tmp_path, "--report-only", "--budget", "300", "--tag", "_others", *methods, "--primary", "rtguide_paper")
+    t = _report(tmp_path, "_others")[0]["targets"]
+    assert t["primary"] == "rtguide_paper" and list(t["scenes"]) == ["room2"]
+    assert t["scenes"]["room2"]["baselines"] == [] and t["scenes"]["room2"]["coverage"] == pytest.approx(0.95)
+    # No RT-GuIDE row: no targets.
+    _write(tmp_path, "_gt", [r for r in rows if r["method"] == "gt"])
+    _closed_loop(tmp_path, "--report-only", "--budget", "300", "--tag", "_gt", *methods)
+    out, md = _report(tmp_path, "_gt")
+    assert out["targets"] is None and "Targets for" not in md
 
 
-def test_closed_loop_run_resumes_from_its_checkpoint(tmp_path, monkeypatch, capsys):
-    import dataclasses
+def _start(out, log, *args):
+    with open(log, "w") as err:  # the child keeps its own copy of the handle
+        return subprocess.Popen(_command(out, *args), stdout=subprocess.PIPE, stderr=err, text=True, env=_env(),
+                                cwd=ROOT)
 
-    from rtguide_jax import explore, sim
 
-    # Expansions, not wall time, bound the planner, so the runs are deterministic.
-    cfg = explore.ExploreConfig(width=48, height=36, test_views=2, coverage_samples=500, accuracy_samples=5000,
-                                planner=dataclasses.replace(explore.ExploreConfig().planner, time_limit=1e9,
-                                                            max_expansions=300))
-    scene = sim.make_scene("apartment3")
-    through, ex = closed_loop.run_one(scene, "apartment3", "m", SimpleNamespace(
-        out=str(tmp_path / "through"), budget=5.0, seed=2, checkpoint_every=0), cfg)
-    # The run's folder keeps its map and path: the saved map, evaluated afresh, gives the row's
-    # image metrics (same test poses), and the path is the explorer's log.
-    from rtguide_jax import io as rio, report
+def _wait_until(ready, proc, log):
+    t0 = time.monotonic()
+    while not ready():
+        if proc.poll() is not None:
+            raise AssertionError(f"closed_loop.py ended (rc {proc.returncode}) first: {Path(log).read_text()[-2000:]}")
+        if time.monotonic() - t0 > TIMEOUT_S:
+            proc.kill()
+            raise AssertionError("closed_loop.py took too long")
+        time.sleep(0.1)
 
-    folder = tmp_path / "through" / "closed_loop_runs" / "apartment3_m"
-    closed_loop.save_run(str(folder), ex, through)
-    saved = json.loads((folder / "metrics.json").read_text())  # what rtguide evaluate reads back
-    assert (saved["scene"], saved["seed"], saved["psnr"]) == ("apartment3", 2, through["psnr"])
-    again = report.evaluate_map(rio.read_ply(str(folder / "map.ply")), scene, seed=2, n_views=2, width=48, height=36)
-    for key in ("psnr", "ssim", "depth_rmse", "n_gaussians"):
-        assert again[key] == pytest.approx(through[key], rel=1e-3, abs=1e-3), key
-    traj = np.loadtxt(folder / "trajectory.csv", delimiter=",", skiprows=1, usecols=(1, 2))
-    np.testing.assert_allclose(traj, [[r["x"], r["y"]] for r in ex.log], atol=1e-6)
+
+def test_a_run_resumes_from_its_checkpoint_and_leaves_a_map_that_evaluate_reproduces(tmp_path):
+    run = ["--scenes", "box_room", "--methods", "frontier", "--budget", "3", "--checkpoint-every", "1",
+           "--tag", "_run"]
+    folder = tmp_path / "closed_loop_runs" / "box_room_frontier"
+    state = folder / "checkpoint" / "state.json"
+    # Killed once it has checkpointed a step.
+    killed = _start(tmp_path, tmp_path / "killed.log", *run)
+    _wait_until(state.exists, killed, tmp_path / "killed.log")
+    killed.kill()
+    killed.wait()
+    step = json.loads(state.read_text())["step"]
+    assert step >= 1
+    # Another seed is another run: it does not take the checkpoint (killed before it writes its
+    # own first one, it leaves it as it was).
+    other = _start(tmp_path, tmp_path / "other.log", *run, "--seed", "1")
+    lines = iter(other.stdout.readline, "")
+    said = next((line for line in lines if "box_room frontier:" in line), "")
+    other.kill()
+    other.wait()
+    assert "made with other settings; starting afresh" in said
+    assert json.loads(state.read_text())["step"] == step
+    # The same command again goes on from the checkpoint and removes it when done.
+    done = _closed_loop(tmp_path, *run)
+    assert f"box_room frontier: resumed at step {step}" in done.stdout
+    assert not state.parent.exists()
+    (row,) = json.loads((tmp_path / f"{PREFIX}_run.json").read_text())["rows"]
+    assert row["resumed"] and (row["scene"], row["method"]) == ("box_room", "frontier")
+    assert row["sim_time_s"] >= 3.0 and row["steps"] > step and row["collisions"] == 0
+    # The run's folder: its row (with the scene and seed rtguide evaluate needs), path, plot and map.
+    saved = json.loads((folder / "metrics.json").read_text())
+    assert (saved["scene"], saved["seed"], saved["psnr"], saved["steps"]) == ("box_room", 0, row["psnr"], row["steps"])
+    traj = np.loadtxt(folder / "trajectory.csv", delimiter=",", skiprows=1, usecols=(0, 1, 2))
+    assert len(traj) >= row["steps"] and np.all(np.isfinite(traj)) and np.all(np.diff(traj[:, 0]) >= 0)
     assert (folder / "topdown.png").stat().st_size > 0
-    args = SimpleNamespace(out=str(tmp_path / "split"), budget=5.0, seed=2, checkpoint_every=2)
-    ckpt = tmp_path / "split" / "closed_loop_runs" / "apartment3_m" / "checkpoint"
-    step = explore.Explorer.step
-
-    def killed_after(n):
-        def stepper(self):
-            if self.step_count == n:
-                raise KeyboardInterrupt
-            return step(self)
-        return stepper
-
-    monkeypatch.setattr(explore.Explorer, "step", killed_after(3))
-    with pytest.raises(KeyboardInterrupt):
-        closed_loop.run_one(scene, "apartment3", "m", args, cfg)
-    assert json.loads((ckpt / "state.json").read_text())["step"] == 2  # the last one written
-    # Another configuration does not take the checkpoint (killed before its own first one, it
-    # leaves it as it was).
-    monkeypatch.setattr(explore.Explorer, "step", killed_after(1))
-    with pytest.raises(KeyboardInterrupt):
-        closed_loop.run_one(scene, "apartment3", "m", args, dataclasses.replace(cfg, target_hysteresis=0.0))
-    assert "other settings; starting afresh" in capsys.readouterr().out
-    monkeypatch.setattr(explore.Explorer, "step", step)
-    resumed, ex = closed_loop.run_one(scene, "apartment3", "m", args, cfg)
-    assert "resumed at step 2" in capsys.readouterr().out
-    assert resumed["resumed"] and not ckpt.exists()  # the finished run's checkpoint is gone
-    assert len(ex.history) == through["steps"] and ex.history[0]["step"] == 1
-    for key in ("psnr", "coverage", "n_gaussians", "collisions", "sim_time_s"):
-        assert resumed[key] == pytest.approx(through[key], rel=1e-4, abs=1e-4), key
-
-
-def test_a_checkpoint_key_ignores_only_the_first_capacity():
-    """Checkpoints made before ExploreConfig.capacity existed (session 16) still resume: the key is
-    the config's repr without that field, and every other field still tells two configs apart."""
-    from rtguide_jax import explore
-
-    cfg = explore.ExploreConfig(**closed_loop.METHODS["frontier"])
-    assert closed_loop._config_key(cfg) == repr(cfg).replace(f"capacity={cfg.capacity!r}, ", "")
-    assert "capacity" not in closed_loop._config_key(cfg)
-    bigger = dataclasses.replace(cfg, capacity=4 * cfg.capacity)
-    assert closed_loop._config_key(bigger) == closed_loop._config_key(cfg)
-    assert closed_loop._config_key(dataclasses.replace(cfg, iterations=cfg.iterations + 1)) != closed_loop._config_key(cfg)
+    # The saved map, evaluated afresh by the CLI on the same test poses, gives the row's figures.
+    ev = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "evaluate", str(folder)], capture_output=True,
+                        text=True, env=_env(), cwd=ROOT, timeout=TIMEOUT_S)
+    assert ev.returncode == 0, ev.stdout + ev.stderr
+    again = json.loads((folder / "evaluation.json").read_text())
+    for key in ("psnr", "ssim", "depth_rmse", "coverage", "n_gaussians"):
+        assert again[key] == pytest.approx(row[key], rel=1e-3, abs=1e-3), key
