@@ -67,6 +67,8 @@ def cmd_render(args) -> int:
     out = rg.render.render(g, intr, pose)
     jax.block_until_ready(out)
     elapsed = time.perf_counter() - t0
+    if err := _make_folder(args.out):
+        return _fail(err)
     path = os.path.join(args.out, "render.png")
     rio.save_render_png(path, np.asarray(out.color), np.asarray(out.depth), np.asarray(out.silhouette))
     summary = {
@@ -84,12 +86,23 @@ def cmd_render(args) -> int:
 
 
 def _writable(folder: str):
+    """Why ``folder`` cannot be written (or made), or None; creates nothing."""
+    path = os.path.abspath(folder)
+    while not os.path.exists(path):  # the nearest existing ancestor decides whether it can be made
+        parent = os.path.dirname(path)
+        if parent == path:
+            break
+        path = parent
+    if not os.path.isdir(path):
+        return f"cannot write to {folder!r}: {path!r} is not a folder"
+    if not os.access(path, os.W_OK | os.X_OK):
+        return f"cannot write to {folder!r}: permission denied"
+    return None
+
+
+def _make_folder(folder: str) -> str | None:
     try:
         os.makedirs(folder, exist_ok=True)
-        probe = os.path.join(folder, ".rtguide_write_test")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
     except OSError as e:
         return f"cannot write to {folder!r}: {e.strerror or e}"
     return None
@@ -122,22 +135,28 @@ def _explore_config(args):
     return config.replace(config.from_flags(args), "shard", bool(args.shard))
 
 
-def _resume_error(meta, cfg, seed) -> str | None:
-    """Why the checkpoint ``meta`` cannot be resumed with ``cfg`` and ``seed`` (None if it can)."""
+def _resume_error(arrays, meta, cfg, seed) -> str | None:
+    """Why the checkpoint (arrays, meta) cannot be resumed with ``cfg`` and ``seed`` (None if it can)."""
     from rtguide_jax.explore import checkpoint, config
 
+    if "config" not in meta:
+        return "cannot resume: not a checkpoint of an exploration run (it saves no settings)"
     try:
-        _, meta = checkpoint.migrate({}, meta)
+        _, meta_v2 = checkpoint.migrate({}, meta)
     except ValueError as e:
-        return str(e)
-    if meta.get("seed") != seed:
-        return f"checkpoint was made with --seed {meta.get('seed')}, not {seed}"
-    saved = config.flatten(meta["config"])
+        return f"cannot resume: {e}"
+    if meta_v2.get("seed") != seed:
+        return f"checkpoint was made with --seed {meta_v2.get('seed')}, not {seed}"
+    saved = config.flatten(meta_v2["config"])
     ours = config.flatten(config.to_dict(cfg))
-    diff = config.differences(meta["config"], cfg)
+    diff = config.differences(meta_v2["config"], cfg)
     if diff:
         return "checkpoint was made with " + ", ".join(
             f"{config.flag_of(p)} {saved.get(p)} (not {ours.get(p)})" for p in diff)
+    try:
+        checkpoint.check(arrays, meta)
+    except ValueError as e:
+        return f"cannot resume: {e}"
     return None
 
 
@@ -185,10 +204,13 @@ def cmd_explore(args) -> int:
     if args.resume:
         try:
             arrays, meta = rio.load_checkpoint(ckpt_dir)
-        except (OSError, ValueError, KeyError) as e:
-            return _fail(f"cannot read the checkpoint in {args.resume!r}: {e}")
-        if err := _resume_error(meta, cfg, args.seed):
+        except (OSError, ValueError) as e:
+            return _fail(f"cannot resume from {args.resume!r}: {e}")
+        if err := _resume_error(arrays, meta, cfg, args.seed):
             return _fail(err)
+        scene_name = args.scene_file or args.scene
+        if meta.get("scene", scene_name) != scene_name:
+            return _fail(f"checkpoint was made on scene {meta['scene']!r}, not {scene_name!r}")
     from rtguide_jax import parallel
 
     if args.devices > 1:  # before the scene's first array
@@ -210,16 +232,22 @@ def cmd_explore(args) -> int:
         sinks = _start_sinks(args)
     except (ImportError, OSError) as e:
         return _fail(str(e))
+    if err := _make_folder(out):
+        for sink in sinks:
+            sink.close()
+        return _fail(err)
     t0 = time.perf_counter()
-    _run_with_progress(explorer, budget, sinks, ckpt_dir, quiet=args.quiet)
+    _run_with_progress(explorer, budget, sinks, ckpt_dir, {"budget": budget, "scene": args.scene_file or args.scene},
+                       quiet=args.quiet)
     result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0)
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
     print(_summary(result, out), file=sys.stderr)
     return 0
 
 
-def _run_with_progress(explorer, budget, sinks, ckpt_dir, *, quiet):
-    """Runs the explorer to ``budget`` with a progress bar, the sinks and a checkpoint after each step."""
+def _run_with_progress(explorer, budget, sinks, ckpt_dir, run_meta, *, quiet):
+    """Runs the explorer to ``budget`` with a progress bar, the sinks and a checkpoint (with
+    ``run_meta``) after each step."""
     from tqdm import tqdm
 
     from rtguide_jax import io as rio
@@ -239,8 +267,7 @@ def _run_with_progress(explorer, budget, sinks, ckpt_dir, *, quiet):
 
     def checkpoint(explorer):
         arrays, meta = explorer.state_dict()
-        meta["budget"] = budget
-        rio.save_checkpoint(ckpt_dir, arrays, meta)
+        rio.save_checkpoint(ckpt_dir, arrays, {**meta, **run_meta})
 
     try:
         explorer.run(budget, callback=progress, checkpoint=checkpoint)
@@ -370,8 +397,15 @@ QUICKSTART_SCENE = "apartment3"
 DEFAULT_BUDGET = 40.0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (``rtguide: error: ...``, exit 2) instead of the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"rtguide: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rtguide", description="RT-GuIDE in JAX")
+    p = _Parser(prog="rtguide", description="RT-GuIDE in JAX")
     p.add_argument("--no-compile-cache", action="store_true",
                    help="do not use JAX's persistent compilation cache (default: kept in "
                         "$XDG_CACHE_HOME/rtguide_jax/jax, or $RTGUIDE_CACHE_DIR)")

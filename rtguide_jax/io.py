@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 
 import numpy as np
 
@@ -140,6 +141,21 @@ def _atomic_write(path: str, payload: bytes) -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+    _fsync_folder(folder)
+
+
+def _fsync_folder(folder: str) -> None:
+    """Makes a rename inside ``folder`` durable (POSIX: the directory entry is data of the folder)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # e.g. a platform that cannot open folders
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def save_checkpoint(folder: str, arrays: dict, meta: dict) -> None:
@@ -148,12 +164,12 @@ def save_checkpoint(folder: str, arrays: dict, meta: dict) -> None:
     A checkpoint is valid when ``state.json`` names the arrays file it goes with, so a kill at
     any moment leaves the previous checkpoint intact.
     """
-    import io as _io
+    from io import BytesIO  # the standard library's (imports are absolute)
 
     os.makedirs(folder, exist_ok=True)
     step = int(meta["step"])
     name = f"arrays-{step:06d}.npz"
-    buf = _io.BytesIO()
+    buf = BytesIO()
     np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
     _atomic_write(os.path.join(folder, name), buf.getvalue())
     meta = {**meta, "arrays": name}
@@ -164,8 +180,25 @@ def save_checkpoint(folder: str, arrays: dict, meta: dict) -> None:
 
 
 def load_checkpoint(folder: str):
-    with open(os.path.join(folder, "state.json")) as f:
-        meta = json.load(f)
-    with np.load(os.path.join(folder, meta["arrays"]), allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
+    """(arrays, meta) of the checkpoint in ``folder``.  Raises ValueError, with what is wrong, for
+    a state.json that is not JSON or names no arrays file, a missing, truncated or corrupt arrays
+    file, or one holding pickled objects (never loaded)."""
+    state = os.path.join(folder, "state.json")
+    try:
+        with open(state) as f:
+            meta = json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{state} is not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("arrays"), str):
+        raise ValueError(f"{state} names no arrays file: not a checkpoint of rtguide_jax")
+    path = os.path.join(folder, os.path.basename(meta["arrays"]))
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ValueError(f"{path} is missing") from None
+    except ValueError as e:  # object arrays: np.load refuses to unpickle them
+        raise ValueError(f"{path} holds objects that need pickle ({e}); refused") from None
+    except (OSError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path} is truncated or corrupt ({e})") from None
     return arrays, meta

@@ -118,13 +118,20 @@ def test_bad_ply_files_fail_before_allocating(tmp_path):
     (["explore", "--plan-time-limit", "0"], "--plan-time-limit"),
     (["explore", "--plan-time-limit", "nan"], "--plan-time-limit"),
     (["explore", "--max-expansions", "0"], "--max-expansions"),
+    (["explore", "--budget", "inf"], "--budget"),
+    (["explore", "--budget", "nan"], "--budget"),
+    (["explore", "--iterations", "0"], "--iterations"),
+    (["explore", "--width", "-4"], "--width"),
+    (["explore", "--policy", "greedy"], "--policy"),
+    (["render", "--gaussians", "0"], "--gaussians"),
+    (["render", "--width", "0"], "--width"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     out = tmp_path / "o"
     code = cli.main(argv + ["--out", str(out)])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and message in err[0]
-    assert not out.exists() or not any(p.name != ".rtguide_write_test" for p in out.iterdir())
+    assert not out.exists()  # nothing written, not even the folder
 
 
 def test_cli_unwritable_output_and_unreadable_scene(tmp_path, capsys):
@@ -533,3 +540,95 @@ def test_cli_keeps_a_persistent_compilation_cache_unless_told_not_to(tmp_path):
     assert sorted(os.listdir(tmp_path / "cache")) == sorted(entries)  # nothing new to compile
     render(tmp_path / "off", "--no-compile-cache")
     assert not (tmp_path / "off").exists() or not os.listdir(tmp_path / "off")
+
+
+def _checkpoint_folder(tmp_path, name, *, arrays=None, meta=None, state_text=None, arrays_bytes=None):
+    run = tmp_path / name
+    ckpt = run / "checkpoint"
+    if arrays is not None:
+        rio.save_checkpoint(str(ckpt), arrays, meta)
+    else:
+        ckpt.mkdir(parents=True)
+    if state_text is not None:
+        (ckpt / "state.json").write_text(state_text)
+    if arrays_bytes is not None:
+        meta_now = json.loads((ckpt / "state.json").read_text())
+        (ckpt / meta_now["arrays"]).write_bytes(arrays_bytes)
+    return run
+
+
+def test_cli_resume_refuses_missing_corrupt_and_foreign_checkpoints(tmp_path, capsys):
+    """--resume: no checkpoint, a state.json that is not JSON, a truncated or pickled arrays
+    file, a checkpoint of something else, one that lacks the map: each one line, exit 2, and
+    the folder left as it was."""
+    ok_meta = {"step": 3, "config": {"seed": 0}}
+    cases = [
+        (tmp_path / "none", "no checkpoint to resume"),
+        (_checkpoint_folder(tmp_path, "notjson", arrays={"x": np.zeros(3)}, meta=ok_meta, state_text="{oops"),
+         "not valid JSON"),
+        (_checkpoint_folder(tmp_path, "noarrays", arrays={"x": np.zeros(3)}, meta=ok_meta, state_text='{"step": 1}'),
+         "names no arrays file"),
+        (_checkpoint_folder(tmp_path, "truncated", arrays={"x": np.zeros(300)}, meta=ok_meta,
+                            arrays_bytes=b"PK\x03\x04 truncated"), "truncated or corrupt"),
+        (_checkpoint_folder(tmp_path, "pickled", arrays={"x": np.array([{"a": 1}], dtype=object)}, meta=ok_meta),
+         "pickle"),
+        (_checkpoint_folder(tmp_path, "foreign", arrays={"x": np.zeros(3)}, meta={"step": 3, "model": "resnet"}),
+         "not a checkpoint of an exploration run"),
+        (_checkpoint_folder(tmp_path, "nomap", arrays={"x": np.zeros(3)},
+                            meta={"step": 3, "version": 2, "seed": 0, "config": config.to_dict(explore.ExploreConfig())}),
+         "not a checkpoint of an exploration run (no sim_time"),
+    ]
+    for run, message in cases:
+        before = sorted(str(p) for p in run.rglob("*")) if run.exists() else None
+        code = cli.main(["explore", "--resume", str(run), "--quiet"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0], (run.name, err)
+        assert (sorted(str(p) for p in run.rglob("*")) if run.exists() else None) == before
+
+
+_KILLER = """
+import os, signal, sys
+from rtguide_jax import cli, mapping
+mode, n = sys.argv[1], int(sys.argv[2])
+count = [0]
+def die_on(fn):
+    def wrapped(*a, **k):
+        count[0] += 1
+        if count[0] == n:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return fn(*a, **k)
+    return wrapped
+if mode == "write":  # during the n-th atomic write: its temp file written, not yet renamed
+    os.replace = die_on(os.replace)
+else:  # while mapping the n-th frame (mid-step)
+    mapping.OnlineMapper.add_frame = die_on(mapping.OnlineMapper.add_frame)
+sys.exit(cli.main(sys.argv[3:]))
+"""
+
+
+def test_a_run_killed_at_any_moment_resumes_to_the_same_end(tmp_path):
+    """SIGKILL early, mid-step and in the middle of a checkpoint write; ``--resume`` then ends
+    where the uninterrupted run ends (same trajectory, same map, byte for byte)."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "RTGUIDE_CACHE_DIR": str(tmp_path / "cache")}
+    flags = ["explore", "--scene", "box_room", "--budget", "5", "--plan-time-limit", "inf", "--max-expansions", "200",
+             "--width", "48", "--height", "36", "--test-views", "2", "--quiet"]
+
+    def run(*argv, kill=None):
+        pre = ["-c", _KILLER, *kill] if kill else ["-m", "rtguide_jax.cli"]
+        return subprocess.run([sys.executable, *pre, *argv], env=env, capture_output=True, text=True, timeout=900)
+
+    straight = run(*flags, "--out", str(tmp_path / "straight"))
+    assert straight.returncode == 0, straight.stderr[-2000:]
+    want = [(tmp_path / "straight" / name).read_bytes() for name in ("trajectory.csv", "map.ply")]
+    # Frame 2 is the first step's (frame 1 the start's): killed before any checkpoint is whole
+    # the run has nothing to resume; later kills leave the last whole checkpoint.
+    for kill in (("frame", "3"), ("frame", "5"), ("write", "4"), ("write", "7")):
+        out = tmp_path / "_".join(kill)
+        killed = run(*flags, "--out", str(out), kill=kill)
+        assert killed.returncode == -9, killed.stderr[-2000:]
+        assert not (out / "metrics.json").exists()
+        assert not any(p.name.startswith(".tmp-") and p.stat().st_size == 0 for p in (out / "checkpoint").iterdir())
+        resumed = run(*flags, "--resume", str(out))
+        assert resumed.returncode == 0, (kill, resumed.stderr[-2000:])
+        got = [(out / name).read_bytes() for name in ("trajectory.csv", "map.ply")]
+        assert got == want, kill

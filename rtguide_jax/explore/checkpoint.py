@@ -79,6 +79,18 @@ _V1_POLICY_ARRAYS = {"frontier_grid": "frontier_grid", "seen_grid": "floor_grid"
 _V1_POLICY_META = ("graph", "rng", "target", "abandoned", "survey", "survey_done_at", "frontier_done")
 
 
+_META_KEYS = ("step", "sim_time", "state", "collisions", "stuck", "log", "history", "mapper", "mapper_rng")
+_ARRAY_KEYS = ("g_means", "g_active", "u_value", "u_seen")
+
+
+def check(arrays: dict, meta: dict) -> None:
+    """Raises ValueError unless (arrays, meta) is an exploration checkpoint this code can resume."""
+    missing = [k for k in _META_KEYS if k not in meta] + [k for k in _ARRAY_KEYS if k not in arrays]
+    if missing:
+        raise ValueError(f"not a checkpoint of an exploration run (no {', '.join(missing)})")
+    migrate(arrays, meta)
+
+
 def migrate(arrays: dict, meta: dict) -> tuple[dict, dict]:
     """A checkpoint of any version as a version-2 one (the one migration table of checkpoints)."""
     version = meta.get("version", 1)
