@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import time
@@ -57,8 +58,9 @@ METHODS = {
 
 
 def method_config(method: str, devices: int = 1):
-    """The ExploreConfig of ``method`` (METHODS), with the mapper on ``devices`` devices."""
-    cfg = explore.ExploreConfig()
+    """The ExploreConfig of ``method`` (METHODS), with the mapper on ``devices`` devices.  The A* is
+    bounded by expansions only (no wall-time limit), so a run's path does not follow the machine."""
+    cfg = config.replace(explore.ExploreConfig(), "planner.time_limit", math.inf)
     for path, value in {**METHODS[method], "mapper.devices": devices}.items():
         cfg = config.replace(cfg, path, value)
     return cfg

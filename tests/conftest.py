@@ -15,3 +15,30 @@ if "RTGUIDE_CACHE_DIR" not in os.environ:
     import tempfile
 
     os.environ["RTGUIDE_CACHE_DIR"] = tempfile.mkdtemp(prefix="rtguide_test_cache_")
+
+
+# Under CI (CI=true) every optional extra is installed (.ci/run), so a test skipped for a missing
+# dependency means a broken install: the session fails instead of passing with fewer tests.
+_skipped: list = []
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped and os.environ.get("CI") == "true":
+        _skipped.append(f"{report.nodeid}: {report.longrepr[-1] if isinstance(report.longrepr, tuple) else report.longrepr}")
+
+
+def pytest_collectreport(report):  # a module skipped whole (pytest.importorskip at its top)
+    if report.skipped and os.environ.get("CI") == "true":
+        _skipped.append(f"{report.nodeid}: {report.longrepr[-1] if isinstance(report.longrepr, tuple) else report.longrepr}")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _skipped and os.environ.get("CI") == "true" and exitstatus == 0:
+        session.exitstatus = 1
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _skipped and os.environ.get("CI") == "true":
+        terminalreporter.write_line(f"CI: {len(_skipped)} test(s) skipped; under CI nothing may be skipped:", red=True)
+        for line in _skipped:
+            terminalreporter.write_line(f"  {line}", red=True)

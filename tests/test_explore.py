@@ -192,7 +192,7 @@ def test_cli_explore_end_to_end(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     code = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "explore", "--scene", "box_room", "--budget", "3",
-                           "--out", str(out), "--quiet", "--rerun", str(out / "run.rrd"),
+                           "--plan-time-limit", "inf", "--out", str(out), "--quiet", "--rerun", str(out / "run.rrd"),
                            "--viz", "--viz-port", str(_free_port())], env=env, capture_output=True, text=True, timeout=900)
     assert code.returncode == 0, code.stderr[-2000:]
     assert "live view at http://127.0.0.1:" in code.stderr
@@ -246,13 +246,13 @@ def test_cli_plan_in_a_saved_map(tmp_path, capsys):
     g = wall_map(tmp_path / "map.ply")
     out = tmp_path / "plan"
     code = cli.main(["plan", "--map", str(tmp_path / "map.ply"), "--start", "0.3,0,0", "--goal", "2.6,0.9",
-                     "--out", str(out)])
+                     "--time-limit", "inf", "--out", str(out)])
     assert code == 0, capsys.readouterr().err
     res = json.load(open(out / "plan.json"))
     assert (out / "plan.png").exists() and res["status"] == "ok" and res["reached_goal"]
     assert res["gaussians"] == g.capacity
     # The path is the planner's own, and no dense check finds a collision along it.
-    cfg = search.PlannerConfig(robot_radius=0.2, time_limit=30.0, max_expansions=20000)
+    cfg = search.PlannerConfig(robot_radius=0.2, time_limit=math.inf, max_expansions=20000)
     idx = collision.CollisionIndex.build(g, cfg.robot_radius)
     ref = search.plan(np.array([0.3, 0.0, 0.0]), np.array([2.6, 0.9]), idx.check, None, cfg)
     np.testing.assert_allclose(np.asarray(res["controls"]), np.asarray(ref.chosen.controls), atol=1e-4)
@@ -269,7 +269,7 @@ def test_cli_plan_in_a_saved_map(tmp_path, capsys):
                                                                    np.zeros((len(ys), 3)), np.full(len(ys), 0.5)))
     capsys.readouterr()
     assert cli.main(["plan", "--map", str(tmp_path / "closed.ply"), "--start", "0,0,0", "--goal", "2,0",
-                     "--max-expansions", "300"]) == 1
+                     "--max-expansions", "300", "--time-limit", "inf"]) == 1
     assert json.loads(capsys.readouterr().out)["reached_goal"] is False
 
 
@@ -286,11 +286,11 @@ def test_cli_plan_with_a_column_goes_around_a_table_top(tmp_path, capsys):
     for column in ("0", "0.7"):
         out = tmp_path / f"plan{column}"
         assert cli.main(["plan", "--map", str(tmp_path / "table.ply"), "--start", "0,0,0", "--goal", "3,0",
-                         "--check-column", column, "--out", str(out)]) == 0, capsys.readouterr().err
+                         "--check-column", column, "--time-limit", "inf", "--out", str(out)]) == 0, capsys.readouterr().err
         paths[column] = np.asarray(json.load(open(out / "plan.json"))["states"])[:, :2]
     under = lambda xy: bool(np.any((xy[:, 0] > 1.0) & (xy[:, 0] < 2.0) & (np.abs(xy[:, 1]) < 0.5)))  # noqa: E731
     assert under(paths["0"]) and not under(paths["0.7"])
-    cfg = search.PlannerConfig(robot_radius=0.2, time_limit=30.0, max_expansions=20000, check_column=0.7)
+    cfg = search.PlannerConfig(robot_radius=0.2, time_limit=math.inf, max_expansions=20000, check_column=0.7)
     idx = collision.CollisionIndex.build(g, cfg.robot_radius, heights=cfg.check_heights, column=0.7)
     ref = search.plan(np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.0]), idx.check, None, cfg)
     np.testing.assert_allclose(paths["0.7"], np.asarray(ref.chosen.states)[:, :2], atol=1e-4)

@@ -1,5 +1,7 @@
 """Sharded kernels (rtguide_jax.parallel) equal their single-device twins on 4 fake CPU devices."""
 
+import math
+
 import jax
 import numpy as np
 import pytest
@@ -51,7 +53,7 @@ def test_sharded_planner_takes_the_same_path():
     wall = np.stack([np.full_like(ys, 1.5), ys, np.full_like(ys, 0.3)], 1)
     wall = wall[np.abs(wall[:, 1] - 0.9) > 0.45]
     g = rg.Gaussians.create(wall, np.full(len(wall), 0.02), np.zeros((len(wall), 3)), np.full(len(wall), 0.5))
-    cfg = search.PlannerConfig(goal_radius=0.4, time_limit=60.0, max_expansions=400)
+    cfg = search.PlannerConfig(goal_radius=0.4, time_limit=math.inf, max_expansions=400)
     idx = collision.CollisionIndex.build(g, cfg.robot_radius)
     mesh = parallel.make_mesh(4)
     start, goal = np.array([0.3, 0.0, 0.0]), np.array([2.6, 0.9])

@@ -226,7 +226,7 @@ def box_world():
 
 
 def test_astar_returns_the_exhaustive_optimum():
-    cfg = search.PlannerConfig(resolution=None, goal_radius=0.45, n_traj=1, max_expansions=10**6, time_limit=60)
+    cfg = search.PlannerConfig(resolution=None, goal_radius=0.45, n_traj=1, max_expansions=10**6, time_limit=math.inf)
     g = box_world()
     idx = collision.CollisionIndex.build(g, cfg.robot_radius)
     start, goal = np.array([0.5, 0.0, 0.3]), np.array([1.45, 0.85])
@@ -256,7 +256,7 @@ def test_astar_returns_the_exhaustive_optimum():
 
 def test_chosen_trajectory_never_collides_and_maximises_utility():
     g = box_world()
-    cfg = search.PlannerConfig(goal_radius=0.4)
+    cfg = search.PlannerConfig(goal_radius=0.4, time_limit=math.inf)
     idx = collision.CollisionIndex.build(g, cfg.robot_radius)
     util = lambda states: np.asarray(states)[:, 1]  # noqa: E731 - prefer trajectories to the left
     res = search.plan(np.array([0.3, 0.0, 0.0]), np.array([2.6, 0.9]), idx.check, util, cfg)
@@ -276,7 +276,7 @@ def test_no_path_and_start_in_collision_are_statuses():
     wall = np.stack([np.full_like(ys, 1.0), ys, np.full_like(ys, 0.3)], 1)
     g = rg.Gaussians.create(wall, np.full(len(wall), 0.02), np.zeros((len(wall), 3)), np.full(len(wall), 0.5))
     idx = collision.CollisionIndex.build(g, 0.25)
-    cfg = search.PlannerConfig(max_expansions=300)
+    cfg = search.PlannerConfig(max_expansions=300, time_limit=math.inf)
     res = search.plan(np.array([0.0, 0.0, 0.0]), np.array([2.0, 0.0]), idx.check, None, cfg)
     assert res.status in ("no_path", "timeout")
     assert res.chosen is None or np.linalg.norm(res.chosen.states[-1][:2] - [2.0, 0.0]) > cfg.goal_radius
@@ -295,7 +295,7 @@ def test_an_overhang_blocks_only_a_planner_that_checks_its_height():
     g = rg.Gaussians.create(top, np.full(len(top), 0.02), np.zeros((len(top), 3)), np.full(len(top), 0.9))
     start, goal = np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.0])
     for heights, column, under in (((0.3,), 0.0, True), ((0.3, 0.7, 1.0), 0.0, False), ((0.3,), 0.7, False)):
-        cfg = search.PlannerConfig(check_heights=heights, check_column=column, time_limit=1e9, max_expansions=20000)
+        cfg = search.PlannerConfig(check_heights=heights, check_column=column, time_limit=math.inf, max_expansions=20000)
         idx = collision.CollisionIndex.build(g, cfg.robot_radius, heights=heights, column=column)
         res = search.plan(start, goal, idx.check, None, cfg)
         assert res.status == "ok" and res.chosen is not None
