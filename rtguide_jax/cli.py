@@ -340,7 +340,7 @@ def _bad_column(h: float) -> str | None:
 
 
 def cmd_plan(args) -> int:
-    """Plans in a saved map (any 3DGS PLY of the layout in DESIGN.md): primitive A* to a goal."""
+    """Plans in a saved map (any 3DGS PLY of the layout in docs/conventions.md): primitive A* to a goal."""
     try:
         start = _floats(args.start, 3, "--start")
         goal = _floats(args.goal, 2, "--goal")

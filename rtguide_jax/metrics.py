@@ -25,8 +25,8 @@ def _check_images(a, b):
 
 # The mean squared error of rounding a uniform [0, 1] signal to 8 bits, (1/255)^2 / 12: two images
 # closer than this cannot be told apart on a display (or in the 8-bit frames of a real dataset).
-# Without a floor one exactly reproduced view (a blank white wall, rendered saturated white: the
-# mesh apartment's test view 16, session 16) gives inf, and so does the mean over the test views.
+# Without a floor one exactly reproduced view (e.g. a blank white wall rendered saturated white)
+# gives inf, and so does the mean over the test views.
 PSNR_MSE_FLOOR = (1.0 / 255.0) ** 2 / 12.0
 PSNR_MAX = float(-10.0 * np.log10(PSNR_MSE_FLOOR))  # 58.92 dB
 

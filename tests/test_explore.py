@@ -359,7 +359,7 @@ def test_unknown_policy_uncertainty_rule_or_setting_fails_clearly():
 
 
 def test_gt_survey_records_when_its_path_is_done(tmp_path):
-    """survey_done_at (the GT survey's duration, issue 6's budget unit) is the simulated time at
+    """survey_done_at (the GT survey's duration, the unit of the budgets) is the simulated time at
     which the last survey point was reached, and survives a checkpoint."""
     scene = sim.make_scene("box_room")
     ex = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)

@@ -286,8 +286,8 @@ def test_no_path_and_start_in_collision_are_statuses():
 
 
 def test_an_overhang_blocks_only_a_planner_that_checks_its_height():
-    """A table top 0.72-0.78 m above the floor with nothing under it (the mesh apartment's one
-    contact at 800 s, session 14, was such an overhang): the default check height (0.3 m) drives
+    """A table top 0.72-0.78 m above the floor with nothing under it (a contact the mesh
+    apartment's tables can cause): the default check height (0.3 m) drives
     under it, check heights up to the robot's body (the mesh scene counts 0.1-1.2 m) or a column
     from 0.3 to 1.0 m go around."""
     xs, ys = np.meshgrid(np.arange(1.0, 2.0, 0.04), np.arange(-0.5, 0.5, 0.04))

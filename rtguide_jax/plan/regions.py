@@ -7,8 +7,8 @@ Omega_k = 1 / M_k sum_{mu in o} |mu_k - mu_{k-1}|, one segment-sum kernel.
 (at least one), so every cell is within a factor ~1.5 of the nominal 2.5 m.  Cutting from the
 box's corner at exactly 2.5 m instead leaves slivers: a 2.6 m high room gets a 0.1 m top layer
 that holds only the ceiling, a few hundred Gaussians seen at grazing angles from the 0.5 m
-camera whose mean displacement stays high, and those slivers won the cost-benefit on apartment0
-(the robot never left its start room; experiments/results/region_ranking_quickstart.json).
+camera whose mean displacement stays high, and such slivers win the cost-benefit (the robot
+then keeps looking at the ceiling of its start room).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ separates them:
   sort          the binning's integer sorts (NumPy on CPU, XLA elsewhere)
   reference     a slow dense renderer, independent of the above: the test oracle
 
-Conventions are those of DESIGN.md: OpenCV camera, camera-to-world poses, pixel centres at
+Conventions are those of docs/conventions.md: OpenCV camera, camera-to-world poses, pixel centres at
 (j + 0.5, i + 0.5), black background, depth = sum d_i a_i T_i (not normalised),
 silhouette = sum a_i T_i.
 """

@@ -1,7 +1,7 @@
 """Tile binning: which Gaussians touch which tile, in depth order.
 
 Every Gaussian's footprint (the ellipse where alpha * exp(-q) >= 1/255, see
-DESIGN.md) is intersected exactly with the rectangle of each tile's pixel
+docs/conventions.md) is intersected exactly with the rectangle of each tile's pixel
 centres, so binning changes no pixel.  Pairs (tile, Gaussian) are generated in
 global depth order into a buffer of static size ``max_pairs`` and stably sorted
 by tile key, which is the (tile, depth) sort of 3DGS / gsplat with the depth

@@ -1,6 +1,6 @@
 """Front-to-back alpha compositing of tiles, with a hand-written reverse pass.
 
-For pixel p and the depth-sorted Gaussians of its tile (DESIGN.md):
+For pixel p and the depth-sorted Gaussians of its tile (docs/conventions.md):
 
     a_i = min(0.99, alpha_i exp(-q_i)),  q_i = ((u - u_i)^2 / rx_i^2 + (v - v_i)^2 / ry_i^2) / 2
     contributions with a_i < 1/255 are skipped;

@@ -1,6 +1,6 @@
 """A slow, obviously correct renderer: the oracle the tiled renderer is tested against.
 
-As gsplat keeps a reference implementation beside its fast one, this module follows DESIGN.md
+As gsplat keeps a reference implementation beside its fast one, this module follows docs/conventions.md
 literally, every Gaussian at every pixel in one sequential front-to-back blend, and shares no
 code with ``projection``, ``binning`` or ``compositing`` (so a bug there cannot hide here):
 
@@ -27,7 +27,7 @@ def _sigmoid(x):
 def render_dense(means, colors, log_radii, logit_opacities, active, intr, R, t, near=0.01, t_stop=0.0):
     """Every Gaussian at every pixel, sequential front-to-back blend in float64.
 
-    Follows DESIGN.md literally: project, sort by depth, a = min(0.99, alpha exp(-q)),
+    Follows docs/conventions.md literally: project, sort by depth, a = min(0.99, alpha exp(-q)),
     skip a < 1/255, stop before T would drop below 1e-4, and (``t_stop`` > 0) stop after
     the contribution that brings T below ``t_stop``.
     """

@@ -22,7 +22,7 @@ from rtguide_jax.sim.floor import on_walkable, sample_mask
 from rtguide_jax.types import Intrinsics, Pose, camera_pose
 
 _INF = 1e9
-MAX_DEPTH = 5.0  # sensor truncation, metres (DESIGN.md)
+MAX_DEPTH = 5.0  # sensor truncation, metres (docs/conventions.md)
 
 
 @dataclasses.dataclass(frozen=True)
