@@ -1,4 +1,4 @@
-"""The heavy kernels spread over every local device with ``jax.sharding`` (docs/conventions.md, "Scaling out").
+"""The heavy kernels spread over every local device with ``jax.sharding`` (docs/conventions.md, "Several devices").
 
 A :func:`make_mesh` has two axes: ``"cand"`` (candidates: collision-check points of the
 primitives, candidate viewpoints) and ``"gauss"`` (the map's Gaussian axis).  Each kernel here
