@@ -54,75 +54,193 @@ def save_render_png(path: str, color: np.ndarray, depth: np.ndarray, silhouette:
 
 # --------------------------------------------------------------------- PLY
 
+PLY_REQUIRED = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0"]
+ANISOTROPY_TOLERANCE = 0.10  # scales differing by more than this (max / min - 1) count as anisotropic
+_PLY_HEAD_LIMIT = 1 << 16  # the header must end within this many bytes
+
+
+class PlyDroppedWarning(UserWarning):
+    """``read_ply`` kept less than the file holds (anisotropy, rotations, SH bands, properties)."""
+
+
 def write_ply(path: str, g) -> int:
-    """Writes the active Gaussians of ``g`` as a 3DGS PLY; returns how many were written."""
+    """Writes the active Gaussians of ``g`` as a 3DGS PLY; returns how many were written.
+
+    The standard layout (``PLY_PROPERTIES``), binary little-endian float32, through ``plyfile``:
+    opacity as a logit, scale_0..2 the log radius on all three axes, f_dc = (rgb - 0.5) / SH_C0,
+    rot = (1, 0, 0, 0), normals 0.  Written atomically (a temporary file, then a rename).
+    """
+    import io as _io
+
+    from plyfile import PlyData, PlyElement
+
     active = np.asarray(g.active) > 0.5
     means = np.asarray(g.means, np.float32)[active]
     n = len(means)
-    data = np.zeros((n, len(PLY_PROPERTIES)), np.float32)
-    data[:, 0:3] = means
-    data[:, 6:9] = (np.asarray(g.colors, np.float32)[active] - 0.5) / SH_C0
-    data[:, 9] = np.asarray(g.logit_opacities, np.float32)[active]
-    data[:, 10:13] = np.asarray(g.log_radii, np.float32)[active][:, None]
-    data[:, 13] = 1.0
-    header = "ply\nformat binary_little_endian 1.0\n" f"element vertex {n}\n"
-    header += "".join(f"property float {p}\n" for p in PLY_PROPERTIES) + "end_header\n"
-    _atomic_write(path, header.encode("ascii") + data.astype("<f4").tobytes())
+    data = np.zeros(n, dtype=[(p, "<f4") for p in PLY_PROPERTIES])
+    for i, p in enumerate(("x", "y", "z")):
+        data[p] = means[:, i]
+    f_dc = (np.asarray(g.colors, np.float32)[active] - 0.5) / SH_C0
+    for i in range(3):
+        data[f"f_dc_{i}"] = f_dc[:, i]
+    data["opacity"] = np.asarray(g.logit_opacities, np.float32)[active]
+    log_r = np.asarray(g.log_radii, np.float32)[active]
+    for i in range(3):
+        data[f"scale_{i}"] = log_r
+    data["rot_0"] = 1.0
+    buf = _io.BytesIO()
+    PlyData([PlyElement.describe(data, "vertex")], text=False, byte_order="<").write(buf)
+    _atomic_write(path, buf.getvalue())
     return n
 
 
-def read_ply(path: str):
-    """Reads a 3DGS PLY (ours or another tool's) into Gaussians.
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
 
-    Anisotropic scales become the radius of their largest axis (the paper: the principal axis
-    is the radius).  Raises ValueError, before allocating anything large, for a file that is not
-    a binary little-endian PLY, lacks a needed property, holds fewer bytes than its vertex count
-    says, or has non-finite rows.
-    """
-    import jax.numpy as jnp
 
-    from rtguide_jax.types import Gaussians
+def _ply_header(path: str):
+    """(PlyData with counts and properties but no data, data offset, data bytes); ValueError for a
+    file that is not a PLY, a header plyfile cannot parse, or one claiming more data than follows
+    (so that nothing is allocated for a truncated or lying file)."""
+    import io as _io
+
+    from plyfile import PlyData, PlyListProperty, PlyParseError
 
     size = os.path.getsize(path)
     with open(path, "rb") as f:
-        head = f.read(min(size, 1 << 16))
-    end = head.find(b"end_header\n")
-    if not head.startswith(b"ply") or end < 0:
-        raise ValueError(f"{path}: not a PLY file (no 'ply' magic or no end_header)")
-    lines = head[:end].decode("ascii", "replace").splitlines()
-    if "format binary_little_endian 1.0" not in lines:
-        raise ValueError(f"{path}: only binary_little_endian PLY is supported")
-    n, props, in_vertex = None, [], False
-    for line in lines:
-        parts = line.split()
-        if parts[:2] == ["element", "vertex"]:
-            n, in_vertex = int(parts[2]), True
-        elif parts[:1] == ["element"]:
-            in_vertex = False
-        elif parts[:1] == ["property"] and in_vertex:
-            if parts[1] not in ("float", "float32"):
-                raise ValueError(f"{path}: property {parts[-1]} is {parts[1]}, only float is supported")
-            props.append(parts[-1])
-    if n is None or n < 0:
-        raise ValueError(f"{path}: no vertex element")
-    need = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0"]
-    missing = [p for p in need if p not in props]
+        head = f.read(min(size, _PLY_HEAD_LIMIT))
+    if not head.startswith(b"ply"):
+        raise ValueError(f"{path}: not a PLY file (no 'ply' magic)")
+    if b"end_header" not in head:
+        raise ValueError(f"{path}: not a PLY file (no end_header in its first {_PLY_HEAD_LIMIT} bytes)")
+    stream = _io.BytesIO(head)
+    try:
+        header = PlyData._parse_header(stream)  # plyfile's own header parser; reads no data
+    except (PlyParseError, ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: bad PLY header ({_one_line(e)})") from None
+    offset = stream.tell()
+    body = size - offset
+    need = 0  # the fewest bytes the header's elements can take
+    for el in header.elements:
+        if header.text:  # each value at least one character and a separator
+            row = 2 * len(el.properties)
+        else:
+            row = sum(np.dtype(p.len_dtype if isinstance(p, PlyListProperty) else p.val_dtype).itemsize
+                      for p in el.properties)
+        need += el.count * row
+    if header.text:
+        need = max(need - 1, 0)
+    if body < need:
+        counts = ", ".join(f"{el.count} " + ("vertices" if el.name == "vertex" else f"'{el.name}' rows")
+                           for el in header.elements)
+        raise ValueError(f"{path}: truncated: header says {counts} (at least {need} bytes) "
+                         f"but only {body} bytes follow")
+    return header, offset, body
+
+
+def read_ply(path: str):
+    """Reads a 3DGS PLY (ours or another tool's) into isotropic Gaussians, through ``plyfile``.
+
+    Takes the reference 3DGS layout (x y z nx ny nz f_dc_0..2 f_rest_0..44 opacity scale_0..2
+    rot_0..3) and any file that has at least x, y, z, f_dc_0..2, opacity and scale_0, in any
+    order, binary little- or big-endian or ASCII, of any numeric property type (converted to
+    float32; doubles are rounded).  Colour = f_dc * SH_C0 + 0.5, the opacity logit as is, and the
+    radius of an anisotropic Gaussian the geometric mean of its scales: log radius = the mean of
+    scale_0..2 (those present), i.e. radius = exp(mean(log s)) = (s_0 s_1 s_2)^(1/3), the ball of
+    the same volume.  What this drops is said in one ``PlyDroppedWarning`` with counts: the
+    anisotropy (Gaussians whose scales differ by more than ``ANISOTROPY_TOLERANCE``), rotations
+    (ignored: the balls are isotropic), higher SH bands (f_rest_*: view-dependent colour; only
+    f_dc is kept), and unknown properties or other elements.  Our own files give no warning.
+
+    Raises ValueError, one line saying what is wrong and before allocating anything large, for a
+    file that is not a PLY or has a bad header, has no vertex element, lacks a required property
+    (named), claims more data than it holds (truncated), has malformed data, or has NaN or inf in
+    a kept value.
+    """
+    import warnings
+
+    import jax.numpy as jnp
+    from plyfile import PlyData, PlyListProperty, PlyParseError
+
+    from rtguide_jax.types import Gaussians
+
+    header, _, _ = _ply_header(path)
+    names = [el.name for el in header.elements]
+    if "vertex" not in names:
+        raise ValueError(f"{path}: no vertex element (elements: {', '.join(names) or 'none'})")
+    vprops = header["vertex"].properties
+    props = [p.name for p in vprops]
+    missing = [p for p in PLY_REQUIRED if p not in props]
     if missing:
-        raise ValueError(f"{path}: missing properties {', '.join(missing)}")
-    body = size - (end + len(b"end_header\n"))
-    if body < n * 4 * len(props):
-        raise ValueError(f"{path}: header says {n} vertices ({n * 4 * len(props)} bytes) but only {body} bytes follow")
-    data = np.fromfile(path, dtype="<f4", count=n * len(props), offset=end + len(b"end_header\n")).reshape(n, len(props))
-    col = {p: data[:, i] for i, p in enumerate(props)}
-    scales = np.stack([col[p] for p in ("scale_0", "scale_1", "scale_2") if p in col], 1).max(1)
-    means = np.stack([col["x"], col["y"], col["z"]], 1)
-    colors = np.stack([col["f_dc_0"], col["f_dc_1"], col["f_dc_2"]], 1) * SH_C0 + 0.5
-    logit = col["opacity"]
-    bad = ~(np.isfinite(means).all(1) & np.isfinite(colors).all(1) & np.isfinite(scales) & np.isfinite(logit))
+        raise ValueError(f"{path}: missing properties {', '.join(missing)} (has: {', '.join(props) or 'none'})")
+    lists = [p.name for p in vprops if isinstance(p, PlyListProperty)]
+    if bad := [p for p in lists if p in PLY_REQUIRED or p in PLY_PROPERTIES]:
+        raise ValueError(f"{path}: properties {', '.join(bad)} are lists, not numbers")
+    try:
+        with open(path, "rb") as f:
+            ply = PlyData.read(f, mmap="c")  # binary: a mapped view, nothing copied yet
+    except PlyParseError as e:
+        raise ValueError(f"{path}: malformed PLY data ({_one_line(e)})") from None
+    except (ValueError, TypeError, OSError) as e:  # e.g. plyfile's mmap of an unreadable stream
+        raise ValueError(f"{path}: cannot read the PLY data ({_one_line(e)})") from None
+    v = ply["vertex"].data
+    others = [f"{el.name} ({el.count})" for el in ply.elements if el.name != "vertex"]
+    n = len(v)
+    cols = lambda names: np.stack([np.asarray(v[p], np.float64) for p in names], 1)  # noqa: E731
+    log_s = cols([p for p in ("scale_0", "scale_1", "scale_2") if p in props])
+    means, f_dc, logit = cols(["x", "y", "z"]), cols(["f_dc_0", "f_dc_1", "f_dc_2"]), cols(["opacity"])[:, 0]
+    quat = [f"rot_{i}" for i in range(4)]
+    rot = cols(quat) if all(p in props for p in quat) else None
+    rest = [p for p in props if p.startswith("f_rest_")]
+    nonzero = np.zeros(n, bool)
+    for p in rest:  # one column at a time: 45 of them in a reference file
+        nonzero |= np.asarray(v[p]) != 0
+    rest_used = int(nonzero.sum())
+
+    with np.errstate(all="ignore"):
+        radius_log = log_s.mean(1)  # float64: three equal float32 scales give that scale exactly
+        colors = f_dc.astype(np.float32) * np.float32(SH_C0) + np.float32(0.5)  # float32, as before
+        kept = {"x, y, z": means, "f_dc": f_dc, "opacity": logit[:, None], "scale": log_s}
+        bad = np.zeros(n, bool)
+        where = []
+        for name, a in kept.items():
+            b = ~np.isfinite(a.astype(np.float32)).all(1)
+            if b.any():
+                where.append(name)
+                bad |= b
+        bad |= ~np.isfinite(radius_log.astype(np.float32))
     if bad.any():
-        raise ValueError(f"{path}: {int(bad.sum())} rows with NaN or inf (first at row {int(np.argmax(bad))})")
-    return Gaussians(means=jnp.asarray(means), colors=jnp.asarray(colors.astype(np.float32)),
-                     log_radii=jnp.asarray(scales), logit_opacities=jnp.asarray(logit),
+        raise ValueError(f"{path}: {int(bad.sum())} rows with NaN or inf in {', '.join(where) or 'scale'} "
+                         f"(first at row {int(np.argmax(bad))})")
+
+    dropped = []
+    if log_s.shape[1] > 1 and n:
+        spread = log_s.max(1) - log_s.min(1)
+        aniso = int((spread > np.log1p(ANISOTROPY_TOLERANCE)).sum())
+        if aniso:
+            dropped.append(f"anisotropy ({aniso} of {n} Gaussians have scales differing by more than "
+                           f"{ANISOTROPY_TOLERANCE:.0%}; radius = geometric mean of scale_0..2)")
+    if rot is not None and n:
+        with np.errstate(all="ignore"):
+            q = rot / np.linalg.norm(rot, axis=1, keepdims=True)
+            turned = int((~(np.abs(q[:, 0]) > 1 - 1e-6)).sum())
+        if turned:
+            dropped.append(f"rotations ({turned} of {n} not identity; ignored: isotropic)")
+    if rest:
+        dropped.append(f"higher SH bands ({len(rest)} f_rest properties, non-zero in {rest_used} of {n} "
+                       f"Gaussians: view-dependent colour dropped, only f_dc kept)")
+    known = set(PLY_PROPERTIES) | set(rest)
+    unknown = [p for p in props if p not in known]
+    if unknown:
+        dropped.append(f"unknown properties ({len(unknown)}: {', '.join(unknown)})")
+    if others:
+        dropped.append(f"other elements ({', '.join(others)})")
+    if dropped:
+        warnings.warn(f"{path}: read {n} Gaussians as isotropic balls; dropped: " + "; ".join(dropped),
+                      PlyDroppedWarning, stacklevel=2)
+    return Gaussians(means=jnp.asarray(means.astype(np.float32)), colors=jnp.asarray(colors.astype(np.float32)),
+                     log_radii=jnp.asarray(radius_log.astype(np.float32)),
+                     logit_opacities=jnp.asarray(logit.astype(np.float32)),
                      active=jnp.ones((n,), jnp.float32))
 
 
