@@ -382,6 +382,8 @@ def cmd_plan(args) -> int:
            "controls": [] if res.chosen is None else np.asarray(res.chosen.controls).round(4).tolist(),
            "states": [] if res.chosen is None else np.asarray(res.chosen.states).round(4).tolist()}
     if args.out:
+        if err := _make_folder(args.out):
+            return _fail(err)
         with open(os.path.join(args.out, "plan.json"), "w") as f:
             json.dump(out, f, indent=2)
         from rtguide_jax import report

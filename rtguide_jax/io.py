@@ -1,6 +1,6 @@
 """File I/O: images, 3DGS PLY maps, checkpoints.  Library code elsewhere never touches files.
 
-PLY layout (DESIGN.md, the standard 3DGS one): x y z nx ny nz f_dc_0..2 opacity scale_0..2
+PLY layout (docs/conventions.md, the standard 3DGS one): x y z nx ny nz f_dc_0..2 opacity scale_0..2
 rot_0..3, float32 little-endian binary; opacity as a logit, scale as a log radius (the same on
 all three axes: our Gaussians are isotropic), f_dc = (rgb - 0.5) / SH_C0, rot = (1, 0, 0, 0).
 """
