@@ -19,13 +19,16 @@ _STEPS = ((1, 0), (0, 1), (1, 1), (1, -1), (-1, 0), (0, -1), (-1, -1), (-1, 1)) 
 
 class FrontierMap:
     def __init__(self, bounds, *, resolution: float = 0.05, max_range: float = 5.0, band=(0.1, 2.0),
-                 ray_stride: int = 4, min_cluster: int = 8, robot_radius: float = 0.0, column_stride: int = 1):
+                 ray_stride: int = 4, min_cluster: int = 8, robot_radius: float = 0.0, column_stride: int = 1,
+                 obstacle_range: float | None = None):
         lo, hi = bounds
         self.origin = np.asarray(lo[:2], np.float64)
         self.res = float(resolution)
         self.shape = tuple(int(x) for x in np.ceil((np.asarray(hi[:2]) - self.origin) / self.res) + 1)
         self.grid = np.zeros(self.shape, np.uint8)
-        self.max_range = max_range
+        self.max_range = max_range  # metres along a ray marked free (ROS costmap_2d's raytrace_range)
+        # Metres within which a return marks its cell occupied (costmap_2d's obstacle_range); None: max_range.
+        self.obstacle_range = max_range if obstacle_range is None else float(obstacle_range)
         self.band = band
         self.stride = ray_stride  # image rows between cast rays
         self.column_stride = column_stride  # image columns between cast rays (1: every column, so
@@ -38,16 +41,22 @@ class FrontierMap:
         return np.clip(ij, 0, np.array(self.shape) - 1)
 
     def integrate(self, depth, pose, intr):
-        """Marks cells along each (subsampled) ray free, and its end occupied if in the obstacle band."""
+        """Marks cells along each (subsampled) ray free up to ``max_range``, and a return in the
+        obstacle band occupied if within ``obstacle_range`` (its cell is never marked free)."""
         s, c = self.stride, self.column_stride
         ii, jj = np.mgrid[s // 2 : intr.height : s, c // 2 : intr.width : c]
-        d = depth[ii, jj]
+        d = depth[ii, jj].reshape(-1)
         valid = d > 0
         d = np.where(valid, d, self.max_range)  # no return: free up to the range
-        cam = np.stack([(jj + 0.5 - intr.cx) / intr.fx * d, (ii + 0.5 - intr.cy) / intr.fy * d, d], -1).reshape(-1, 3)
+        rays = np.stack([(jj + 0.5 - intr.cx) / intr.fx, (ii + 0.5 - intr.cy) / intr.fy, np.ones(ii.shape)],
+                        -1).reshape(-1, 3)  # camera frame, unit depth
         R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
-        end = cam @ R.T + t
-        hit = valid.reshape(-1) & (end[:, 2] > self.band[0]) & (end[:, 2] < self.band[1])
+        end = (rays * d[:, None]) @ R.T + t
+        obstacle = valid & (end[:, 2] > self.band[0]) & (end[:, 2] < self.band[1]) & (d <= self.max_range)
+        hit = obstacle & (d <= self.obstacle_range)
+        far = d > self.max_range  # a return beyond the range: the ray is free up to the range only
+        if far.any():
+            end[far] = (rays[far] * self.max_range) @ R.T + t
         start = self.cell(t[:2])
         stop = self.cell(end[:, :2])
         n = int(np.max(np.abs(stop - start).max(1), initial=1)) + 1
@@ -55,7 +64,7 @@ class FrontierMap:
         cells = np.round(start[None, None, :] + f * (stop - start)[:, None, :]).astype(int)  # (R, n, 2)
         # Free along the ray, excluding its last cell when that cell holds the obstacle.
         last = np.zeros(cells.shape[:2], bool)
-        last[:, -1] = hit
+        last[:, -1] = obstacle
         free_cells = cells[~last]
         known_occ = self.grid[free_cells[:, 0], free_cells[:, 1]] == OCCUPIED
         self.grid[free_cells[~known_occ, 0], free_cells[~known_occ, 1]] = FREE

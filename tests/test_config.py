@@ -60,13 +60,20 @@ def test_a_version_1_config_migrates_with_the_defaults_of_its_time():
 def test_a_version_1_checkpoint_resumes_where_its_code_went(policy):
     """Checkpoints written by the explorer before the settings tree (tests/data/v1_checkpoints, made
     at 3 simulated s with the code of that time, and its own trajectory on to 5 s) load through the
-    migration and go on along the same path."""
+    migration; RT-GuIDE, unchanged since, goes on along the same path; FisherRF (whose frontier
+    grid has other ranges since) gets its grid and Hessian back and runs on."""
     arrays, meta = rio.load_checkpoint(os.path.join(DATA, policy, "checkpoint"))
     assert "version" not in meta and "target" in meta  # the old layout
     cfg = config.replace(config.replace(SMALL, "policy", policy), "capacity", 4096)
     ex = explore.Explorer(sim.make_scene("apartment3"), cfg, seed=5)
     ex.load_state_dict(arrays, meta)
     assert ex.step_count == meta["step"]
+    if policy == "fisherrf":
+        np.testing.assert_array_equal(ex.policy.floor.grid, arrays["frontier_grid"])
+        np.testing.assert_array_equal(np.asarray(ex.policy.h_train.means), arrays["h_train_means"])
+        ex.run(5.0)
+        assert ex.sim_time >= 5.0 or ex.finished
+        return
     ex.run(5.0)
     with open(os.path.join(DATA, policy, "log_after.json")) as f:
         want = np.asarray(json.load(f))

@@ -374,6 +374,7 @@ def test_gt_survey_records_when_its_path_is_done(tmp_path):
     ex.state[:2] = far
     ex.sim_time = 30.0
     assert gt.next_goal(ex) is None and gt.survey_done_at == 30.0
+    assert gt.decide(ex, None).finished == "survey complete"
     ex.sim_time = 40.0
     assert gt.next_goal(ex) is None and gt.survey_done_at == 30.0  # the first completion counts
     arrays, meta = ex.state_dict()

@@ -42,6 +42,7 @@ def state_dict(ex) -> tuple[dict, dict]:
     meta = {"version": VERSION, "seed": ex.seed, "config": config_mod.to_dict(ex.cfg),
             "step": ex.step_count, "sim_time": ex.sim_time, "state": ex.state.tolist(),
             "collisions": ex.collisions, "contacts": ex.contacts, "stuck": ex.stuck, "log": ex.log,
+            "finished": ex.finished, "finished_at": ex.finished_at,
             "history": ex.history, "mapper_rng": _rng_state(mapper.rng),
             "mapper": {"frames_seen": mapper.frames_seen, "max_pairs": mapper.max_pairs,
                        "n_keyframes": len(mapper.keyframes), "n_opt": len(leaves)},
@@ -69,6 +70,7 @@ def load_state_dict(ex, arrays: dict, meta: dict) -> None:
     ex.state = np.asarray(meta["state"], np.float64)
     ex.collisions, ex.stuck = meta["collisions"], meta["stuck"]
     ex.contacts = list(meta.get("contacts", []))
+    ex.finished, ex.finished_at = meta.get("finished"), meta.get("finished_at")
     ex.log, ex.history = meta["log"], meta["history"]
     ex.policy.load_state_dict({k[len(_PREFIX):]: v for k, v in arrays.items() if k.startswith(_PREFIX)},
                               meta["policy"])

@@ -57,4 +57,5 @@ def recovery_fraction(history: list[dict]) -> float | None:
     """The fraction of steps that turned in place for want of a plan."""
     if not history:
         return None
-    return float(np.mean([h.get("segments", 1) == 0 for h in history]))  # no segment executed: a recovery
+    return float(np.mean([h["branch"].startswith("recover") if "branch" in h else h.get("segments", 1) == 0
+                          for h in history]))

@@ -53,6 +53,8 @@ class Explorer:
         self.log: list[dict] = []
         self.history: list[dict] = []
         self.last_plan = self.last_decision = self.last_index = None
+        self.finished: str | None = None  # why the policy ended the run early (None: it has not)
+        self.finished_at: float | None = None  # simulated seconds when it did
         self.controls = primitives.control_set(cfg.planner.n_v, cfg.planner.v_max, cfg.planner.n_omega,
                                                cfg.planner.omega_max)
         self.evaluator = evaluation.Evaluator(scene, cfg.evaluation, self.intr, seed=seed)
@@ -153,7 +155,7 @@ class Explorer:
                               "policy": self.cfg.policy})
 
     def recover(self):
-        """No plan: turn in place (the other way after every four failures) and observe."""
+        """No plan (or the goal reached): turn in place (the other way after every four such steps) and observe."""
         self.stuck += 1
         w = self.cfg.planner.omega_max * (1 if (self.stuck // 4) % 2 == 0 else -1)
         self.execute(np.array([0.0, w], np.float32))
@@ -169,8 +171,14 @@ class Explorer:
         t_plan = time.perf_counter()
         res, decision = self.plan()
         plan_s = time.perf_counter() - t_plan
-        if res is None or res.chosen is None or len(res.chosen.controls) == 0:
-            branch = "recover_no_goal" if decision.goal is None else "recover_no_path"
+        if decision.finished is not None:
+            self.finished, self.finished_at = decision.finished, self.sim_time
+            branch = "finished"
+        elif res is None or res.chosen is None or len(res.chosen.controls) == 0:
+            if res is not None and res.chosen is not None:  # a plan of no motion: the robot is at its goal
+                branch = "arrived"  # it turns in place to look around
+            else:
+                branch = "recover_no_goal" if decision.goal is None else "recover_no_path"
             self.policy.no_plan(self, decision)
             self.recover()
         else:
@@ -189,8 +197,9 @@ class Explorer:
         return row
 
     def run(self, budget: float, callback: Callable | None = None, checkpoint: Callable | None = None):
-        """Steps until ``sim_time`` reaches ``budget``; ``callback(row)`` and ``checkpoint(self)`` after each."""
-        while self.sim_time < budget:
+        """Steps until ``sim_time`` reaches ``budget`` or the policy has finished; ``callback(row)``
+        and ``checkpoint(self)`` after each step."""
+        while self.sim_time < budget and self.finished is None:
             row = self.step()
             if callback:
                 callback(row)
@@ -209,6 +218,7 @@ class Explorer:
         result.update(collisions=self.collisions,
                       collisions_unmapped=sum(c["in_planning_map"] is False for c in self.contacts),
                       sim_time_s=self.sim_time, steps=self.step_count, **self.policy.summary(),
+                      finished=self.finished, finished_at_s=self.finished_at,
                       recovery_fraction=evaluation.recovery_fraction(self.history))
         return result, shots
 

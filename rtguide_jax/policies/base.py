@@ -3,7 +3,9 @@
 Each step the loop builds a :class:`rtguide_jax.explore.PlanningMap` (the collision index of the
 current map, the bumps the robot felt, the view utility) and asks the policy for a
 :class:`Decision`: where the motion-primitive A* should go, along which guidance path, and whether
-its top trajectories are ranked by the view utility (RT-GuIDE's eq. 11) or by cost alone.  The
+its top trajectories are ranked by the view utility (RT-GuIDE's eq. 11) or by cost alone; or
+that the method has finished (``Decision.finished``, e.g. no reachable frontier left), which ends
+the run before its budget, with the reason and the time recorded.  The
 loop then plans, executes the first segment, observes and maps; it tells the policy of every frame
 (:meth:`Policy.observe`), of a step that found no plan (:meth:`Policy.no_plan`) and of a finished
 step (:meth:`Policy.after_step`).  A policy keeps its own state and saves it in checkpoints.
@@ -21,6 +23,7 @@ class Decision(NamedTuple):
     path: list  # [(x, y)] the guidance path shown in plots (may be empty)
     use_utility: bool = False  # rank the A*'s top trajectories by the sum of view utility
     regions: Any = None  # plan.regions.RegionUtilities of this step, for plots (RT-GuIDE only)
+    finished: str | None = None  # why the method has nothing left to do: the run ends here
 
 
 class Policy(Protocol):

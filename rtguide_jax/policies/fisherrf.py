@@ -45,6 +45,7 @@ class FisherRF(Frontier):
                            for f, c in zip(fisher, top)])
 
     def after_step(self, world) -> None:
+        super().after_step(world)
         self.h_train = info.add_views(self.h_train, world.mapper.gaussians, self.info_intr, world.pose())
 
     def state_dict(self):

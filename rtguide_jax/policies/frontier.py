@@ -4,15 +4,26 @@ The policy keeps a 5 cm occupancy grid of the floor (:class:`rtguide_jax.baselin
 from the depth images; frontiers are known-free cells next to unknown ones, clustered; the
 primitives follow the grid path to the chosen cluster (its furthest point within the guidance's
 ``frontier_horizon``).  A frontier reached but not cleared (unknown cells the camera cannot see
-from there) is left out from then on, as frontier explorers blacklist them.
+from there), or one towards which ``MAX_FAILED_PLANS`` plans in a row failed, is blacklisted (as
+explore_lite does) and never chosen again.  When no reachable frontier is left, the method has
+finished: the run ends and records when.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from rtguide_jax.baselines import FrontierMap
 from rtguide_jax.policies.base import Decision, PolicyBase, along
-from rtguide_jax.policies.rtguide import new_floor_grid
+
+
+# The occupancy grid's ranges: ROS costmap_2d's defaults (explore_lite explores on such a costmap):
+# rays clear cells up to 3 m, returns within 2.5 m mark obstacles.  With the camera's full 5 m the
+# grid of a small apartment is known from its middle, and the method ends without entering rooms.
+RAYTRACE_RANGE = 3.0
+OBSTACLE_RANGE = 2.5
+MAX_FAILED_PLANS = 2  # failed plans in a row towards one frontier before it is blacklisted
+BLACKLIST_RADIUS = 0.5  # metres: a cluster whose centroid is this close to a blacklisted one is left out
 
 
 class Frontier(PolicyBase):
@@ -20,8 +31,11 @@ class Frontier(PolicyBase):
 
     def __init__(self, cfg, scene, *, seed: int):
         self.cfg = cfg
-        self.floor = new_floor_grid(scene, cfg)
-        self.done: list = []  # frontier targets reached (no longer goals)
+        self.floor = FrontierMap(scene.bounds, resolution=0.05, max_range=RAYTRACE_RANGE,
+                                 obstacle_range=OBSTACLE_RANGE, robot_radius=cfg.planner.robot_radius)
+        self.done: list = []  # blacklisted frontier targets (x, y): reached but not cleared, or unreachable
+        self.target: tuple | None = None  # the cluster centroid of the current goal
+        self.failed = 0  # failed plans in a row towards it
 
     def observe(self, world, depth, pose) -> None:
         self.floor.integrate(np.asarray(depth), pose, world.intr)
@@ -31,8 +45,8 @@ class Frontier(PolicyBase):
         dist = self.floor.distances(world.state[:2])
         clusters = self.floor.clusters(world.state[:2], dist)
         done = np.asarray(self.done, np.float64).reshape(-1, 2)
-        clusters = [c for c in clusters
-                    if not len(done) or np.min(np.linalg.norm(done - np.asarray(c["centroid"]), axis=1)) > 0.5]
+        clusters = [c for c in clusters if not len(done) or
+                    np.min(np.linalg.norm(done - np.asarray(c["centroid"]), axis=1)) > BLACKLIST_RADIUS]
         return clusters, dist
 
     def score(self, world, clusters) -> np.ndarray:
@@ -42,19 +56,38 @@ class Frontier(PolicyBase):
     def decide(self, world, pmap) -> Decision:
         clusters, dist = self.clusters(world)
         if not clusters:
-            return Decision(None, [])
-        target = clusters[int(np.argmax(self.score(world, clusters)))]["centroid"]
-        goal = along(self.floor.path(dist, target), target, self.cfg.guidance.frontier_horizon)
-        return Decision(goal, [])
+            self.target = None
+            return Decision(None, [], finished="no reachable frontier left")
+        target = tuple(float(v) for v in clusters[int(np.argmax(self.score(world, clusters)))]["centroid"])
+        if target != self.target:
+            self.target, self.failed = target, 0
+        path = self.floor.path(dist, target)
+        goal = along(path, target, self.cfg.guidance.frontier_horizon)
+        return Decision(goal, [tuple(world.state[:2])] + [tuple(p) for p in path])
 
     def no_plan(self, world, decision) -> None:
         goal = decision.goal
-        if goal is not None and np.linalg.norm(np.asarray(goal)[:2] - world.state[:2]) <= self.cfg.planner.goal_radius + 0.1:
+        if goal is None:
+            return
+        self.failed += 1
+        reached = np.linalg.norm(np.asarray(goal)[:2] - world.state[:2]) <= self.cfg.planner.goal_radius + 0.1
+        if reached:  # the goal is where the robot stands and the frontier is still there: not cleared
             self.done.append([float(goal[0]), float(goal[1])])
+        if (reached or self.failed >= MAX_FAILED_PLANS) and self.target is not None:
+            self.done.append(list(self.target))
+            self.target, self.failed = None, 0
+
+    def after_step(self, world) -> None:
+        if world.stuck == 0:  # the step executed a plan
+            self.failed = 0
 
     def state_dict(self):
-        return {"frontier_grid": self.floor.grid}, {"frontier_done": self.done}
+        return {"frontier_grid": self.floor.grid}, {"frontier_done": self.done, "frontier_target": self.target,
+                                                    "frontier_failed": self.failed}
 
     def load_state_dict(self, arrays, meta):
         self.floor.grid = np.array(arrays["frontier_grid"])
         self.done = [list(p) for p in meta.get("frontier_done", [])]
+        target = meta.get("frontier_target")
+        self.target = None if target is None else tuple(target)
+        self.failed = int(meta.get("frontier_failed", 0))

@@ -4,8 +4,8 @@ Lawnmower points 1.25 m apart where the robot fits, those reachable from the sta
 free floor (a 5 cm grid of the cells where the robot's disc plus 5 cm fits), visited nearest first
 by travel distance; the primitives follow the grid path to the current point (its furthest point
 within ``frontier_horizon``), so a point behind a wall is reached through the door.  A point is
-dropped when reached or after three failed plans towards it; ``survey_done_at`` records the
-simulated time at which the last point went.
+dropped when reached or after three failed plans towards it; when none is left the method has
+finished (the run ends), and ``survey_done_at`` records the simulated time at which the last point went.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ class GTSurvey(PolicyBase):
 
     def decide(self, world, pmap) -> Decision:
         goal = self.next_goal(world)
-        return Decision(goal, [])
+        return Decision(goal, [], finished="survey complete" if goal is None else None)
 
     def next_goal(self, world):
         grid = self.grid()
