@@ -3,12 +3,11 @@
 from types import SimpleNamespace
 
 import numpy as np
-import pytest
 
 from rtguide_jax import explore, sim
 from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN
 from rtguide_jax.explore import config
-from rtguide_jax.policies import Decision, Frontier, frontier
+from rtguide_jax.policies import Frontier, frontier
 from configs import SMALL
 
 FRONTIER = config.replace(SMALL, "policy", "frontier")
