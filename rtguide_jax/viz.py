@@ -26,6 +26,7 @@ BLOCKED_RGB = (220, 40, 40)
 CANDIDATE_RGB = (60, 120, 230)
 CHOSEN_RGB = (250, 180, 0)
 TRAJECTORY_RGB = (20, 20, 20)
+FRUSTUM_RGB = (230, 0, 230)  # not viser's default (20, 20, 20): the frustum sits on the trajectory's end
 
 
 @dataclasses.dataclass
@@ -165,8 +166,8 @@ class ViserView:
         if len(s.region_centres):
             sc.add_point_cloud("/regions/utility", s.region_centres, _utility_rgb(s.region_utility), point_size=0.25,
                                point_shape="circle")
-        sc.add_camera_frustum("/robot/camera", fov=s.fov_y, aspect=s.aspect, scale=0.3, wxyz=_wxyz(s.camera.R),
-                              position=np.asarray(s.camera.t, np.float64))
+        sc.add_camera_frustum("/robot/camera", fov=s.fov_y, aspect=s.aspect, scale=0.3, color=FRUSTUM_RGB,
+                              wxyz=_wxyz(s.camera.R), position=np.asarray(s.camera.t, np.float64))
         self.updates += 1
         return s
 
