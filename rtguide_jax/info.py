@@ -18,6 +18,21 @@
 * ``exact_trace`` = Tr(J Var J^T) = sum(Var * diag(J^T J)) for diagonal Var (eq. 9);
   ``hutchinson_trace`` estimates it with VJPs of random output-space probes;
   ``fisher_score`` is FisherRF's sum(diag(J^T J)_candidate / (H_train + lambda)).
+
+Non-finite inputs are left out, never propagated (finite inputs get exactly the answers they got
+before these rules):
+
+* A Gaussian with a NaN or inf parameter (``Gaussians.valid_mask``) is in no class (EXCLUDED), is
+  visible from no pose, adds nothing to any utility, has a zero column of J (diag(J^T J) = 0) and
+  adds nothing to a trace or a Fisher score.
+* A NaN or inf u leaves its Gaussian out of the classes (EXCLUDED: not in the mean and std, in
+  neither H nor L, not summed by mode "sum").
+* In a trace, a term Var * diag(J^T J) that is not finite (a NaN or inf variance, which times
+  the zero column of a left-out Gaussian is NaN) is left out; in a Fisher score, so is a term
+  h / (H_train + lambda) that is not finite (a NaN in H_train).
+* A pose with a NaN or inf entry sees nothing: no Gaussian is visible from it, its utility is 0
+  and diag(J^T J) is zero.
+* In ``visible(depth_image=...)``, a NaN depth reads as no measurement (as 0 does).
 """
 
 from __future__ import annotations
@@ -122,9 +137,10 @@ def planning_mask(g: Gaussians, *, ground_band: float = 0.1) -> jax.Array:
 
 
 def classify(u, mask) -> jax.Array:
-    """(N,) int: HIGH / OTHER / LOW by mean +- 0.5 std over ``mask``; EXCLUDED outside it."""
+    """(N,) int: HIGH / OTHER / LOW by mean +- 0.5 std over ``mask``; EXCLUDED outside it, and
+    where u is NaN or inf (such a u takes no part in the mean and std either)."""
     u = jnp.asarray(u, jnp.float32)
-    m = jnp.asarray(mask, bool)
+    m = jnp.asarray(mask, bool) & jnp.isfinite(u)  # a NaN or inf u is in no class
     count = jnp.maximum(jnp.sum(m), 1)
     mean = jnp.sum(jnp.where(m, u, 0.0)) / count
     std = jnp.sqrt(jnp.sum(jnp.where(m, (u - mean) ** 2, 0.0)) / count)
@@ -141,7 +157,11 @@ def visible(g: Gaussians, intr: Intrinsics, pose: Pose, *, max_range: float = 5.
     "Inside the image" is the renderer's footprint (where a >= 1/255) touching the image, so
     every Gaussian with a nonzero Jacobian column at the pose counts as visible.  With
     ``depth_image`` (H, W) (e.g. rendered depth / silhouette at the pose) a Gaussian whose
-    centre projects into the image must also lie no farther than that depth + tolerance there.
+    centre projects into the image must also lie no farther than that depth + tolerance there
+    (a depth of 0 or NaN there is no measurement: it hides nothing).
+
+    A Gaussian with a non-finite parameter is visible from no pose, and a pose with a non-finite
+    entry sees no Gaussian (the renderer's projection culls both).
     """
     proj = project(g, intr, pose, near=near)
     u, v = proj.means2d[:, 0], proj.means2d[:, 1]
@@ -155,7 +175,7 @@ def visible(g: Gaussians, intr: Intrinsics, pose: Pose, *, max_range: float = 5.
         j = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, intr.width - 1)
         i = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, intr.height - 1)
         ref = depth_image[i, j]
-        vis = vis & (~on | (ref <= 0) | (d <= ref + depth_tolerance))
+        vis = vis & (~on | (ref <= 0) | jnp.isnan(ref) | (d <= ref + depth_tolerance))
     return vis
 
 
@@ -251,6 +271,10 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, la
       mode: "count" (eq. 10) or "sum" (RT-GuIDE-sum: sum of u over visible Gaussians).
       occlusion: None (v(x, g) as the paper: in front, in range, in the image) or an
         :class:`Occlusion` (also not hidden behind nearer Gaussians).
+
+    Non-finite inputs are left out: a Gaussian with a NaN or inf parameter, or with a NaN or inf
+    u, counts for no pose (and is not in the classes' mean and std); a pose with a NaN or inf
+    entry sees nothing and gets 0.
     """
     uncertainty, poses = utility_inputs(g, uncertainty, poses, mode)
     return _view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range),
@@ -302,7 +326,8 @@ def jacobian_sq_norms(g: Gaussians, intr: Intrinsics, pose: Pose, *, tile_size: 
     """diag(J^T J): for every parameter, the sum over pixels and over (r, g, b, depth) of (dy/dtheta)^2.
 
     Returns a Gaussians-shaped pytree (``active`` is zero).  Exact, up to float32 rounding, wherever
-    no tile list overflows (as the renderer).
+    no tile list overflows (as the renderer).  A Gaussian with a NaN or inf parameter (and every
+    Gaussian, at a pose with a non-finite entry) gets zeros: the renderer leaves it out.
     """
     check_inputs(g, intr, pose)
     tile_capacity = int(-(-int(tile_capacity) // chunk) * chunk)
@@ -321,12 +346,23 @@ PARAMETER_FIELDS = ("means", "colors", "log_radii", "logit_opacities")
 
 
 def tree_dot(a: Gaussians, b: Gaussians):
-    """() sum over Gaussians and parameters of a * b, for Gaussians-shaped per-parameter pytrees."""
-    return sum(jnp.sum(getattr(a, f) * getattr(b, f)) for f in PARAMETER_FIELDS)
+    """() sum over Gaussians and parameters of a * b, for Gaussians-shaped per-parameter pytrees.
+
+    A product that is not finite is left out (a NaN or inf variance, also times the zero
+    diag(J^T J) of a Gaussian the renderer leaves out)."""
+    return sum(jnp.sum(_finite_or_zero(getattr(a, f) * getattr(b, f))) for f in PARAMETER_FIELDS)
+
+
+def _finite_or_zero(x):
+    return jnp.where(jnp.isfinite(x), x, 0.0)
 
 
 def exact_trace(g: Gaussians, var: Gaussians, intr: Intrinsics, pose: Pose, **kwargs) -> jax.Array:
-    """Tr(J Var J^T) at ``pose`` (paper eq. 9), Var diagonal, given as a Gaussians-shaped pytree."""
+    """Tr(J Var J^T) at ``pose`` (paper eq. 9), Var diagonal, given as a Gaussians-shaped pytree.
+
+    Always finite: a Gaussian with a NaN or inf parameter adds nothing (its column of J is zero),
+    nor does a NaN or inf entry of ``var`` (:func:`tree_dot` leaves out non-finite terms); a pose
+    with a non-finite entry gives 0."""
     return tree_dot(var, jacobian_sq_norms(g, intr, pose, **kwargs))
 
 
@@ -339,19 +375,22 @@ def variance_from_uncertainty(g: Gaussians, u) -> Gaussians:
 
 
 def fisher_score(g: Gaussians, h_train: Gaussians, intr: Intrinsics, pose: Pose, *, lam: float = 1e-6, **kwargs):
-    """FisherRF's acquisition: sum(diag(J^T J) at the candidate / (H_train + lambda))."""
+    """FisherRF's acquisition: sum(diag(J^T J) at the candidate / (H_train + lambda)).
+
+    Always finite: Gaussians with a NaN or inf parameter are left out, and so are terms that are
+    not finite (a NaN or inf in ``h_train``; :func:`fisher_sum`)."""
     return fisher_sum(g, jacobian_sq_norms(g, intr, pose, **kwargs), h_train, lam)
 
 
 def fisher_sum(g: Gaussians, h: Gaussians, h_train: Gaussians, lam):
     """() FisherRF's score from a candidate's diag(J^T J) ``h``: sum over the map's valid slots of
-    h / (h_train + lam)."""
+    h / (h_train + lam), leaving out terms that are not finite (a NaN in ``h`` or ``h_train``)."""
     mask = g.valid_mask()
     total = 0.0
     for f in PARAMETER_FIELDS:
         ratio = getattr(h, f) / (getattr(h_train, f) + lam)
         m = mask.reshape((-1,) + (1,) * (ratio.ndim - 1))
-        total = total + jnp.sum(jnp.where(m, ratio, 0.0))
+        total = total + jnp.sum(jnp.where(m & jnp.isfinite(ratio), ratio, 0.0))
     return total
 
 
@@ -390,7 +429,8 @@ def hutchinson_trace(key, g: Gaussians, var: Gaussians, intr: Intrinsics, pose: 
                      **render_kwargs):
     """Hutchinson estimate of Tr(J Var J^T): mean over Rademacher z in output space of |Var^1/2 J^T z|^2.
 
-    Returns (estimate, standard error).  One VJP per sample, so it scales to large images.
+    Returns (estimate, standard error).  One VJP per sample, so it scales to large images.  As
+    :func:`exact_trace`, non-finite terms (a NaN or inf variance) are left out (:func:`tree_dot`).
     """
     from rtguide_jax.render import render
 

@@ -10,8 +10,23 @@ Pure pieces:
                     spacing the view resolves (our addition, see MapperConfig.min_spacing).
   backproject       new Gaussians from masked pixels: radius depth / f, opacity 0.5,
                     the pixel's colour (SplaTAM).
-  prune_mask        opacity below 0.005 or radius above a bound (3DGS / SplaTAM).
+  prune_mask        opacity below 0.005 or radius above a bound (3DGS / SplaTAM), or a
+                    parameter gone NaN / inf.
   make_optimizer    optax Adam with per-parameter learning rates (multi_transform).
+
+Non-finite inputs (finite inputs get exactly the results they got before these rules):
+
+* Depth: NaN, inf, negative and zero depths are no measurement (:func:`sanitize_depth`): left
+  out of the depth term and of densification.
+* Colour: a pixel with a NaN or inf channel has no colour measurement (:func:`sanitize_rgb`): in
+  the colour terms (L1 and SSIM) it is filled on both sides with the rendered colour, held
+  constant, so it adds no colour error and passes no gradient, and it seeds no Gaussian (a new
+  Gaussian takes its pixel's colour).  Its depth, if valid, still counts in the depth term.
+* Pose: ``OnlineMapper.add_frame`` refuses a pose with a NaN or inf entry, or whose rotation is
+  not orthonormal (max |R^T R - I| >= 1e-4) or not proper (det R <= 0), with a ValueError that
+  says which.
+* Map: a Gaussian with a NaN or inf parameter is left out of every render and gets a zero
+  gradient (``Gaussians.valid_mask``), and :func:`prune_mask` prunes it at the end of the round.
 
 The stateful shell :class:`OnlineMapper` owns the map, the optimiser state, the
 keyframes and capacity growth, and returns the means before and after every
@@ -107,6 +122,42 @@ def sanitize_depth(depth):
     return jnp.where(jnp.isfinite(depth) & (depth > 0), depth, 0.0)
 
 
+def sanitize_rgb(rgb):
+    """(H, W, 3) float32 colours clipped to [0, 1]; a pixel with a NaN or inf channel is NaN in all
+    three (no colour measurement: the loss fills it with the render, and it seeds no Gaussian)."""
+    rgb = jnp.asarray(rgb, jnp.float32)
+    return jnp.where(colour_measured(rgb)[..., None], jnp.clip(rgb, 0, 1), jnp.nan)
+
+
+def colour_measured(rgb):
+    """(H, W) bool: pixels whose three channels are finite (the others have no colour)."""
+    return jnp.all(jnp.isfinite(rgb), axis=-1)
+
+
+ORTHONORMAL_TOLERANCE = 1e-4  # largest |R^T R - I| entry add_frame accepts in a pose's rotation
+
+
+def _check_pose(pose: Pose):
+    """Raises ValueError unless ``pose`` is a finite rigid transform: R (3, 3) orthonormal to
+    ``ORTHONORMAL_TOLERANCE`` with det R > 0, t (3,)."""
+    if not isinstance(pose, Pose):
+        raise TypeError(f"pose must be a Pose, got {type(pose).__name__}")
+    R = np.asarray(pose.R, np.float64)
+    t = np.asarray(pose.t, np.float64)
+    if R.shape != (3, 3) or t.shape != (3,):
+        raise ValueError(f"pose must have R (3, 3) and t (3,), got R {R.shape} and t {t.shape}")
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        part = "R" if not np.all(np.isfinite(R)) else "t"
+        raise ValueError(f"pose is not finite: {part} holds NaN or inf (R = {R.tolist()}, t = {t.tolist()})")
+    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if not err < ORTHONORMAL_TOLERANCE:
+        raise ValueError(f"pose rotation is not orthonormal: max |R^T R - I| = {err:.3g} "
+                         f"(tolerance {ORTHONORMAL_TOLERANCE:g})")
+    det = float(np.linalg.det(R))
+    if not det > 0:
+        raise ValueError(f"pose rotation is a reflection, not a rotation: det R = {det:.3g} (must be > 0)")
+
+
 def _check_frame(rgb, depth, intr: Intrinsics):
     rgb = np.asarray(rgb)
     depth = np.asarray(depth)
@@ -158,11 +209,17 @@ def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig
 def _loss_and_render(g, intr, frame, cfg, max_pairs):
     out = rendering.render(g, intr, frame.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
                            max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop, devices=cfg.devices)
-    valid = frame.depth > 0
+    depth = sanitize_depth(frame.depth)  # (a no-op on add_frame's frames) NaN never reaches a gradient
+    valid = depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
-    depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - frame.depth), 0.0)) / n_valid
-    color_l1 = jnp.mean(jnp.abs(out.color - frame.rgb))
-    similarity = ssim(out.color, frame.rgb)
+    depth_l1 = jnp.sum(jnp.where(valid, jnp.abs(out.depth - depth), 0.0)) / n_valid
+    # A pixel without colour (NaN) is the render on both sides, held constant: no error, no gradient.
+    measured = colour_measured(frame.rgb)[..., None]
+    held = jax.lax.stop_gradient(out.color)
+    pred = jnp.where(measured, out.color, held)
+    target = jnp.where(measured, frame.rgb, held)
+    color_l1 = jnp.mean(jnp.abs(pred - target))
+    similarity = ssim(pred, target)
     return depth_l1 + cfg.color_weight * color_l1 + cfg.ssim_weight * (1.0 - similarity), out
 
 
@@ -231,7 +288,9 @@ def backproject(rgb, depth, intr: Intrinsics, pose: Pose, mask, *, opacity=0.5, 
 
 
 def prune_mask(g: Gaussians, cfg: MapperConfig):
-    """(N,) bool: active Gaussians to remove."""
+    """(N,) bool: active Gaussians to remove: opacity below ``cfg.prune_opacity``, radius above
+    ``cfg.max_radius`` (both strict: a Gaussian exactly at a threshold stays), or a NaN or inf
+    parameter (``Gaussians.valid_mask``).  Inactive slots are never in it, whatever they hold."""
     return (g.active > 0.5) & ((g.opacities < cfg.prune_opacity) | (g.radii > cfg.max_radius) | ~g.valid_mask())
 
 
@@ -300,8 +359,15 @@ class OnlineMapper:
 
     # ------------------------------------------------------------------
     def add_frame(self, rgb, depth, pose: Pose) -> MapUpdate:
+        """Densifies, optimises over the window and prunes, for one RGB-D frame at a known pose.
+
+        NaN / inf / non-positive depths and pixels with a NaN or inf colour are no measurement
+        (see the module docstring); a pose with a non-finite entry or a rotation that is not
+        orthonormal with det > 0 raises ValueError, as do frames of the wrong shape.
+        """
         _check_frame(rgb, depth, self.intr)
-        frame = Frame(jnp.clip(jnp.asarray(rgb, jnp.float32), 0, 1), sanitize_depth(depth), pose)
+        _check_pose(pose)
+        frame = Frame(sanitize_rgb(rgb), sanitize_depth(depth), pose)
         added = self._densify(frame)
         window = self._window(frame)
         before = np.asarray(self.gaussians.means)
@@ -399,6 +465,8 @@ class OnlineMapper:
 
     # ------------------------------------------------------------------
     def _densify(self, frame: Frame) -> int:
+        # A pixel without colour seeds no Gaussian: it is no measurement for densification.
+        frame = frame._replace(depth=jnp.where(colour_measured(frame.rgb), frame.depth, 0.0))
         out = self.render(frame.pose)
         mask = densify_mask(out, frame.depth, self.cfg)
         new = backproject(frame.rgb, frame.depth, self.intr, frame.pose, mask, opacity=self.cfg.new_opacity,
@@ -544,5 +612,6 @@ def _train_step(g, opt_state, frame, idx, *, intr, cfg, optimizer, max_pairs):
 
 __all__ = [
     "MapperConfig", "Frame", "MapUpdate", "OnlineMapper", "mapping_loss", "densify_mask",
-    "backproject", "prune_mask", "make_optimizer", "sanitize_depth",
+    "backproject", "prune_mask", "make_optimizer", "sanitize_depth", "sanitize_rgb", "colour_measured",
+    "ORTHONORMAL_TOLERANCE",
 ]

@@ -129,7 +129,10 @@ class Gaussians:
         """(N,) bool: active and every parameter finite.
 
         A Gaussian with a NaN or inf parameter is *left out* of every kernel
-        (render, collision, utility) rather than poisoning the outputs.
+        (render: draws nothing, zero gradient; collision: no obstacle; utility and
+        information: no contribution) rather than poisoning the outputs, and the
+        mapper prunes it (``mapping.prune_mask``).  An opacity logit of -inf is
+        non-finite too (left out), although its opacity would be 0.
         """
         finite = (
             jnp.all(jnp.isfinite(self.means), axis=-1)

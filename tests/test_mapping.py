@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import rtguide_jax as rg
-from rtguide_jax import mapping, metrics, sim
+from rtguide_jax import info, mapping, metrics, sim
 
 INTR = rg.Intrinsics.from_fov(64, 48, 90.0)
 
@@ -137,6 +137,207 @@ def test_prune_removes_faint_and_oversized():
                             np.array([0.5, 0.001, 0.5, 0.5]))
     g = dataclasses.replace(g, active=g.active.at[3].set(0.0))
     np.testing.assert_array_equal(np.asarray(mapping.prune_mask(g, mapping.MapperConfig())), [False, True, True, False])
+
+
+# ------------------------------------------------- densification and pruning at their edges
+
+def _output(rendered_depth, silhouette):
+    rendered_depth = jnp.asarray(rendered_depth, jnp.float32)
+    return rg.render.RenderOutput(color=jnp.zeros(rendered_depth.shape + (3,)), depth=rendered_depth,
+                                  silhouette=jnp.asarray(silhouette, jnp.float32), overflowed_tiles=0, pairs=0,
+                                  pairs_dropped=0, candidates_unexamined=0)
+
+
+@pytest.mark.parametrize("factor", [None, 10.0])
+def test_densify_on_both_sides_of_the_depth_error_rule(factor):
+    """A nonzero median depth error (1 cm, over the measured pixels only: the 50 without a
+    measurement, whose |error| is 2 m, would lift the median to ~1.5 m if counted).  A pixel whose
+    rendered depth lies behind the measurement by 1% more than factor x the median densifies, one
+    by 1% less does not, nor one in front by twice the bound; the default factor is 50."""
+    cfg = mapping.MapperConfig() if factor is None else mapping.MapperConfig(depth_error_factor=factor)
+    factor = 50.0 if factor is None else factor
+    median = float(np.float32(2.01) - np.float32(2.0))  # the float32 error of the ordinary pixels
+    depth = np.zeros(100, np.float32)
+    depth[:50] = 2.0  # measured; 50: .. 100 have no measurement
+    rendered = np.full(100, 2.0, np.float32)
+    rendered[:50] = 2.01
+    bound = factor * median
+    rendered[0] = 2.0 + 1.01 * bound  # just beyond the rule: densifies
+    rendered[1] = 2.0 + 0.99 * bound  # just within it: not
+    rendered[2] = 2.0 - 2.0 * bound  # in front, by far more: not (only "behind" counts)
+    rendered[3] = 2.0 + 1.5 * bound  # well beyond: densifies
+    err = np.abs(rendered - depth)[:50]
+    assert np.median(err) == pytest.approx(median, rel=1e-6) and median > 0.009
+    mask = np.asarray(mapping.densify_mask(_output(rendered.reshape(10, 10), np.ones((10, 10))),
+                                           jnp.asarray(depth.reshape(10, 10)), cfg)).reshape(-1)
+    expected = np.zeros(100, bool)
+    expected[[0, 3]] = True
+    np.testing.assert_array_equal(mask, expected)
+    if factor == 50.0:  # 10x the median is not "far" under the default rule
+        rendered[4] = 2.0 + 1.01 * 10.0 * median
+        mask = mapping.densify_mask(_output(rendered.reshape(10, 10), np.ones((10, 10))),
+                                    jnp.asarray(depth.reshape(10, 10)), cfg)
+        assert not bool(np.asarray(mask).reshape(-1)[4])
+
+
+@pytest.mark.parametrize("threshold", [None, 0.8])
+def test_densify_on_both_sides_of_the_silhouette_rule(threshold):
+    """Silhouette just below the threshold (0.5 by default): densifies; at it or just above: not
+    (the rule is strict); a pixel without a measurement never, however empty its silhouette."""
+    cfg = mapping.MapperConfig() if threshold is None else mapping.MapperConfig(silhouette_threshold=threshold)
+    s = cfg.silhouette_threshold
+    assert s == (0.5 if threshold is None else threshold)
+    sil = np.array([[s * 0.99, s, s * 1.01, 0.0]], np.float32)
+    depth = np.array([[2.0, 2.0, 2.0, 0.0]], np.float32)
+    mask = np.asarray(mapping.densify_mask(_output(depth, sil), jnp.asarray(depth), cfg))
+    np.testing.assert_array_equal(mask, [[True, False, False, False]])
+
+
+@pytest.mark.parametrize("prune_opacity, max_radius", [(None, None), (0.1, 0.05)])
+def test_prune_on_both_sides_of_each_threshold(prune_opacity, max_radius):
+    """Opacity 1% below the threshold (0.005 by default): pruned; 1% above: kept.  Radius 1% above
+    the bound (0.5 m by default): pruned; 1% below: kept.  Inactive slots with the same values:
+    never in the mask, and the mapper's prune leaves them inactive."""
+    cfg = mapping.MapperConfig() if prune_opacity is None else mapping.MapperConfig(prune_opacity=prune_opacity,
+                                                                                    max_radius=max_radius)
+    if prune_opacity is None:
+        assert (cfg.prune_opacity, cfg.max_radius) == (0.005, 0.5)
+    op, rad = cfg.prune_opacity, cfg.max_radius
+    opac = np.array([0.99 * op, 1.01 * op, 0.5, 0.5, 0.99 * op, 0.5])
+    radii = np.array([0.5 * rad, 0.5 * rad, 1.01 * rad, 0.99 * rad, 2.0 * rad, 0.5 * rad])
+    expected = np.array([True, False, True, False, True, False])
+    g = rg.Gaussians.create(np.zeros((6, 3)), radii, np.zeros((6, 3)), opac)
+    np.testing.assert_array_equal(np.asarray(mapping.prune_mask(g, cfg)), expected)
+    # The same six, inactive, beside them: never pruned, never made active.
+    both = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), g,
+                                  dataclasses.replace(g, active=jnp.zeros(6, jnp.float32)))
+    np.testing.assert_array_equal(np.asarray(mapping.prune_mask(both, cfg)), np.r_[expected, np.zeros(6, bool)])
+    m = mapping.OnlineMapper(INTR, cfg)
+    m.gaussians = both
+    assert m._prune() == expected.sum()
+    np.testing.assert_array_equal(np.asarray(m.gaussians.active) > 0.5, np.r_[~expected, np.zeros(6, bool)])
+
+
+def test_prune_thresholds_are_strict():
+    """A Gaussian exactly at a threshold stays (logit 0 is opacity 0.5 exactly, log radius 0 is
+    1 m exactly): the rules are "below" and "above"."""
+    g = rg.Gaussians(means=jnp.zeros((2, 3)), colors=jnp.zeros((2, 3)), log_radii=jnp.array([0.0, -1.0]),
+                     logit_opacities=jnp.array([1.0, 0.0]), active=jnp.ones(2))
+    cfg = mapping.MapperConfig(prune_opacity=0.5, max_radius=1.0)
+    assert not np.asarray(mapping.prune_mask(g, cfg)).any()
+    cfg = mapping.MapperConfig(prune_opacity=0.5 + 1e-6, max_radius=1.0 - 1e-6)
+    np.testing.assert_array_equal(np.asarray(mapping.prune_mask(g, cfg)), [True, True])
+
+
+def test_densify_fills_only_free_slots_with_the_masked_pixels():
+    """Free slots holding anything (NaN, huge, opaque) are never drawn nor revived: the new
+    Gaussians go into free slots with exactly the back-projected values of the measured pixels
+    (radius depth / f, opacity 0.5, the pixel's colour), and the active ones are untouched."""
+    intr = rg.Intrinsics.from_fov(16, 12, 90.0)
+    cfg = mapping.MapperConfig(iterations=0, min_spacing=0.0)
+    m = mapping.OnlineMapper(intr, cfg, capacity=256)
+    rng = np.random.default_rng(0)
+    behind = rg.Gaussians.create(rng.uniform(-1, 1, (5, 3)) - [0, 0, 3], np.full(5, 0.1), np.zeros((5, 3)),
+                                 np.full(5, 0.9))  # behind the camera: the view is empty
+    junk = rg.Gaussians(means=jnp.full((256, 3), 0.0).at[:, 2].set(1.0), colors=jnp.full((256, 3), jnp.nan),
+                        log_radii=jnp.full(256, 3.0), logit_opacities=jnp.full(256, 9.0), active=jnp.zeros(256))
+    m.gaussians = junk.append(behind)
+    before = jax.tree_util.tree_map(np.asarray, m.gaussians)
+    m.opt_state = m.optimizer.init(m.gaussians)
+    depth = rng.uniform(1.0, 3.0, (12, 16)).astype(np.float32)
+    depth[rng.uniform(size=depth.shape) < 0.3] = 0.0
+    rgb = rng.uniform(0, 1, (12, 16, 3)).astype(np.float32)
+    pose = rg.Pose(np.eye(3, dtype=np.float32), np.zeros(3, np.float32))
+    added = m._densify(mapping.Frame(jnp.asarray(rgb), jnp.asarray(depth), pose))
+    ii, jj = np.nonzero(depth > 0)
+    assert added == len(ii)
+    act = np.asarray(m.gaussians.active) > 0.5
+    was = before.active > 0.5
+    assert act.sum() == was.sum() + added and np.all(act[was])
+    for f in ("means", "colors", "log_radii", "logit_opacities"):
+        np.testing.assert_array_equal(np.asarray(getattr(m.gaussians, f))[was], getattr(before, f)[was])
+    new = act & ~was
+    z = depth[ii, jj]
+    pts = np.stack([(jj + 0.5 - intr.cx) / intr.fx * z, (ii + 0.5 - intr.cy) / intr.fy * z, z], -1)
+    np.testing.assert_allclose(np.asarray(m.gaussians.means)[new], pts, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m.gaussians.radii)[new], z / intr.fx, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(m.gaussians.opacities)[new], 0.5, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(m.gaussians.colors)[new], rgb[ii, jj])
+    # The remaining free slots hold what they held.
+    np.testing.assert_array_equal(np.asarray(m.gaussians.log_radii)[~act], before.log_radii[~act & ~new])
+
+
+# ------------------------------------------------------------- the footprint at several opacities
+
+OPACITIES = [0.01, 0.1, 0.5, 0.99]
+
+
+def _at_pixel(u, v, z, r2d, intr):
+    """World point and radius (identity camera) of a Gaussian at pixel (u, v), depth z, 2-D radius r2d."""
+    return np.array([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z]), r2d * z / intr.fx
+
+
+@pytest.mark.parametrize("tile_size", [1, 8])
+@pytest.mark.parametrize("alpha", OPACITIES)
+def test_the_rendered_footprint_is_the_disc_where_a_reaches_1_over_255(alpha, tile_size):
+    """One Gaussian spanning several tiles: the renderer draws exactly the pixels where
+    alpha exp(-|p - mu|^2 / (2 r^2)) >= 1/255 (the disc of radius r sqrt(2 ln(255 alpha))),
+    with a = min(0.99, that) there, in NumPy float64.  With one-pixel tiles the binning alone
+    decides which pixels a Gaussian reaches, so a footprint narrower than the disc loses pixels."""
+    intr = rg.Intrinsics.from_fov(40, 32, 90.0)
+    u0, v0, r2d, z = 17.3, 14.6, 3.7, 2.0
+    mean, radius = _at_pixel(u0, v0, z, r2d, intr)
+    g = rg.Gaussians.create(mean[None], np.array([radius]), np.ones((1, 3)), np.array([alpha]))
+    out = rg.render.render(g, intr, rg.Pose(np.eye(3), np.zeros(3)), tile_size=tile_size)
+    jj, ii = np.meshgrid(np.arange(40) + 0.5, np.arange(32) + 0.5)
+    q = ((jj - u0) ** 2 + (ii - v0) ** 2) / (2 * r2d**2)
+    a = alpha * np.exp(-q)
+    assert np.min(np.abs(np.log(255 * a))) > 1e-4  # no pixel centre on the edge of the disc (float32 safe)
+    disc = a >= 1 / 255
+    ext = r2d * np.sqrt(2 * np.log(255 * alpha))
+    assert disc.sum() == np.sum((jj - u0) ** 2 + (ii - v0) ** 2 <= ext**2) > 4
+    sil = np.asarray(out.silhouette, np.float64)
+    np.testing.assert_array_equal(sil > 0, disc)
+    np.testing.assert_allclose(sil, np.where(disc, np.minimum(0.99, a), 0.0), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("alpha", OPACITIES)
+def test_visibility_is_the_footprint_touching_the_image(alpha):
+    """info.visible: a Gaussian off each side of the image, in line with a row or column of pixel
+    centres, is visible exactly when its footprint disc (a >= 1/255) holds a pixel centre of the
+    image (brute force over every pixel centre): 1% nearer than the footprint radius, visible; 1%
+    farther, not.  mapping.view_mask is the same disc grown by ``margin`` pixels against the
+    image's border, at margins 0 and 3.  Off a corner, visible is at least the brute-force disc."""
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    W, H, r2d, z = intr.width, intr.height, 1.6, 2.0
+    ext = r2d * np.sqrt(2 * np.log(255 * alpha))  # footprint radius in pixels
+    jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    centres = []
+    for s in (0.99, 1.01):
+        d = s * ext
+        centres += [(0.5 - d, 12.5), (W - 0.5 + d, 7.5), (20.5, 0.5 - d), (9.5, H - 0.5 + d)]  # sides
+        centres += [(0.5 - 0.75 * d, 0.5 - 0.75 * d), (W - 0.5 + 0.6 * d, H - 0.5 + 0.6 * d)]  # corners
+    centres += [(20.0, 15.0)]
+    uv = np.array(centres)
+    means, radii = zip(*(_at_pixel(u, v, z, r2d, intr) for u, v in uv))
+    g = rg.Gaussians.create(np.array(means), np.array(radii), np.zeros((len(uv), 3)), np.full(len(uv), alpha))
+    pose = rg.Pose(np.eye(3), np.zeros(3))
+    vis = np.asarray(info.visible(g, intr, pose))
+    q = ((jj[None] - uv[:, 0, None, None]) ** 2 + (ii[None] - uv[:, 1, None, None]) ** 2) / (2 * r2d**2)
+    a = alpha * np.exp(-q)
+    brute = (a >= 1 / 255).any(axis=(1, 2))
+    side = np.r_[[True] * 4 + [False] * 2, [True] * 4 + [False] * 2, True]
+    np.testing.assert_array_equal(vis[side], brute[side])
+    np.testing.assert_array_equal(brute[side], [True] * 4 + [False] * 4 + [True])
+    assert np.all(vis[brute])  # corners: visible holds at least every Gaussian that draws a pixel
+    for margin in (0.0, 3.0):
+        for s, expected in ((0.99, True), (1.01, False)):
+            d = s * (ext + margin)
+            uv = np.array([(-d, 12.5), (W + d, 7.5), (20.5, -d), (9.5, H + d)])
+            means, radii = zip(*(_at_pixel(u, v, z, r2d, intr) for u, v in uv))
+            g = rg.Gaussians.create(np.array(means), np.array(radii), np.zeros((4, 3)), np.full(4, alpha))
+            np.testing.assert_array_equal(np.asarray(mapping.view_mask(g, intr, pose, margin=margin)),
+                                          [expected] * 4, err_msg=f"margin {margin}, {s}")
 
 
 def test_bad_depth_is_no_measurement(frame):

@@ -22,6 +22,21 @@ of that segment (horizontal distance and the height outside [p_z, p_z + column])
 point covers the robot's whole height band, where checking several heights takes one query per
 height (and leaves the gaps between the balls unchecked).  GS-Planner checks a ball; a column is
 our addition for ground robots whose body spans table-top heights.
+
+Non-finite inputs (the same rule in every kernel, dense, grid, slab and column):
+
+* A Gaussian with a NaN or inf parameter (``Gaussians.valid_mask``) is *left out*: it is no
+  obstacle and hits no point.  Its centre or its radius is unknown, so it cannot be located; a
+  map whose parameters went NaN is the mapper's fault to fix (it prunes such Gaussians at the end
+  of every round, ``mapping.prune_mask``), not something to plan around.
+* A query point with a NaN or inf coordinate cannot be placed, so it is answered with the safe
+  answer: it *collides*.  Its hit count is the number of slots of the kernel's map (every slot
+  counts as hitting it; under ``parallel``'s split of the Gaussians, the sum over the shards) and
+  ``check`` / ``CollisionIndex.check`` return True for it whatever the tolerance and the map (an
+  empty map included).  It takes no candidates from the grid (it is moved outside it, as the
+  padding points are), and a slab index does not refuse it for its height.
+
+Finite points and finite maps get exactly the answers they got before these rules.
 """
 
 from __future__ import annotations
@@ -56,8 +71,14 @@ def _dist_sq(centres, points, column: float = 0.0):
     return dxy + dz * dz
 
 
+def finite_points(points) -> jax.Array:
+    """(M,) bool: the points (M, 3) whose three coordinates are finite (the others collide)."""
+    return jnp.all(jnp.isfinite(points), axis=-1)
+
+
 def collides(point, centres, reach_sq, valid, column: float = 0.0):
-    """Number of Gaussians hitting one point (3,) (or its column)."""
+    """Number of Gaussians hitting one point (3,) (or its column); a NaN point hits nothing here
+    (the kernels, :func:`dense_counts` and :func:`query`, answer non-finite points themselves)."""
     d2 = _dist_sq(centres, point, column)
     return jnp.sum((valid & (d2 < reach_sq)).astype(jnp.int32))
 
@@ -65,7 +86,8 @@ def collides(point, centres, reach_sq, valid, column: float = 0.0):
 @functools.partial(jax.jit, static_argnames=("chunk", "column"))
 def dense_counts(points, centres, reach_sq, valid, chunk, column=0.0):
     """(M,) int32 hits per point against every obstacle (arrays of :func:`obstacles`), the
-    obstacles scanned ``chunk`` at a time so memory stays bounded (the dense kernel)."""
+    obstacles scanned ``chunk`` at a time so memory stays bounded (the dense kernel).  A point
+    with a non-finite coordinate gets N, the number of slots (every slot hits it)."""
     n = centres.shape[0]
     pad = (-n) % chunk
     centres = jnp.pad(centres, ((0, pad), (0, 0)))
@@ -78,7 +100,7 @@ def dense_counts(points, centres, reach_sq, valid, chunk, column=0.0):
 
     blocks = (centres.reshape(-1, chunk, 3), reach_sq.reshape(-1, chunk), valid.reshape(-1, chunk))
     counts, _ = jax.lax.scan(body, jnp.zeros(points.shape[0], jnp.int32), blocks)
-    return counts
+    return jnp.where(finite_points(points), counts, jnp.int32(n))
 
 
 def _column(column) -> float:
@@ -90,7 +112,10 @@ def _column(column) -> float:
 
 def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
                chunk: int = 65536, column: float = 0.0):
-    """(M,) int: how many Gaussians hit each point (its column when ``column`` > 0; dense)."""
+    """(M,) int: how many Gaussians hit each point (its column when ``column`` > 0; dense).
+
+    Gaussians with a non-finite parameter hit nothing; a point with a non-finite coordinate gets
+    the map's capacity (every slot hits it: it collides, see the module docstring)."""
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 2)
     chex.assert_axis_dimension(points, 1, 3)
@@ -101,8 +126,12 @@ def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 
 
 def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
           tolerance: int = 0, column: float = 0.0) -> jax.Array:
-    """(M,) bool, True = collides: more than ``tolerance`` Gaussians within reach (dense kernel)."""
-    return hit_counts(points, g, robot_radius, radius_scale, ground_band=ground_band, column=column) > tolerance
+    """(M,) bool, True = collides: more than ``tolerance`` Gaussians within reach (dense kernel).
+
+    A Gaussian with a NaN or inf parameter is left out (no obstacle); a point with a NaN or inf
+    coordinate is True (collides), whatever the tolerance and the map."""
+    counts = hit_counts(points, g, robot_radius, radius_scale, ground_band=ground_band, column=column)
+    return (counts > tolerance) | ~finite_points(jnp.asarray(points, jnp.float32))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,7 +250,8 @@ class CollisionIndex:
     def hit_counts(self, points) -> jax.Array:
         """(M,) hits per point.  Work follows the candidates actually near the points: their
         (point, Gaussian) pairs are tested in fixed chunks, as many as they fill (one compiled
-        shape for every map and query, traced or not)."""
+        shape for every map and query, traced or not).  A point with a non-finite coordinate
+        gets the map's capacity (every slot hits it), as :func:`hit_counts`."""
         points, m = self.padded(points)
         counts, _ = query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
                           self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
@@ -245,14 +275,19 @@ class CollisionIndex:
         return points, m
 
     def check(self, points) -> jax.Array:
-        """(M,) bool: the same answers as :func:`check` on the map the index was built from."""
-        return self.hit_counts(points) > self.tolerance
+        """(M,) bool: the same answers as :func:`check` on the map the index was built from
+        (Gaussians with a non-finite parameter are no obstacle; a point with a non-finite
+        coordinate is True, collides, whatever the tolerance and the map)."""
+        counts = self.hit_counts(points)
+        return (counts > self.tolerance) | ~finite_points(jnp.asarray(points, jnp.float32))
 
     def _check_heights(self, points):
-        """A slab index answers only for points at its heights (concrete points are checked)."""
+        """A slab index answers only for points at its heights (concrete points are checked;
+        points with a non-finite coordinate are answered, True, wherever they are)."""
         if self.heights is None or isinstance(points, jax.core.Tracer):
             return
-        z = np.asarray(points)[:, 2]
+        p = np.asarray(points)
+        z = p[np.all(np.isfinite(p), axis=-1), 2]
         lo, hi = self.heights
         if z.size and (z.min() < lo - 1e-6 or z.max() > hi + 1e-6):
             raise ValueError(f"this slab index answers for heights in [{lo}, {hi}]; got points at "
@@ -316,9 +351,14 @@ def query(points, origin, cell, dims, order, start, centres, reach_sq, big, vali
     """Hits per point from the cells around it (27 for span 1, its own for span 0) plus the big
     list; returns (counts, candidate pairs tested).  ``column`` > 0 (span 0): distances to each
     point's vertical segment.  The arrays are a :class:`CollisionIndex`'s fields, passed one by
-    one so that the sharded query (``parallel.index_hit_counts``) can replicate them."""
+    one so that the sharded query (``parallel.index_hit_counts``) can replicate them.  A point with
+    a non-finite coordinate takes no candidates and gets N hits, the number of slots."""
     n = centres.shape[0]
     m = points.shape[0]
+    # A point with a non-finite coordinate collides (it gets n hits, below): it is moved outside
+    # the grid first, as the padding points are, so that it takes no candidates.
+    finite = finite_points(points)
+    points = jnp.where(finite[:, None], points, origin - 1e4)
     near = tuple(range(-span, span + 1))
     offsets = jnp.array([(a, b, c) for a in near for b in near for c in near], jnp.int32)
     k = offsets.shape[0]
@@ -353,4 +393,5 @@ def query(points, origin, cell, dims, order, start, centres, reach_sq, big, vali
     bslot = jnp.clip(big, 0, n - 1)
     bd2 = _dist_sq(centres[bslot][None], points[:, None], column)
     big_hits = jnp.sum(((big < n) & valid[bslot])[None] & (bd2 < reach_sq[bslot][None]), axis=1)
-    return grid_hits + big_hits.astype(jnp.int32), total
+    counts = grid_hits + big_hits.astype(jnp.int32)
+    return jnp.where(finite, counts, jnp.int32(n)), total

@@ -168,9 +168,16 @@ def render(
     """Renders colour, depth and silhouette of ``g`` seen from ``pose``.
 
     Args:
-      g: the map; inactive slots and slots with a non-finite parameter are left out.
+      g: the map; inactive slots and slots with a non-finite parameter are left out.  A Gaussian
+        with a NaN or inf mean, colour, log radius or opacity logit (``Gaussians.valid_mask``,
+        so an opacity logit of -inf too) draws nothing and gets a zero, finite gradient: the
+        projection replaces its parameters by harmless values before any arithmetic (the double
+        ``where`` of ``render.projection.project``) and culls it, so the image is bit for bit
+        that of the map with the slot inactive.
       intr: pinhole intrinsics (static: a new image size compiles anew).
-      pose: camera-to-world pose, R (3, 3), t (3,).
+      pose: camera-to-world pose, R (3, 3), t (3,).  A pose with a NaN or inf entry sees nothing
+        (every Gaussian projects to a non-finite depth or pixel and is culled): a black image,
+        depth and silhouette 0.  Not checked for being a rotation (``OnlineMapper.add_frame`` is).
       tile_size: tile edge in pixels.  8, not gsplat's 16: map Gaussians are a few
         pixels wide, so smaller tiles halve the (pixel, Gaussian) work: 2x faster on CPU
         (experiments/bench_render.py).
