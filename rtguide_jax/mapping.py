@@ -1,7 +1,7 @@
 """SplaTAM-style online mapping with known poses (paper Sec. III-IV-A).
 
 Pure pieces:
-  mapping_loss      DESIGN.md / paper eq. 4: mean |D^ - D| over valid depth
+  mapping_loss      docs/conventions.md / paper eq. 4: mean |D^ - D| over valid depth
                     + 0.4 mean |C^ - C| + 0.1 (1 - SSIM(C^, C)).
   densify_mask      pixels where the map is missing: silhouette < 0.5, or the
                     rendered depth lies behind the measurement by more than 50x

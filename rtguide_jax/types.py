@@ -1,6 +1,6 @@
 """Core types: the Gaussian map, camera intrinsics and camera poses.
 
-Conventions (see DESIGN.md, stated once here):
+Conventions (see docs/conventions.md, stated once here):
 
 * World frame: metres, right-handed, z up, floor at z = 0.
 * Camera frame: OpenCV pinhole, x right, y down, z forward.

@@ -34,8 +34,7 @@ def frame():
 
 def test_mapping_lowers_the_loss_and_rerenders_the_view(frame):
     rgb, depth, pose = frame
-    # 50 iterations per frame (the view-selection setting); 30 gave 29.6 dB on this view of the
-    # apartment0 of session 7 (doorway clearance rule: other furniture, another test pose).
+    # 50 iterations per frame (the view-selection setting).
     m = mapping.OnlineMapper(INTR, mapping.MapperConfig(iterations=50), capacity=256)
     first = m.add_frame(rgb, depth, pose)
     second = m.add_frame(rgb, depth, pose)
