@@ -26,10 +26,10 @@ def _inner_wall(scene):
 def test_frontier_reaches_the_second_room_and_ends_when_no_frontier_is_left():
     scene = sim.make_scene("apartment3")
     x0, x1 = _inner_wall(scene)
-    ex = explore.Explorer(scene, FRONTIER, seed=0, start=(1.2, 1.0, np.pi))  # in the west room, facing away
+    ex = explore.Explorer(scene, FRONTIER, seed=0)  # starts in the east room
     ex.run(150.0)
     xs = np.array([r["x"] for r in ex.log])
-    assert xs[0] < x0 and xs.max() > x1 + 0.4  # through the door, well into the east room
+    assert xs[0] > x1 and xs.min() < x0 - 0.4  # through the door, well into the west room
     assert ex.collisions == 0
     result, _ = ex.evaluate()
     assert result["recovery_fraction"] <= 0.1
@@ -66,20 +66,24 @@ def test_a_frontier_that_fails_twice_is_blacklisted_and_never_chosen_again():
     chosen = []
     for _ in range(5):  # never again, however often it is asked
         d = policy.decide(world, None)
-        if d.finished:
+        if d.goal is None:  # nothing left: the first step of looking around
+            assert d.look_around and d.finished is None
             break
         chosen.append(policy.target)
         assert np.linalg.norm(np.asarray(policy.target) - np.asarray(near)) > frontier.BLACKLIST_RADIUS
         policy.no_plan(world, d)
     assert len(chosen) == frontier.MAX_FAILED_PLANS and np.linalg.norm(np.asarray(chosen[0]) - [3.0, 1.65]) < 0.3
-    # Both blacklisted: nothing is left, and the method says it has finished.
+    # Both blacklisted: nothing is left; it looks around for a full turn, then says it has finished.
+    for _ in range(frontier.LOOK_AROUND_STEPS - 1):
+        look = policy.decide(world, None)
+        assert look.goal is None and look.look_around and look.finished is None
     end = policy.decide(world, None)
     assert end.goal is None and end.finished == "no reachable frontier left"
     # The blacklist survives a checkpoint.
     arrays, meta = policy.state_dict()
     again, _ = _corridor_world()
     again.load_state_dict(arrays, meta)
-    assert again.done == policy.done and again.decide(world, None).finished
+    assert again.done == policy.done and again.looked == policy.looked and again.decide(world, None).finished
 
 
 def test_a_plan_that_moves_resets_the_failure_count():

@@ -174,6 +174,10 @@ class Explorer:
         if decision.finished is not None:
             self.finished, self.finished_at = decision.finished, self.sim_time
             branch = "finished"
+        elif decision.look_around:
+            branch = "look_around"
+            self.execute(np.array([0.0, self.cfg.planner.omega_max], np.float32))
+            self.observe("look_around")
         elif res is None or res.chosen is None or len(res.chosen.controls) == 0:
             if res is not None and res.chosen is not None:  # a plan of no motion: the robot is at its goal
                 branch = "arrived"  # it turns in place to look around

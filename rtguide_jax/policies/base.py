@@ -24,6 +24,7 @@ class Decision(NamedTuple):
     use_utility: bool = False  # rank the A*'s top trajectories by the sum of view utility
     regions: Any = None  # plan.regions.RegionUtilities of this step, for plots (RT-GuIDE only)
     finished: str | None = None  # why the method has nothing left to do: the run ends here
+    look_around: bool = False  # no goal, but turn in place to see more (not a recovery)
 
 
 class Policy(Protocol):
@@ -78,6 +79,19 @@ class PolicyBase:
 def arc_length(path) -> np.ndarray:
     """(K,) arc length along a (K, 2) polyline from its first point."""
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+
+
+def along_free(path, target, horizon: float, pmap) -> np.ndarray:
+    """The furthest point of a grid path within ``horizon`` of arc length that the planner's map
+    ``pmap`` holds free for the robot (the grid's clearance is the bare robot radius, the planner's
+    margin is wider: a point in a doorway can be free on the grid and blocked for the A*); the
+    target itself when the path is empty, the path's first point when no point is free."""
+    if len(path) == 0 or pmap is None:
+        return along(path, target, horizon)
+    pts = np.asarray(path, np.float64)[arc_length(path) <= horizon]
+    z = np.full((len(pts), 1), pmap.planner.check_heights[0])
+    free = ~np.asarray(pmap.collides(np.concatenate([pts, z], 1).astype(np.float32)))
+    return pts[int(np.flatnonzero(free).max())] if free.any() else pts[0]
 
 
 def along(path, target, horizon: float) -> np.ndarray:

@@ -5,8 +5,9 @@ from the depth images; frontiers are known-free cells next to unknown ones, clus
 primitives follow the grid path to the chosen cluster (its furthest point within the guidance's
 ``frontier_horizon``).  A frontier reached but not cleared (unknown cells the camera cannot see
 from there), or one towards which ``MAX_FAILED_PLANS`` plans in a row failed, is blacklisted (as
-explore_lite does) and never chosen again.  When no reachable frontier is left, the method has
-finished: the run ends and records when.
+explore_lite does) and never chosen again.  When no reachable frontier is left, the robot turns in
+place to look around; after a full turn with none, the method has finished: the run ends and
+records when.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from rtguide_jax.baselines import FrontierMap
-from rtguide_jax.policies.base import Decision, PolicyBase, along
+from rtguide_jax.policies.base import Decision, PolicyBase, along_free
 
 
 # The occupancy grid's ranges: ROS costmap_2d's defaults (explore_lite explores on such a costmap):
@@ -22,7 +23,10 @@ from rtguide_jax.policies.base import Decision, PolicyBase, along
 # grid of a small apartment is known from its middle, and the method ends without entering rooms.
 RAYTRACE_RANGE = 3.0
 OBSTACLE_RANGE = 2.5
-MAX_FAILED_PLANS = 2  # failed plans in a row towards one frontier before it is blacklisted
+MAX_FAILED_PLANS = 2
+# Steps of turning in place (a full turn at the planner's top turn rate) before the method gives
+# up on finding a frontier: it looks around first, as at its start.
+LOOK_AROUND_STEPS = 7  # failed plans in a row towards one frontier before it is blacklisted
 BLACKLIST_RADIUS = 0.5  # metres: a cluster whose centroid is this close to a blacklisted one is left out
 
 
@@ -36,6 +40,7 @@ class Frontier(PolicyBase):
         self.done: list = []  # blacklisted frontier targets (x, y): reached but not cleared, or unreachable
         self.target: tuple | None = None  # the cluster centroid of the current goal
         self.failed = 0  # failed plans in a row towards it
+        self.looked = 0  # steps turned in place in a row for want of a frontier
 
     def observe(self, world, depth, pose) -> None:
         self.floor.integrate(np.asarray(depth), pose, world.intr)
@@ -57,12 +62,16 @@ class Frontier(PolicyBase):
         clusters, dist = self.clusters(world)
         if not clusters:
             self.target = None
+            if self.looked < LOOK_AROUND_STEPS:
+                self.looked += 1
+                return Decision(None, [], look_around=True)
             return Decision(None, [], finished="no reachable frontier left")
+        self.looked = 0
         target = tuple(float(v) for v in clusters[int(np.argmax(self.score(world, clusters)))]["centroid"])
         if target != self.target:
             self.target, self.failed = target, 0
         path = self.floor.path(dist, target)
-        goal = along(path, target, self.cfg.guidance.frontier_horizon)
+        goal = along_free(path, target, self.cfg.guidance.frontier_horizon, pmap)
         return Decision(goal, [tuple(world.state[:2])] + [tuple(p) for p in path])
 
     def no_plan(self, world, decision) -> None:
@@ -83,7 +92,7 @@ class Frontier(PolicyBase):
 
     def state_dict(self):
         return {"frontier_grid": self.floor.grid}, {"frontier_done": self.done, "frontier_target": self.target,
-                                                    "frontier_failed": self.failed}
+                                                    "frontier_failed": self.failed, "frontier_looked": self.looked}
 
     def load_state_dict(self, arrays, meta):
         self.floor.grid = np.array(arrays["frontier_grid"])
@@ -91,3 +100,4 @@ class Frontier(PolicyBase):
         target = meta.get("frontier_target")
         self.target = None if target is None else tuple(target)
         self.failed = int(meta.get("frontier_failed", 0))
+        self.looked = int(meta.get("frontier_looked", 0))
