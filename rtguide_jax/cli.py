@@ -394,9 +394,9 @@ def cmd_plan(args) -> int:
 
 
 # `rtguide explore` with no arguments (the quick start: a few minutes on a 2-core CPU): a two-room
-# apartment for 40 simulated seconds.  The longer run: --scene apartment0 --budget 300.
+# apartment for 30 simulated seconds.  The longer run: --scene apartment0 --budget 300.
 QUICKSTART_SCENE = "apartment3"
-DEFAULT_BUDGET = 40.0
+DEFAULT_BUDGET = 30.0
 
 
 class _Parser(argparse.ArgumentParser):

@@ -11,6 +11,7 @@ import json
 import os
 import tempfile
 import zipfile
+from io import BytesIO
 
 import numpy as np
 
@@ -70,8 +71,6 @@ def write_ply(path: str, g) -> int:
     opacity as a logit, scale_0..2 the log radius on all three axes, f_dc = (rgb - 0.5) / SH_C0,
     rot = (1, 0, 0, 0), normals 0.  Written atomically (a temporary file, then a rename).
     """
-    import io as _io
-
     from plyfile import PlyData, PlyElement
 
     active = np.asarray(g.active) > 0.5
@@ -88,7 +87,7 @@ def write_ply(path: str, g) -> int:
     for i in range(3):
         data[f"scale_{i}"] = log_r
     data["rot_0"] = 1.0
-    buf = _io.BytesIO()
+    buf = BytesIO()
     PlyData([PlyElement.describe(data, "vertex")], text=False, byte_order="<").write(buf)
     _atomic_write(path, buf.getvalue())
     return n
@@ -102,8 +101,6 @@ def _ply_header(path: str):
     """(PlyData with counts and properties but no data, data offset, data bytes); ValueError for a
     file that is not a PLY, a header plyfile cannot parse, or one claiming more data than follows
     (so that nothing is allocated for a truncated or lying file)."""
-    import io as _io
-
     from plyfile import PlyData, PlyListProperty, PlyParseError
 
     size = os.path.getsize(path)
@@ -113,7 +110,7 @@ def _ply_header(path: str):
         raise ValueError(f"{path}: not a PLY file (no 'ply' magic)")
     if b"end_header" not in head:
         raise ValueError(f"{path}: not a PLY file (no end_header in its first {_PLY_HEAD_LIMIT} bytes)")
-    stream = _io.BytesIO(head)
+    stream = BytesIO(head)
     try:
         header = PlyData._parse_header(stream)  # plyfile's own header parser; reads no data
     except (PlyParseError, ValueError, UnicodeDecodeError) as e:
@@ -138,6 +135,65 @@ def _ply_header(path: str):
     return header, offset, body
 
 
+def _vertex_properties(path: str) -> list[str]:
+    """The vertex element's property names; ValueError if it is missing, lacks a required
+    property or holds one as a list."""
+    from plyfile import PlyListProperty
+
+    header, _, _ = _ply_header(path)
+    names = [el.name for el in header.elements]
+    if "vertex" not in names:
+        raise ValueError(f"{path}: no vertex element (elements: {', '.join(names) or 'none'})")
+    vprops = header["vertex"].properties
+    props = [p.name for p in vprops]
+    missing = [p for p in PLY_REQUIRED if p not in props]
+    if missing:
+        raise ValueError(f"{path}: missing properties {', '.join(missing)} (has: {', '.join(props) or 'none'})")
+    lists = [p.name for p in vprops if isinstance(p, PlyListProperty)]
+    if bad := [p for p in lists if p in PLY_REQUIRED or p in PLY_PROPERTIES]:
+        raise ValueError(f"{path}: properties {', '.join(bad)} are lists, not numbers")
+    return props
+
+
+def _read_ply_data(path: str):
+    from plyfile import PlyData, PlyParseError
+
+    try:
+        with open(path, "rb") as f:
+            return PlyData.read(f, mmap="c")  # binary: a mapped view, nothing copied yet
+    except PlyParseError as e:
+        raise ValueError(f"{path}: malformed PLY data ({_one_line(e)})") from None
+    except (ValueError, TypeError, OSError) as e:  # e.g. plyfile's mmap of an unreadable stream
+        raise ValueError(f"{path}: cannot read the PLY data ({_one_line(e)})") from None
+
+
+def _dropped(log_s, rot, rest, rest_used, props, others, n) -> list[str]:
+    """What reading as isotropic balls leaves out, one phrase each (for the warning)."""
+    dropped = []
+    if log_s.shape[1] > 1 and n:
+        spread = log_s.max(1) - log_s.min(1)
+        aniso = int((spread > np.log1p(ANISOTROPY_TOLERANCE)).sum())
+        if aniso:
+            dropped.append(f"anisotropy ({aniso} of {n} Gaussians have scales differing by more than "
+                           f"{ANISOTROPY_TOLERANCE:.0%}; radius = geometric mean of scale_0..2)")
+    if rot is not None and n:
+        with np.errstate(all="ignore"):
+            q = rot / np.linalg.norm(rot, axis=1, keepdims=True)
+            turned = int((~(np.abs(q[:, 0]) > 1 - 1e-6)).sum())
+        if turned:
+            dropped.append(f"rotations ({turned} of {n} not identity; ignored: isotropic)")
+    if rest:
+        dropped.append(f"higher SH bands ({len(rest)} f_rest properties, non-zero in {rest_used} of {n} "
+                       f"Gaussians: view-dependent colour dropped, only f_dc kept)")
+    known = set(PLY_PROPERTIES) | set(rest)
+    unknown = [p for p in props if p not in known]
+    if unknown:
+        dropped.append(f"unknown properties ({len(unknown)}: {', '.join(unknown)})")
+    if others:
+        dropped.append(f"other elements ({', '.join(others)})")
+    return dropped
+
+
 def read_ply(path: str):
     """Reads a 3DGS PLY (ours or another tool's) into isotropic Gaussians, through ``plyfile``.
 
@@ -160,29 +216,11 @@ def read_ply(path: str):
     import warnings
 
     import jax.numpy as jnp
-    from plyfile import PlyData, PlyListProperty, PlyParseError
 
     from rtguide_jax.types import Gaussians
 
-    header, _, _ = _ply_header(path)
-    names = [el.name for el in header.elements]
-    if "vertex" not in names:
-        raise ValueError(f"{path}: no vertex element (elements: {', '.join(names) or 'none'})")
-    vprops = header["vertex"].properties
-    props = [p.name for p in vprops]
-    missing = [p for p in PLY_REQUIRED if p not in props]
-    if missing:
-        raise ValueError(f"{path}: missing properties {', '.join(missing)} (has: {', '.join(props) or 'none'})")
-    lists = [p.name for p in vprops if isinstance(p, PlyListProperty)]
-    if bad := [p for p in lists if p in PLY_REQUIRED or p in PLY_PROPERTIES]:
-        raise ValueError(f"{path}: properties {', '.join(bad)} are lists, not numbers")
-    try:
-        with open(path, "rb") as f:
-            ply = PlyData.read(f, mmap="c")  # binary: a mapped view, nothing copied yet
-    except PlyParseError as e:
-        raise ValueError(f"{path}: malformed PLY data ({_one_line(e)})") from None
-    except (ValueError, TypeError, OSError) as e:  # e.g. plyfile's mmap of an unreadable stream
-        raise ValueError(f"{path}: cannot read the PLY data ({_one_line(e)})") from None
+    props = _vertex_properties(path)
+    ply = _read_ply_data(path)
     v = ply["vertex"].data
     others = [f"{el.name} ({el.count})" for el in ply.elements if el.name != "vertex"]
     n = len(v)
@@ -213,28 +251,7 @@ def read_ply(path: str):
         raise ValueError(f"{path}: {int(bad.sum())} rows with NaN or inf in {', '.join(where) or 'scale'} "
                          f"(first at row {int(np.argmax(bad))})")
 
-    dropped = []
-    if log_s.shape[1] > 1 and n:
-        spread = log_s.max(1) - log_s.min(1)
-        aniso = int((spread > np.log1p(ANISOTROPY_TOLERANCE)).sum())
-        if aniso:
-            dropped.append(f"anisotropy ({aniso} of {n} Gaussians have scales differing by more than "
-                           f"{ANISOTROPY_TOLERANCE:.0%}; radius = geometric mean of scale_0..2)")
-    if rot is not None and n:
-        with np.errstate(all="ignore"):
-            q = rot / np.linalg.norm(rot, axis=1, keepdims=True)
-            turned = int((~(np.abs(q[:, 0]) > 1 - 1e-6)).sum())
-        if turned:
-            dropped.append(f"rotations ({turned} of {n} not identity; ignored: isotropic)")
-    if rest:
-        dropped.append(f"higher SH bands ({len(rest)} f_rest properties, non-zero in {rest_used} of {n} "
-                       f"Gaussians: view-dependent colour dropped, only f_dc kept)")
-    known = set(PLY_PROPERTIES) | set(rest)
-    unknown = [p for p in props if p not in known]
-    if unknown:
-        dropped.append(f"unknown properties ({len(unknown)}: {', '.join(unknown)})")
-    if others:
-        dropped.append(f"other elements ({', '.join(others)})")
+    dropped = _dropped(log_s, rot, rest, rest_used, props, others, n)
     if dropped:
         warnings.warn(f"{path}: read {n} Gaussians as isotropic balls; dropped: " + "; ".join(dropped),
                       PlyDroppedWarning, stacklevel=2)
