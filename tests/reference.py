@@ -31,3 +31,25 @@ def brute_dijkstra(passable, start, res):
                         dist[a, b] = nd
                         heapq.heappush(heap, (nd, (a, b)))
     return dist
+
+
+def brute_utility(means, u, keep, intr, R, t, mode, radius=0.05):
+    """xi of one pose in NumPy (eq. 10, or the sum of u), over the Gaussians ``keep`` (the
+    finite ones above the band): classes by their mean and std, visible by the footprint's box
+    (a >= 1/255 at opacity 0.5 for Gaussians of ``radius``) touching the pixel centres."""
+    m, s = u[keep].mean(), u[keep].std()
+    high = low = 0
+    total = 0.0
+    for k in np.flatnonzero(keep):
+        pc = R.T @ (means[k] - t)
+        if pc[2] <= 0.01 or pc[2] > 5.0:
+            continue
+        uu, vv = intr.fx * pc[0] / pc[2] + intr.cx, intr.fy * pc[1] / pc[2] + intr.cy
+        e = np.sqrt(2 * np.log(255 * 0.5)) * radius / pc[2]
+        ex, ey = e * intr.fx, e * intr.fy
+        if not (uu + ex >= 0.5 and uu - ex <= intr.width - 0.5 and vv + ey >= 0.5 and vv - ey <= intr.height - 0.5):
+            continue
+        high += u[k] > m + 0.5 * s
+        low += u[k] < m - 0.5 * s
+        total += u[k]
+    return total if mode == "sum" else high - low

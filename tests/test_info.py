@@ -10,6 +10,7 @@ import pytest
 import rtguide_jax as rg
 from rtguide_jax import info
 from rtguide_jax.render.reference import depth_order, render_dense_jax
+from reference import brute_utility
 
 FIELDS = ("means", "colors", "log_radii", "logit_opacities")
 
@@ -93,28 +94,10 @@ def test_view_utility_equals_numpy_loop():
     got_sum = np.asarray(info.view_utility(g, u, intr, poses, mode="sum"))
     un = np.asarray(u)
     keep = means[:, 2] > 0.1
-    m, s = un[keep].mean(), un[keep].std()
     for p in range(25):
         R, t = np.asarray(poses.R[p]), np.asarray(poses.t[p])
-        high = low = 0
-        total = 0.0
-        for k in range(n):
-            if not keep[k]:
-                continue
-            pc = R.T @ (means[k] - t)
-            if pc[2] <= 0.01 or pc[2] > 5.0:
-                continue
-            uu, vv = intr.fx * pc[0] / pc[2] + intr.cx, intr.fy * pc[1] / pc[2] + intr.cy
-            # Footprint (a >= 1/255) touching the pixel centres of the image.
-            e = np.sqrt(2 * np.log(255 * 0.5)) * 0.05 / pc[2]
-            ex, ey = e * intr.fx, e * intr.fy
-            if not (uu + ex >= 0.5 and uu - ex <= intr.width - 0.5 and vv + ey >= 0.5 and vv - ey <= intr.height - 0.5):
-                continue
-            high += un[k] > m + 0.5 * s
-            low += un[k] < m - 0.5 * s
-            total += un[k]
-        assert got[p] == pytest.approx(high - low, abs=1e-3)
-        assert got_sum[p] == pytest.approx(total, rel=1e-4, abs=1e-4)
+        assert got[p] == pytest.approx(brute_utility(means, un, keep, intr, R, t, "count"), abs=1e-3)
+        assert got_sum[p] == pytest.approx(brute_utility(means, un, keep, intr, R, t, "sum"), rel=1e-4, abs=1e-4)
 
 
 def test_classes_follow_their_definition():

@@ -17,6 +17,7 @@ import rtguide_jax as rg
 from rtguide_jax import info, mapping
 from rtguide_jax.plan import collision
 from rtguide_jax.render.reference import depth_order, render_dense, render_dense_jax
+from reference import brute_utility
 
 FIELDS = ("means", "colors", "log_radii", "logit_opacities")
 IDENTITY = rg.Pose(np.eye(3), np.zeros(3))
@@ -187,27 +188,6 @@ def utility_map(n=300, seed=0):
     means = rng.uniform([-4, -4, 0], [4, 4, 2.5], (n, 3))
     g = rg.Gaussians.create(means, np.full(n, 0.05), np.zeros((n, 3)), np.full(n, 0.5))
     return g, jnp.asarray(rng.exponential(1.0, n), jnp.float32)
-
-
-def brute_utility(means, u, keep, intr, R, t, mode):
-    """xi of one pose in NumPy (eq. 10, or the sum of u), over the Gaussians ``keep`` (the
-    finite ones above the band): classes by their mean and std, visible by the footprint's box."""
-    m, s = u[keep].mean(), u[keep].std()
-    high = low = 0
-    total = 0.0
-    for k in np.flatnonzero(keep):
-        pc = R.T @ (means[k] - t)
-        if pc[2] <= 0.01 or pc[2] > 5.0:
-            continue
-        uu, vv = intr.fx * pc[0] / pc[2] + intr.cx, intr.fy * pc[1] / pc[2] + intr.cy
-        e = np.sqrt(2 * np.log(255 * 0.5)) * 0.05 / pc[2]
-        ex, ey = e * intr.fx, e * intr.fy
-        if not (uu + ex >= 0.5 and uu - ex <= intr.width - 0.5 and vv + ey >= 0.5 and vv - ey <= intr.height - 0.5):
-            continue
-        high += u[k] > m + 0.5 * s
-        low += u[k] < m - 0.5 * s
-        total += u[k]
-    return total if mode == "sum" else high - low
 
 
 @pytest.mark.parametrize("mode", ["count", "sum"])
