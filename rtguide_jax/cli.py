@@ -228,14 +228,13 @@ def cmd_explore(args) -> int:
     if meta is not None:
         explorer.load_state_dict(arrays, meta)
         budget = meta.get("budget", budget) if args.budget is None else budget
+    for folder in [out] + ([os.path.dirname(os.path.abspath(args.rerun))] if args.rerun else []):
+        if err := _make_folder(folder):  # every input checked: the run starts writing here
+            return _fail(err)
     try:
         sinks = _start_sinks(args)
     except (ImportError, OSError) as e:
         return _fail(str(e))
-    if err := _make_folder(out):
-        for sink in sinks:
-            sink.close()
-        return _fail(err)
     t0 = time.perf_counter()
     _run_with_progress(explorer, budget, sinks, ckpt_dir, {"budget": budget, "scene": args.scene_file or args.scene},
                        quiet=args.quiet)
