@@ -293,8 +293,8 @@ def _project_one(theta, intr, pose, near):
                       intr.fx * r / d, intr.fy * r / d, jax.nn.sigmoid(logit), p[2]])
 
 
-@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near"))
-def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
+@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "rgb_only"))
+def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, rgb_only=False):
     """The jitted kernel of :func:`jacobian_sq_norms` for a fixed candidate-pair buffer
     ``max_pairs``: returns (diag(J^T J) as a Gaussians-shaped pytree, () candidate pairs left
     unexamined, 0 when the buffer sufficed).  Runs under ``vmap`` / ``shard_map`` (``parallel``)."""
@@ -305,7 +305,8 @@ def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pai
     pixels = tile_pixels(intr.width, intr.height, tile_size)
     params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
     col, dep, _ = composite(*params, tiles.ids, n_steps, chunk, pixels)
-    M, b, c = jacobian_moments(params, tiles.ids, n_steps, pixels, chunk, (col, dep), intr.width, intr.height)
+    M, b, c = jacobian_moments(params, tiles.ids, n_steps, pixels, chunk, (col, dep), intr.width, intr.height,
+                               rgb_only=rgb_only)
     valid = g.valid_mask()
     theta = jnp.concatenate([jnp.where(valid[:, None], g.means, 0.0), jnp.where(valid, g.log_radii, 0.0)[:, None],
                              jnp.where(valid, g.logit_opacities, 0.0)[:, None]], -1)  # (N, 5): colour enters linearly
@@ -314,7 +315,8 @@ def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pai
     # Pa^T M Pa per Gaussian (its diagonal), written out: as an einsum (a batched 5 x 5 dot) XLA's
     # CPU backend took 48 ms at 32k Gaussians against 7 ms.
     quad = jnp.sum(jnp.sum(Pa[:, :, None, :] * M[..., None], 1) * Pa, 1)  # (N, 5)
-    geo = quad + 2.0 * Pd * jnp.sum(b[..., None] * Pa, 1) + c[:, None] * Pd**2
+    # The depth output's own terms (dD/dd = w): none when only colour counts.
+    geo = quad if rgb_only else quad + 2.0 * Pd * jnp.sum(b[..., None] * Pa, 1) + c[:, None] * Pd**2
     geo = jnp.where(proj.visible[:, None], geo, 0.0)
     colour = jnp.where(proj.visible, c, 0.0)
     return Gaussians(means=geo[:, :3], colors=jnp.repeat(colour[:, None], 3, 1), log_radii=geo[:, 3],
@@ -322,8 +324,10 @@ def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pai
 
 
 def jacobian_sq_norms(g: Gaussians, intr: Intrinsics, pose: Pose, *, tile_size: int = 8, tile_capacity: int = 1024,
-                      max_pairs: int | None = None, chunk: int = 16, near: float = 0.01) -> Gaussians:
-    """diag(J^T J): for every parameter, the sum over pixels and over (r, g, b, depth) of (dy/dtheta)^2.
+                      max_pairs: int | None = None, chunk: int = 16, near: float = 0.01,
+                      rgb_only: bool = False) -> Gaussians:
+    """diag(J^T J): for every parameter, the sum over pixels and over (r, g, b, depth) of (dy/dtheta)^2
+    (over (r, g, b) alone with ``rgb_only``: FisherRF's information of the colour image).
 
     Returns a Gaussians-shaped pytree (``active`` is zero).  Exact, up to float32 rounding, wherever
     no tile list overflows (as the renderer).  A Gaussian with a NaN or inf parameter (and every
@@ -335,7 +339,8 @@ def jacobian_sq_norms(g: Gaussians, intr: Intrinsics, pose: Pose, *, tile_size: 
     budget = int(max_pairs) if max_pairs is not None else default_max_pairs(g.capacity, ntiles, tile_capacity)
     while True:
         out, missing = jacobian_sq_norms_kernel(g, intr, pose, tile_size=int(tile_size), tile_capacity=tile_capacity,
-                                 max_pairs=budget, chunk=int(chunk), near=float(near))
+                                                max_pairs=budget, chunk=int(chunk), near=float(near),
+                                                rgb_only=bool(rgb_only))
         if max_pairs is not None or isinstance(missing, jax.core.Tracer) or int(missing) == 0:
             return out
         budget = 1 << (budget + int(missing) - 1).bit_length()

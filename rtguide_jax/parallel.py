@@ -233,13 +233,14 @@ _SCORE_BUDGET: dict = {}
 
 
 @functools.partial(jax.jit, static_argnames=("intr", "metric", "tile_size", "tile_capacity", "max_pairs", "chunk",
-                                             "near", "mesh"))
-def _sharded_scores(g, weights, intr, R, t, lam, *, metric, tile_size, tile_capacity, max_pairs, chunk, near, mesh):
+                                             "near", "mesh", "rgb_only"))
+def _sharded_scores(g, weights, intr, R, t, lam, *, metric, tile_size, tile_capacity, max_pairs, chunk, near, mesh,
+                    rgb_only=False):
     def local(g_l, w_l, R_l, t_l):
         def one(pose):
             h, missing = info.jacobian_sq_norms_kernel(g_l, intr, Pose(*pose), tile_size=tile_size,
                                                        tile_capacity=tile_capacity, max_pairs=max_pairs,
-                                                       chunk=chunk, near=near)
+                                                       chunk=chunk, near=near, rgb_only=rgb_only)
             if metric == "trace":
                 return info.tree_dot(w_l, h), missing
             return info.fisher_sum(g_l, h, w_l, lam), missing
@@ -253,8 +254,10 @@ def _sharded_scores(g, weights, intr, R, t, lam, *, metric, tile_size, tile_capa
 
 def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses: Pose, *, mesh: Mesh,
                        metric: str = "trace", lam: float = 1e-6, tile_size: int = 8, tile_capacity: int = 1024,
-                       max_pairs: int | None = None, chunk: int = 16, near: float = 0.01) -> jax.Array:
-    """(P,) exact information of P candidate poses, the poses split over every device of ``mesh``.
+                       max_pairs: int | None = None, chunk: int = 16, near: float = 0.01,
+                       rgb_only: bool = False) -> jax.Array:
+    """(P,) exact information of P candidate poses, the poses split over every device of ``mesh``
+    (``rgb_only``: of the colour image alone, as FisherRF).
 
     ``metric="trace"``: Tr(J Var J^T) with ``weights`` = Var (:func:`rtguide_jax.info.exact_trace`);
     ``metric="fisher"``: FisherRF's score with ``weights`` = H_train (:func:`info.fisher_score`).
@@ -277,7 +280,7 @@ def information_scores(g: Gaussians, weights: Gaussians, intr: Intrinsics, poses
             _SCORE_BUDGET[key] = budget
         scores, missing = _sharded_scores(g, weights, intr, R, t, jnp.float32(lam), metric=metric,
                                           tile_size=int(tile_size), tile_capacity=tile_capacity, max_pairs=budget,
-                                          chunk=int(chunk), near=float(near), mesh=mesh)
+                                          chunk=int(chunk), near=float(near), mesh=mesh, rgb_only=bool(rgb_only))
         if max_pairs is not None or int(missing) == 0:
             return scores[:p]
         budget = 1 << (budget + int(missing) - 1).bit_length()

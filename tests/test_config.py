@@ -61,7 +61,7 @@ def test_a_version_1_checkpoint_resumes_where_its_code_went(policy):
     """Checkpoints written by the explorer before the settings tree (tests/data/v1_checkpoints, made
     at 3 simulated s with the code of that time, and its own trajectory on to 5 s) load through the
     migration; RT-GuIDE, unchanged since, goes on along the same path; FisherRF (whose frontier
-    grid has other ranges since) gets its grid and Hessian back and runs on."""
+    grid has other ranges since, and which no longer keeps a Hessian) gets its grid back and runs on."""
     arrays, meta = rio.load_checkpoint(os.path.join(DATA, policy, "checkpoint"))
     assert "version" not in meta and "target" in meta  # the old layout
     cfg = config.replace(config.replace(SMALL, "policy", policy), "capacity", 4096)
@@ -70,7 +70,6 @@ def test_a_version_1_checkpoint_resumes_where_its_code_went(policy):
     assert ex.step_count == meta["step"]
     if policy == "fisherrf":
         np.testing.assert_array_equal(ex.policy.floor.grid, arrays["frontier_grid"])
-        np.testing.assert_array_equal(np.asarray(ex.policy.h_train.means), arrays["h_train_means"])
         ex.run(5.0)
         assert ex.sim_time >= 5.0 or ex.finished
         return

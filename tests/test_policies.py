@@ -118,3 +118,62 @@ def test_the_frontier_grid_keeps_costmap_ranges():
         assert free[(xs > 0.7) & (xs < min(wall_at, 0.5 + frontier.RAYTRACE_RANGE) - 0.1)].all()
         assert bool((band == OCCUPIED).any()) is occupied
         assert not free[xs > min(wall_at, 0.5 + frontier.RAYTRACE_RANGE) + 0.1].any()
+
+
+def _brute_rgb_sq_norms(g, intr, pose):
+    """diag(J^T J) of the colour image alone, by jacfwd of the dense reference renderer."""
+    import jax
+
+    from rtguide_jax.render.reference import depth_order, render_dense_jax
+
+    fields = ("means", "colors", "log_radii", "logit_opacities")
+    params = {f: getattr(g, f) for f in fields}
+    order = depth_order(g.means, pose.R, pose.t)
+    jac = jax.jacfwd(lambda p: render_dense_jax(p, order, intr, pose.R, pose.t)[..., :3])(params)
+    return {f: np.sum(np.asarray(jac[f], np.float64) ** 2, axis=(0, 1, 2)) for f in fields}
+
+
+def test_fisherrf_scores_rgb_information_with_h_train_at_the_current_map():
+    """FisherRF's score of each candidate equals sum(diag(J^T J) / (H_train + 1e-6)) / e^(d / D) by
+    brute force (jacfwd of the dense reference, colour only), with H_train summed over the
+    keyframes' views at the map's current parameters."""
+    import jax.numpy as jnp
+
+    import rtguide_jax as rg
+    from rtguide_jax.policies import FisherRF, fisherrf
+
+    rng = np.random.default_rng(3)
+    n = 6
+    means = np.c_[rng.uniform(2.0, 3.0, n), rng.uniform(-0.5, 0.5, n), rng.uniform(0.3, 0.7, n)]
+    g = rg.Gaussians.create(means, rng.uniform(0.08, 0.2, n), rng.uniform(0, 1, (n, 3)), rng.uniform(0.4, 0.9, n))
+    frames = [SimpleNamespace(pose=rg.camera_pose(x, y, 0.0, 0.5)) for x, y in ((0.0, -0.3), (0.3, 0.4))]
+    world = SimpleNamespace(state=np.array([0.0, 0.0, 0.0]), device_mesh=None,
+                            mapper=SimpleNamespace(gaussians=g, keyframes=frames))
+    policy = FisherRF(config.replace(SMALL, "policy", "fisherrf"),
+                      SimpleNamespace(bounds=(np.full(3, -5.0), np.full(3, 5.0))), seed=0)
+    clusters = [{"centroid": (1.0, 0.2), "distance": 1.1, "size": 9}, {"centroid": (1.2, -0.3), "distance": 1.5, "size": 30}]
+    got = policy.score(world, clusters)
+    intr = policy.info_intr
+    train = [_brute_rgb_sq_norms(g, intr, f.pose) for f in frames]
+    want = []
+    for c in clusters:
+        x, y = c["centroid"]
+        pose = rg.camera_pose(x, y, np.arctan2(y, x), 0.5)
+        h = _brute_rgb_sq_norms(g, intr, pose)
+        score = sum(np.sum(h[f] / (sum(t[f] for t in train) + fisherrf.LAMBDA)) for f in h)
+        want.append(score / np.exp(c["distance"] / SMALL.guidance.distance_scale))
+    np.testing.assert_allclose(got, want, rtol=2e-3)
+    assert got[0] != got[1]
+    # The depth image's information is left out: with it the means' information is larger.
+    from rtguide_jax import info
+
+    rgbd = info.jacobian_sq_norms(g, intr, frames[0].pose)
+    rgb = info.jacobian_sq_norms(g, intr, frames[0].pose, rgb_only=True)
+    assert float(jnp.sum(rgbd.means)) > 1.01 * float(jnp.sum(rgb.means))
+    np.testing.assert_allclose(np.asarray(rgb.colors), np.asarray(rgbd.colors), rtol=1e-5)  # colour: the same
+    # H_train is summed over at most TRAIN_VIEWS keyframes, evenly spaced, the latest included.
+    assert fisherrf.train_views(5) == [0, 1, 2, 3, 4]
+    picked = fisherrf.train_views(100)
+    assert len(picked) == fisherrf.TRAIN_VIEWS and picked[0] == 0 and picked[-1] == 99
+    assert float(jnp.max(jnp.abs(policy.h_train(world).means - jnp.asarray(train[0]["means"] + train[1]["means"])))) < \
+        1e-3 * float(np.max(train[0]["means"] + train[1]["means"]))

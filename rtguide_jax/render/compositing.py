@@ -304,7 +304,7 @@ def _composite_bwd(chunk, t_stop, res, cotangents):
 composite.defvjp(_composite_fwd, _composite_bwd)
 
 
-def jacobian_moments(params, ids, n_steps, pixels, chunk, outputs, width, height):
+def jacobian_moments(params, ids, n_steps, pixels, chunk, outputs, width, height, rgb_only: bool = False):
     """Per-Gaussian second moments of the blend's Jacobian over the image: M (N,5,5), b (N,5), c (N,).
 
     A replay of the forward blend (one contribution at a time, as the 3DGS loop) that gives
@@ -317,7 +317,7 @@ def jacobian_moments(params, ids, n_steps, pixels, chunk, outputs, width, height
     (dy/da by the closed form of the module docstring; clamped and skipped contributions pass
     nothing).  ``params`` = (means2d, radii2d, alphas, colors, depths) and ``ids``, ``n_steps``,
     ``chunk``, ``pixels`` as for :func:`composite` (with t_stop 0); ``outputs`` = its colour
-    (T,P,3) and depth (T,P).
+    (T,P,3) and depth (T,P).  ``rgb_only``: y_p = C alone (3 outputs, as FisherRF), so b = 0.
     """
     n = params[2].shape[0]
     # Partial tiles hang over the image's edge: their outside pixels are no measurement.
@@ -346,12 +346,12 @@ def jacobian_moments(params, ids, n_steps, pixels, chunk, outputs, width, height
         inv = 1.0 / r2  # (T, C, 2)
         q = jnp.stack([a * zu * inv[..., 0:1], a * zv * inv[..., 1:2], a * zu * zu * inv[..., 0:1],
                        a * zv * zv * inv[..., 1:2], gauss], -1)  # d a / d(u, v, rx, ry, alpha), (T, C, P, 5)
-        s2 = jnp.sum(dyda * dyda, -1)
+        s2 = jnp.sum(dyda[..., :3] * dyda[..., :3], -1) if rgb_only else jnp.sum(dyda * dyda, -1)
         # Written out: XLA's CPU dot is a poor kernel for these tiny batched contractions (an
         # einsum took 1.1 ms a chunk against 0.7 ms at 48 tiles x 16 x 64 pixels).
         sq = s2[..., None] * q
         M = jnp.sum(sq[..., :, None] * q[..., None, :], 2)  # (T, C, 5, 5)
-        b = jnp.sum((dyda[..., 3] * w)[..., None] * q, 2)  # (T, C, 5)
+        b = jnp.sum((dyda[..., 3] * w * (0.0 if rgb_only else 1.0))[..., None] * q, 2)  # (T, C, 5)
         cw = jnp.sum(w * w, -1)
         target = jnp.where(ok, cid, n).reshape(-1)
         acc = tuple(x.at[target].add(y.reshape((-1,) + y.shape[2:]), mode="drop") for x, y in zip(acc, (M, b, cw)))
