@@ -192,6 +192,7 @@ def cmd_explore(args) -> int:
         return _fail(str(e))
     out = args.resume or args.out
     ckpt_dir = os.path.join(out, "checkpoint")
+    scene_name = args.scene_file or args.scene
     if args.resume and not os.path.exists(os.path.join(ckpt_dir, "state.json")):
         return _fail(f"no checkpoint to resume in {args.resume!r}")
     if err := _writable(out):
@@ -208,7 +209,6 @@ def cmd_explore(args) -> int:
             return _fail(f"cannot resume from {args.resume!r}: {e}")
         if err := _resume_error(arrays, meta, cfg, args.seed):
             return _fail(err)
-        scene_name = args.scene_file or args.scene
         if meta.get("scene", scene_name) != scene_name:
             return _fail(f"checkpoint was made on scene {meta['scene']!r}, not {scene_name!r}")
     from rtguide_jax import parallel
@@ -236,7 +236,7 @@ def cmd_explore(args) -> int:
     except (ImportError, OSError) as e:
         return _fail(str(e))
     t0 = time.perf_counter()
-    _run_with_progress(explorer, budget, sinks, ckpt_dir, {"budget": budget, "scene": args.scene_file or args.scene},
+    _run_with_progress(explorer, budget, sinks, ckpt_dir, {"budget": budget, "scene": scene_name},
                        quiet=args.quiet)
     result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0)
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
@@ -331,13 +331,6 @@ def _floats(text: str, n: int, name: str):
     return vals
 
 
-def _bad_column(h: float) -> str | None:
-    """The error of a --check-column value, or None (explore and plan take the same)."""
-    if not (math.isfinite(h) and h >= 0):
-        return f"--check-column must be a finite height >= 0, got {h:g}"
-    return None
-
-
 def cmd_plan(args) -> int:
     """Plans in a saved map (any 3DGS PLY of the layout in docs/conventions.md): primitive A* to a goal."""
     try:
@@ -347,7 +340,9 @@ def cmd_plan(args) -> int:
         return _fail(str(e))
     if not args.robot_radius > 0:
         return _fail("--robot-radius must be positive")
-    if err := _bad_column(args.check_column):
+    from rtguide_jax.explore import config
+
+    if err := config.flag_error("--check-column", args.check_column):  # as rtguide explore checks it
         return _fail(err)
     if not os.path.isfile(args.map):
         return _fail(f"map file not found: {args.map}")

@@ -18,18 +18,22 @@ if "RTGUIDE_CACHE_DIR" not in os.environ:
 
 
 # Under CI (CI=true) every optional extra is installed (.ci/run), so a test skipped for a missing
-# dependency means a broken install: the session fails instead of passing with fewer tests.
+# dependency means a broken install: the pytest run fails instead of passing with fewer tests.
 _skipped: list = []
 
 
-def pytest_runtest_logreport(report):
+def _note_skip(report):
     if report.skipped and os.environ.get("CI") == "true":
-        _skipped.append(f"{report.nodeid}: {report.longrepr[-1] if isinstance(report.longrepr, tuple) else report.longrepr}")
+        reason = report.longrepr[-1] if isinstance(report.longrepr, tuple) else report.longrepr
+        _skipped.append(f"{report.nodeid}: {reason}")
+
+
+def pytest_runtest_logreport(report):
+    _note_skip(report)
 
 
 def pytest_collectreport(report):  # a module skipped whole (pytest.importorskip at its top)
-    if report.skipped and os.environ.get("CI") == "true":
-        _skipped.append(f"{report.nodeid}: {report.longrepr[-1] if isinstance(report.longrepr, tuple) else report.longrepr}")
+    _note_skip(report)
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -53,3 +53,18 @@ def brute_utility(means, u, keep, intr, R, t, mode, radius=0.05):
         low += u[k] < m - 0.5 * s
         total += u[k]
     return total if mode == "sum" else high - low
+
+
+def brute_sq_norms(g, intr, pose, *, rgb_only: bool = False):
+    """diag(J^T J) per parameter field by jacfwd of the dense reference renderer, summed over
+    pixels and over (r, g, b, depth), or (r, g, b) alone with ``rgb_only``."""
+    import jax
+
+    from rtguide_jax.render.reference import depth_order, render_dense_jax
+
+    fields = ("means", "colors", "log_radii", "logit_opacities")
+    params = {f: getattr(g, f) for f in fields}
+    order = depth_order(g.means, pose.R, pose.t)
+    channels = slice(0, 3) if rgb_only else slice(None)
+    jac = jax.jacfwd(lambda p: render_dense_jax(p, order, intr, pose.R, pose.t)[..., channels])(params)
+    return {f: np.sum(np.asarray(jac[f], np.float64) ** 2, axis=(0, 1, 2)) for f in fields}

@@ -9,8 +9,7 @@ import pytest
 
 import rtguide_jax as rg
 from rtguide_jax import info
-from rtguide_jax.render.reference import depth_order, render_dense_jax
-from reference import brute_utility
+from reference import brute_sq_norms, brute_utility
 
 FIELDS = ("means", "colors", "log_radii", "logit_opacities")
 
@@ -19,13 +18,6 @@ def tiny_map(seed=0, n=7):
     rng = np.random.default_rng(seed)
     means = rng.uniform([-0.8, -0.6, 1.0], [0.8, 0.6, 3.0], (n, 3))
     return rg.Gaussians.create(means, rng.uniform(0.08, 0.3, n), rng.uniform(0, 1, (n, 3)), rng.uniform(0.3, 0.95, n))
-
-
-def brute_sq_norms(g, intr, pose):
-    params = {f: getattr(g, f) for f in FIELDS}
-    order = depth_order(g.means, pose.R, pose.t)
-    jac = jax.jacfwd(lambda p: render_dense_jax(p, order, intr, pose.R, pose.t))(params)
-    return {f: np.sum(np.asarray(jac[f]) ** 2, axis=(0, 1, 2)) for f in FIELDS}
 
 
 INTR = rg.Intrinsics(20.0, 22.0, 12.3, 9.1, 24, 18)

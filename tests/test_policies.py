@@ -9,6 +9,7 @@ from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN
 from rtguide_jax.explore import config
 from rtguide_jax.policies import Frontier, frontier
 from configs import SMALL
+from reference import brute_sq_norms
 
 FRONTIER = config.replace(SMALL, "policy", "frontier")
 
@@ -120,19 +121,6 @@ def test_the_frontier_grid_keeps_costmap_ranges():
         assert not free[xs > min(wall_at, 0.5 + frontier.RAYTRACE_RANGE) + 0.1].any()
 
 
-def _brute_rgb_sq_norms(g, intr, pose):
-    """diag(J^T J) of the colour image alone, by jacfwd of the dense reference renderer."""
-    import jax
-
-    from rtguide_jax.render.reference import depth_order, render_dense_jax
-
-    fields = ("means", "colors", "log_radii", "logit_opacities")
-    params = {f: getattr(g, f) for f in fields}
-    order = depth_order(g.means, pose.R, pose.t)
-    jac = jax.jacfwd(lambda p: render_dense_jax(p, order, intr, pose.R, pose.t)[..., :3])(params)
-    return {f: np.sum(np.asarray(jac[f], np.float64) ** 2, axis=(0, 1, 2)) for f in fields}
-
-
 def test_fisherrf_scores_rgb_information_with_h_train_at_the_current_map():
     """FisherRF's score of each candidate equals sum(diag(J^T J) / (H_train + 1e-6)) / e^(d / D) by
     brute force (jacfwd of the dense reference, colour only), with H_train summed over the
@@ -154,12 +142,12 @@ def test_fisherrf_scores_rgb_information_with_h_train_at_the_current_map():
     clusters = [{"centroid": (1.0, 0.2), "distance": 1.1, "size": 9}, {"centroid": (1.2, -0.3), "distance": 1.5, "size": 30}]
     got = policy.score(world, clusters)
     intr = policy.info_intr
-    train = [_brute_rgb_sq_norms(g, intr, f.pose) for f in frames]
+    train = [brute_sq_norms(g, intr, f.pose, rgb_only=True) for f in frames]
     want = []
     for c in clusters:
         x, y = c["centroid"]
         pose = rg.camera_pose(x, y, np.arctan2(y, x), 0.5)
-        h = _brute_rgb_sq_norms(g, intr, pose)
+        h = brute_sq_norms(g, intr, pose, rgb_only=True)
         score = sum(np.sum(h[f] / (sum(t[f] for t in train) + fisherrf.LAMBDA)) for f in h)
         want.append(score / np.exp(c["distance"] / SMALL.guidance.distance_scale))
     np.testing.assert_allclose(got, want, rtol=2e-3)

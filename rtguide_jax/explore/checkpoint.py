@@ -10,7 +10,6 @@ through :func:`migrate`.
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import jax
 import jax.numpy as jnp
@@ -18,14 +17,11 @@ import numpy as np
 
 from rtguide_jax import info, mapping
 from rtguide_jax.explore import config as config_mod
+from rtguide_jax.policies.base import rng_state
 from rtguide_jax.types import Gaussians, Pose
 
 VERSION = 2
 _PREFIX = "policy_"
-
-
-def _rng_state(rng) -> dict:
-    return json.loads(json.dumps(rng.bit_generator.state))
 
 
 def state_dict(ex) -> tuple[dict, dict]:
@@ -43,7 +39,7 @@ def state_dict(ex) -> tuple[dict, dict]:
             "step": ex.step_count, "sim_time": ex.sim_time, "state": ex.state.tolist(),
             "collisions": ex.collisions, "contacts": ex.contacts, "stuck": ex.stuck, "log": ex.log,
             "finished": ex.finished, "finished_at": ex.finished_at,
-            "history": ex.history, "mapper_rng": _rng_state(mapper.rng),
+            "history": ex.history, "mapper_rng": rng_state(mapper.rng),
             "mapper": {"frames_seen": mapper.frames_seen, "max_pairs": mapper.max_pairs,
                        "n_keyframes": len(mapper.keyframes), "n_opt": len(leaves)},
             "policy": p_meta}

@@ -233,11 +233,19 @@ def from_flags(args, base=None):
         value = getattr(args, f.flag[2:].replace("-", "_"))
         if value is None:
             continue
-        if f.check is not None and (err := f.check(value)):
-            raise ValueError(f"{f.flag} {err}, got {value:g}" if isinstance(value, float) else
-                             f"{f.flag} {err}, got {value}")
+        if err := flag_error(f.flag, value):
+            raise ValueError(err)
         cfg = replace(cfg, f.path, value)
     return cfg
+
+
+def flag_error(flag: str, value) -> str | None:
+    """The one-line error of ``value`` for the setting flag ``flag`` (one of :data:`FLAGS`), or
+    None; other commands that take the same setting check it here too."""
+    f = next(f for f in FLAGS if f.flag == flag)
+    if f.check is None or not (err := f.check(value)):
+        return None
+    return f"{flag} {err}, got {value:g}" if isinstance(value, float) else f"{flag} {err}, got {value}"
 
 
 def flag_of(path: str) -> str:

@@ -13,6 +13,7 @@ step (:meth:`Policy.after_step`).  A policy keeps its own state and saves it in 
 
 from __future__ import annotations
 
+import json
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -74,6 +75,11 @@ class PolicyBase:
 
     def load_state_dict(self, arrays: dict, meta: dict) -> None:
         pass
+
+
+def rng_state(rng) -> dict:
+    """A NumPy Generator's state as plain JSON data (for checkpoints)."""
+    return json.loads(json.dumps(rng.bit_generator.state))
 
 
 def arc_length(path) -> np.ndarray:

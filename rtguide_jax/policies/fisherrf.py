@@ -19,7 +19,7 @@ import numpy as np
 
 from rtguide_jax import info, parallel
 from rtguide_jax.policies.frontier import Frontier
-from rtguide_jax.types import Intrinsics, Pose, camera_pose
+from rtguide_jax.types import Intrinsics, camera_pose
 
 CANDIDATES = 6  # nearest frontier clusters scored per step
 TRAIN_VIEWS = 16  # keyframes H_train is summed over (evenly spaced, the latest included)
@@ -46,8 +46,7 @@ class FisherRF(Frontier):
         g, frames = world.mapper.gaussians, world.mapper.keyframes
         h = None
         for k in train_views(len(frames)):
-            pose = Pose(frames[k].pose.R, frames[k].pose.t)
-            h = info.add_views(h, g, self.info_intr, pose, rgb_only=True)
+            h = info.add_views(h, g, self.info_intr, frames[k].pose, rgb_only=True)
         return h
 
     def score(self, world, clusters) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 from rtguide_jax import info
 from rtguide_jax.baselines import FrontierMap
 from rtguide_jax.plan import graph, regions, search
-from rtguide_jax.policies.base import Decision, PolicyBase, arc_length
+from rtguide_jax.policies.base import Decision, PolicyBase, arc_length, rng_state
 
 
 class Candidates(NamedTuple):
@@ -140,9 +140,3 @@ class RTGuide(PolicyBase):
 def new_floor_grid(scene, cfg) -> FrontierMap:
     """The 5 cm floor grid over the scene's bounds, built from the depth images."""
     return FrontierMap(scene.bounds, resolution=0.05, max_range=5.0, robot_radius=cfg.planner.robot_radius)
-
-
-def rng_state(rng) -> dict:
-    import json
-
-    return json.loads(json.dumps(rng.bit_generator.state))
