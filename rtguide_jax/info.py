@@ -18,6 +18,10 @@
 * ``exact_trace`` = Tr(J Var J^T) = sum(Var * diag(J^T J)) for diagonal Var (eq. 9);
   ``hutchinson_trace`` estimates it with VJPs of random output-space probes;
   ``fisher_score`` is FisherRF's sum(diag(J^T J)_candidate / (H_train + lambda)).
+* ``link_scores``: the paper's chain of approximations from eq. 9 to eq. 10, link by link, on
+  the same Gaussians (the planning mask), image and Var (:data:`LINKS`): the exact trace, the
+  trace with J replaced by its 0/1 sparsity pattern B, the sum of Var over Gaussians with a
+  nonzero column, the same over the paper's v(x, g), and eq. 10 with and without occlusion.
 
 Non-finite inputs are left out, never propagated (finite inputs get exactly the answers they got
 before these rules):
@@ -46,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rtguide_jax.render.binning import bin_gaussians
-from rtguide_jax.render.compositing import composite, jacobian_moments, tile_pixels
+from rtguide_jax.render.compositing import composite, contribution_counts, jacobian_moments, tile_pixels
 from rtguide_jax.render.projection import project
 from rtguide_jax.render.renderer import check_inputs, default_max_pairs
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
@@ -454,10 +458,224 @@ def hutchinson_trace(key, g: Gaussians, var: Gaussians, intr: Intrinsics, pose: 
     return jnp.mean(vals), jnp.std(vals) / np.sqrt(samples)
 
 
+
+# ------------------------------------------- the chain from eq. 9 to eq. 10, link by link
+
+# The links of the paper's approximation (Sec. IV-A), each scored on the same Gaussians (the
+# planning mask), the same image and the same Var (u, or u^2 for kind "sq", on the three mean
+# coordinates of each Gaussian, nothing on the other parameters):
+#   exact              Tr(J Var J^T) (eq. 9), by the blend replay of jacobian_sq_norms
+#   sparsity           Tr(B Var B^T), B the 0/1 pattern of J's nonzero entries
+#   visible_sum        sum of Var over the Gaussians with a nonzero column of J (no pixel count)
+#   paper_visible_sum  the same over the Gaussians of the paper's v(x, g) (no occlusion)
+#   eq10               |H visible| - lambda_xi |L visible| with the paper's v (eq. 10)
+#   eq10_occluded      the same with the occlusion-aware v (Occlusion())
+LINKS = ("exact", "sparsity", "visible_sum", "paper_visible_sum", "eq10", "eq10_occluded")
+
+
+class LinkSettings(NamedTuple):
+    """Static settings shared by every link (hashable: a jit static argument)."""
+
+    kind: str = "l2"  # "l2": Var = u, "sq": Var = u^2 (the derivation of eq. 9)
+    ground_band: float = 0.1  # metres: Gaussians at z <= ground_band are left out (planning_mask)
+    max_range: float = 5.0  # metres: the paper's v(x, g) culls beyond the sensor's range
+    lambda_xi: float = 1.0  # eq. 10's weight of the low-uncertainty class
+    tile_size: int = 8
+    tile_capacity: int = 1024  # rounded up to a multiple of chunk
+    chunk: int = 16
+    near: float = 0.01
+    batch_size: int = 8  # candidates vmapped together inside the map over candidates
+    occlusion: Occlusion = Occlusion()
+
+
+def link_variance(g: Gaussians, uncertainty, settings: LinkSettings = LinkSettings()) -> jax.Array:
+    """(N,) the variance of each coordinate of each Gaussian's mean: u (kind "l2") or u^2 ("sq")
+    over the planning mask, 0 elsewhere and where u is not finite."""
+    if settings.kind not in ("l2", "sq"):
+        raise ValueError(f"unknown variance kind {settings.kind!r}; use 'l2' or 'sq'")
+    u = jnp.asarray(uncertainty, jnp.float32)
+    var = u * u if settings.kind == "sq" else u
+    keep = planning_mask(g, ground_band=settings.ground_band) & jnp.isfinite(var)
+    return jnp.where(keep, var, 0.0)
+
+
+def footprint_counts_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near):
+    """For one pose: (used (N,), unclamped (N,), () pairs left unexamined): per Gaussian, the
+    pixels where its contribution is used, and those where it is not clamped at a = 0.99
+    (``render.compositing.contribution_counts``), after the renderer's projection and binning."""
+    proj = project(g, intr, pose, near=near)
+    tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity,
+                          max_pairs=max_pairs)
+    n_steps = (jnp.minimum(jnp.max(tiles.counts), tile_capacity) + chunk - 1) // chunk
+    pixels = tile_pixels(intr.width, intr.height, tile_size)
+    params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
+    used, unclamped = contribution_counts(params, tiles.ids, n_steps, pixels, chunk, intr.width, intr.height)
+    ok = proj.visible
+    return jnp.where(ok, used, 0.0), jnp.where(ok, unclamped, 0.0), tiles.candidates_unexamined
+
+
+def pattern_entries(used, unclamped, pose: Pose) -> jax.Array:
+    """(N,) nonzero entries of each mean coordinate's column of J, summed over the 3 coordinates,
+    from the footprint counts: a used, unclamped contribution has all 4 rows (r, g, b, D) of each
+    coordinate nonzero (12 entries); a clamped one only the depth row, through dD/dd = w, of the
+    coordinates that move the depth (the nonzero entries of the optical axis R e_3)."""
+    axis_nonzero = jnp.sum((pose.R[:, 2] != 0).astype(jnp.float32))
+    return 12.0 * unclamped + axis_nonzero * (used - unclamped)
+
+
+def _pose_links(R, t, g, var, cls, u_cls, intr, settings: LinkSettings, pairs: int, with_exact: bool):
+    """Every link's score at one pose (the kernel the link functions map over candidates)."""
+    pose = Pose(R, t)
+    kw = dict(tile_size=settings.tile_size, tile_capacity=settings.tile_capacity, max_pairs=pairs,
+              chunk=settings.chunk, near=settings.near)
+    used, unclamped, missing = footprint_counts_kernel(g, intr, pose, **kw)
+    out = {}
+    if with_exact:
+        sq, missing_j = jacobian_sq_norms_kernel(g, intr, pose, **kw)
+        out["exact"] = jnp.sum(var * jnp.sum(sq.means, -1))
+        missing = jnp.maximum(missing, missing_j)
+    out["sparsity"] = jnp.sum(var * pattern_entries(used, unclamped, pose))
+    out["visible_sum"] = 3.0 * jnp.sum(jnp.where(used > 0, var, 0.0))
+    vis = visible(g, intr, pose, max_range=settings.max_range, near=settings.near)
+    out["paper_visible_sum"] = 3.0 * jnp.sum(jnp.where(vis, var, 0.0))
+    out["eq10"] = count_utility(vis, cls, u_cls, settings.lambda_xi, "count")
+    block, depth, on, vis_o, nb = zbuffer_parts(g, intr, pose, settings.max_range, settings.occlusion)
+    zbuf = zbuffer(block, depth, on & (cls != EXCLUDED), nb)  # the floor hides nothing
+    out["eq10_occluded"] = count_utility(occluded_visible(block, depth, on, vis_o, zbuf, settings.occlusion), cls,
+                                         u_cls, settings.lambda_xi, "count")
+    return out, missing
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "settings", "pairs", "with_exact"))
+def links_kernel(g, uncertainty, intr, R, t, *, settings: LinkSettings, pairs: int, with_exact: bool = True):
+    """Every link for candidate poses R (P, 3, 3), t (P, 3): ({link: (P,)}, () pairs left unexamined,
+    0 when the pair buffer ``pairs`` sufficed), vmapped ``settings.batch_size`` candidates at a time."""
+    var = link_variance(g, uncertainty, settings)
+    mask = planning_mask(g, ground_band=settings.ground_band)
+    u_cls = jnp.asarray(uncertainty, jnp.float32)
+    u_cls = u_cls * u_cls if settings.kind == "sq" else u_cls  # eq. 10's classes of the same Var
+    cls = classify(u_cls, mask)
+    one = lambda pose: _pose_links(pose[0], pose[1], g, var, cls, u_cls, intr, settings, pairs, with_exact)  # noqa: E731
+    scores, missing = jax.lax.map(one, (R, t), batch_size=min(settings.batch_size, R.shape[0]))
+    return scores, jnp.max(missing)
+
+
+def _settings(settings: LinkSettings) -> LinkSettings:
+    cap = int(-(-int(settings.tile_capacity) // settings.chunk) * settings.chunk)
+    return settings._replace(tile_capacity=cap, max_range=float(settings.max_range),
+                             ground_band=float(settings.ground_band), lambda_xi=float(settings.lambda_xi))
+
+
+# Pair buffers that sufficed per (capacity, intrinsics, tile size): later calls start there.
+_LINK_PAIRS: dict = {}
+
+
+def link_scores(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *,
+                settings: LinkSettings = LinkSettings(), with_exact: bool = True) -> dict:
+    """{link: (P,) float32} every link of :data:`LINKS` at P candidate poses, in one mapped call.
+
+    Args:
+      g: the map.  uncertainty: (N,) u per slot.  poses: R (P, 3, 3), t (P, 3) (one pose is P = 1).
+      settings: the shared mask, Var kind, range, lambda_xi, tiling (:class:`LinkSettings`).
+      with_exact: False leaves out link 1 (its blend replay is the costly part).
+
+    Non-finite inputs are left out as in the module's other metrics (a Gaussian with a NaN or
+    inf parameter or u adds nothing to any link; a pose with a non-finite entry scores 0).
+    """
+    uncertainty, poses = utility_inputs(g, uncertainty, poses, "count")
+    check_inputs(g, intr, Pose(poses.R[0], poses.t[0]))
+    settings = _settings(settings)
+    ntiles = (-(-intr.width // settings.tile_size)) * (-(-intr.height // settings.tile_size))
+    key = (g.capacity, intr, settings.tile_size, settings.tile_capacity)
+    pairs = _LINK_PAIRS.get(key, default_max_pairs(g.capacity, ntiles, settings.tile_capacity))
+    while True:
+        _LINK_PAIRS[key] = pairs
+        scores, missing = links_kernel(g, uncertainty, intr, poses.R, poses.t, settings=settings, pairs=pairs,
+                                       with_exact=with_exact)
+        if int(missing) == 0:
+            return scores
+        pairs = 1 << (pairs + int(missing) - 1).bit_length()
+
+
+def _one_link(name):
+    def fn(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *,
+           settings: LinkSettings = LinkSettings()) -> jax.Array:
+        return link_scores(g, uncertainty, intr, poses, settings=settings, with_exact=name == "exact")[name]
+
+    fn.__name__ = f"{name}_link"
+    fn.__doc__ = f"(P,) the ``{name}`` link at P candidate poses (:func:`link_scores`, :data:`LINKS`)."
+    return fn
+
+
+exact_link, sparsity_link, visible_sum_link, paper_visible_sum_link, eq10_link, eq10_occluded_link = (
+    _one_link(n) for n in LINKS)
+
+
+# Timed one link at a time (experiments/heuristic_validation.py): each jitted kernel computes only
+# what its link needs, vmapped over candidates as link_scores.
+
+@functools.partial(jax.jit, static_argnames=("intr", "settings", "pairs", "link"))
+def single_link_kernel(g, uncertainty, intr, R, t, *, settings: LinkSettings, pairs: int, link: str):
+    """(P,) one link's scores and () pairs left unexamined (links 1 and 2; 0 for the others)."""
+    var = link_variance(g, uncertainty, settings)
+    mask = planning_mask(g, ground_band=settings.ground_band)
+    u_cls = jnp.asarray(uncertainty, jnp.float32)
+    u_cls = u_cls * u_cls if settings.kind == "sq" else u_cls
+    cls = classify(u_cls, mask)
+    kw = dict(tile_size=settings.tile_size, tile_capacity=settings.tile_capacity, max_pairs=pairs,
+              chunk=settings.chunk, near=settings.near)
+
+    def one(pose):
+        pose = Pose(*pose)
+        zero = jnp.int32(0)
+        if link == "exact":
+            sq, missing = jacobian_sq_norms_kernel(g, intr, pose, **kw)
+            return jnp.sum(var * jnp.sum(sq.means, -1)), missing
+        if link in ("sparsity", "visible_sum"):
+            used, unclamped, missing = footprint_counts_kernel(g, intr, pose, **kw)
+            if link == "sparsity":
+                return jnp.sum(var * pattern_entries(used, unclamped, pose)), missing
+            return 3.0 * jnp.sum(jnp.where(used > 0, var, 0.0)), missing
+        if link in ("paper_visible_sum", "eq10"):
+            vis = visible(g, intr, pose, max_range=settings.max_range, near=settings.near)
+            if link == "eq10":
+                return count_utility(vis, cls, u_cls, settings.lambda_xi, "count"), zero
+            return 3.0 * jnp.sum(jnp.where(vis, var, 0.0)), zero
+        if link == "eq10_occluded":
+            return pose_utility(pose, g, cls, u_cls, intr, settings.lambda_xi, "count", settings.max_range,
+                                settings.occlusion), zero
+        raise ValueError(f"unknown link {link!r}; links: {', '.join(LINKS)}")
+
+    scores, missing = jax.lax.map(one, (R, t), batch_size=min(settings.batch_size, R.shape[0]))
+    return scores, jnp.max(missing)
+
+
+def single_link(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, link: str, *,
+                settings: LinkSettings = LinkSettings()) -> jax.Array:
+    """(P,) one link alone (the same values as ``link_scores(...)[link]``), for timing each link."""
+    if link not in LINKS:
+        raise ValueError(f"unknown link {link!r}; links: {', '.join(LINKS)}")
+    uncertainty, poses = utility_inputs(g, uncertainty, poses, "count")
+    settings = _settings(settings)
+    ntiles = (-(-intr.width // settings.tile_size)) * (-(-intr.height // settings.tile_size))
+    key = (g.capacity, intr, settings.tile_size, settings.tile_capacity)
+    pairs = _LINK_PAIRS.get(key, default_max_pairs(g.capacity, ntiles, settings.tile_capacity))
+    while True:
+        _LINK_PAIRS[key] = pairs
+        scores, missing = single_link_kernel(g, uncertainty, intr, poses.R, poses.t, settings=settings,
+                                             pairs=pairs, link=link)
+        if int(missing) == 0:
+            return scores
+        pairs = 1 << (pairs + int(missing) - 1).bit_length()
+
+
 __all__ = [
     "Uncertainty", "Occlusion", "init_uncertainty", "update_uncertainty", "planning_mask", "classify", "visible",
     "view_utility", "jacobian_sq_norms", "exact_trace", "variance_from_uncertainty", "fisher_score",
     "add_views", "conform", "hutchinson_trace", "HIGH", "OTHER", "LOW", "EXCLUDED",
     "PARAMETER_FIELDS", "tree_dot", "fisher_sum", "jacobian_sq_norms_kernel", "utility_inputs", "pose_utility",
     "count_utility", "zbuffer_parts", "zbuffer", "occluded_visible",
+    "LINKS", "LinkSettings", "link_variance", "footprint_counts_kernel", "pattern_entries", "links_kernel",
+    "link_scores", "exact_link", "sparsity_link", "visible_sum_link", "paper_visible_sum_link", "eq10_link",
+    "eq10_occluded_link", "single_link_kernel", "single_link",
 ]

@@ -363,6 +363,38 @@ def jacobian_moments(params, ids, n_steps, pixels, chunk, outputs, width, height
     return acc
 
 
+def contribution_counts(params, ids, n_steps, pixels, chunk, width, height):
+    """Per Gaussian, the pixels of the ``width`` x ``height`` image its contribution reaches:
+    (used (N,), unclamped (N,)) float32 counts.
+
+    "Used" is the blend's rule (a >= 1/255, before the pixel saturates, occlusion included), so a
+    Gaussian's used pixels are where its column of the Jacobian of (C, D) is nonzero; "unclamped"
+    leaves out the contributions clamped at a = 0.99, where only the depth row of that column is
+    nonzero (d a / d theta = 0 there; dD/dd = w is not).  A forward replay as :func:`composite`
+    (t_stop 0), for the sparsity pattern of ``info``'s links.
+    """
+    n = params[2].shape[0]
+    inside = ((pixels[..., 0] < width) & (pixels[..., 1] < height))[:, None, :]  # (T, 1, P)
+    num_tiles, num_pix = pixels.shape[:2]
+
+    def body(state):
+        step, T, done, acc = state
+        cid, ok, m2, r2, alpha, _, _ = _gather_chunk(ids, step * chunk, chunk, params)
+        a, _, raw, _, _ = _chunk_alpha(pixels, ok, m2, r2, alpha)
+        _, use, _, P, live = _chunk_weights(a, T, done)
+        counted = use & inside
+        per = (jnp.sum(counted, -1, dtype=jnp.float32), jnp.sum(counted & (raw < ALPHA_MAX), -1, dtype=jnp.float32))
+        target = jnp.where(ok, cid, n).reshape(-1)
+        acc = tuple(x.at[target].add(y.reshape(-1), mode="drop") for x, y in zip(acc, per))
+        T, done = _chunk_end(T, done, use, P, live)
+        return step + 1, T, done, acc
+
+    init = (jnp.int32(0), jnp.ones((num_tiles, num_pix)), jnp.zeros((num_tiles, num_pix), bool),
+            (jnp.zeros((n,)), jnp.zeros((n,))))
+    *_, acc = _loop(n_steps, 2, body, init)
+    return acc
+
+
 def deal_tiles(ids, n, chunk, devices: int):
     """(devices, T') tile indices, T' = ceil(T / devices): the tiles dealt by list length (the
     longest to device 0, the next to device 1, ...) so that each device gets as much work.
