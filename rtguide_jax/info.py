@@ -523,39 +523,51 @@ def pattern_entries(used, unclamped, pose: Pose) -> jax.Array:
     return 12.0 * unclamped + axis_nonzero * (used - unclamped)
 
 
-def _pose_links(R, t, g, var, cls, u_cls, intr, settings: LinkSettings, pairs: int, with_exact: bool):
-    """Every link's score at one pose (the kernel the link functions map over candidates)."""
+def _kind_inputs(g, uncertainty, settings: LinkSettings, kind: str):
+    """(Var (N,), classes (N,), the u eq. 10 classifies (N,)) of one variance kind."""
+    settings = settings._replace(kind=kind)
+    var = link_variance(g, uncertainty, settings)
+    u_cls = jnp.asarray(uncertainty, jnp.float32)
+    u_cls = u_cls * u_cls if kind == "sq" else u_cls  # eq. 10's classes of the same Var
+    return var, classify(u_cls, planning_mask(g, ground_band=settings.ground_band)), u_cls
+
+
+def _pose_links(R, t, g, per_kind, intr, settings: LinkSettings, pairs: int, with_exact: bool):
+    """Every link's score at one pose for each variance kind (the kernel the link functions map
+    over candidates): the renderer's passes run once, each kind's Var only weighs them."""
     pose = Pose(R, t)
     kw = dict(tile_size=settings.tile_size, tile_capacity=settings.tile_capacity, max_pairs=pairs,
               chunk=settings.chunk, near=settings.near)
     used, unclamped, missing = footprint_counts_kernel(g, intr, pose, **kw)
-    out = {}
     if with_exact:
         sq, missing_j = jacobian_sq_norms_kernel(g, intr, pose, **kw)
-        out["exact"] = jnp.sum(var * jnp.sum(sq.means, -1))
+        column_sq = jnp.sum(sq.means, -1)
         missing = jnp.maximum(missing, missing_j)
-    out["sparsity"] = jnp.sum(var * pattern_entries(used, unclamped, pose))
-    out["visible_sum"] = 3.0 * jnp.sum(jnp.where(used > 0, var, 0.0))
+    entries = pattern_entries(used, unclamped, pose)
     vis = visible(g, intr, pose, max_range=settings.max_range, near=settings.near)
-    out["paper_visible_sum"] = 3.0 * jnp.sum(jnp.where(vis, var, 0.0))
-    out["eq10"] = count_utility(vis, cls, u_cls, settings.lambda_xi, "count")
     block, depth, on, vis_o, nb = zbuffer_parts(g, intr, pose, settings.max_range, settings.occlusion)
-    zbuf = zbuffer(block, depth, on & (cls != EXCLUDED), nb)  # the floor hides nothing
-    out["eq10_occluded"] = count_utility(occluded_visible(block, depth, on, vis_o, zbuf, settings.occlusion), cls,
-                                         u_cls, settings.lambda_xi, "count")
-    return out, missing
+    outs = []
+    for var, cls, u_cls in per_kind:
+        out = {"exact": jnp.sum(var * column_sq)} if with_exact else {}
+        out["sparsity"] = jnp.sum(var * entries)
+        out["visible_sum"] = 3.0 * jnp.sum(jnp.where(used > 0, var, 0.0))
+        out["paper_visible_sum"] = 3.0 * jnp.sum(jnp.where(vis, var, 0.0))
+        out["eq10"] = count_utility(vis, cls, u_cls, settings.lambda_xi, "count")
+        zbuf = zbuffer(block, depth, on & (cls != EXCLUDED), nb)  # the floor hides nothing
+        out["eq10_occluded"] = count_utility(occluded_visible(block, depth, on, vis_o, zbuf, settings.occlusion),
+                                             cls, u_cls, settings.lambda_xi, "count")
+        outs.append(out)
+    return tuple(outs), missing
 
 
-@functools.partial(jax.jit, static_argnames=("intr", "settings", "pairs", "with_exact"))
-def links_kernel(g, uncertainty, intr, R, t, *, settings: LinkSettings, pairs: int, with_exact: bool = True):
-    """Every link for candidate poses R (P, 3, 3), t (P, 3): ({link: (P,)}, () pairs left unexamined,
-    0 when the pair buffer ``pairs`` sufficed), vmapped ``settings.batch_size`` candidates at a time."""
-    var = link_variance(g, uncertainty, settings)
-    mask = planning_mask(g, ground_band=settings.ground_band)
-    u_cls = jnp.asarray(uncertainty, jnp.float32)
-    u_cls = u_cls * u_cls if settings.kind == "sq" else u_cls  # eq. 10's classes of the same Var
-    cls = classify(u_cls, mask)
-    one = lambda pose: _pose_links(pose[0], pose[1], g, var, cls, u_cls, intr, settings, pairs, with_exact)  # noqa: E731
+@functools.partial(jax.jit, static_argnames=("intr", "settings", "pairs", "with_exact", "kinds"))
+def links_kernel(g, uncertainty, intr, R, t, *, settings: LinkSettings, pairs: int, with_exact: bool = True,
+                 kinds: tuple = ("l2",)):
+    """Every link for candidate poses R (P, 3, 3), t (P, 3) and each variance kind of ``kinds``:
+    (({link: (P,)} per kind), () pairs left unexamined, 0 when the pair buffer ``pairs`` sufficed),
+    vmapped ``settings.batch_size`` candidates at a time."""
+    per_kind = [_kind_inputs(g, uncertainty, settings, k) for k in kinds]
+    one = lambda pose: _pose_links(pose[0], pose[1], g, per_kind, intr, settings, pairs, with_exact)  # noqa: E731
     scores, missing = jax.lax.map(one, (R, t), batch_size=min(settings.batch_size, R.shape[0]))
     return scores, jnp.max(missing)
 
@@ -571,13 +583,15 @@ _LINK_PAIRS: dict = {}
 
 
 def link_scores(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *,
-                settings: LinkSettings = LinkSettings(), with_exact: bool = True) -> dict:
+                settings: LinkSettings = LinkSettings(), with_exact: bool = True, kinds: tuple | None = None) -> dict:
     """{link: (P,) float32} every link of :data:`LINKS` at P candidate poses, in one mapped call.
 
     Args:
       g: the map.  uncertainty: (N,) u per slot.  poses: R (P, 3, 3), t (P, 3) (one pose is P = 1).
       settings: the shared mask, Var kind, range, lambda_xi, tiling (:class:`LinkSettings`).
       with_exact: False leaves out link 1 (its blend replay is the costly part).
+      kinds: several variance kinds at once (e.g. ("l2", "sq")): returns {kind: {link: (P,)}},
+        the renderer's passes shared between them.  None: ``settings.kind`` alone.
 
     Non-finite inputs are left out as in the module's other metrics (a Gaussian with a NaN or
     inf parameter or u adds nothing to any link; a pose with a non-finite entry scores 0).
@@ -591,9 +605,9 @@ def link_scores(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *,
     while True:
         _LINK_PAIRS[key] = pairs
         scores, missing = links_kernel(g, uncertainty, intr, poses.R, poses.t, settings=settings, pairs=pairs,
-                                       with_exact=with_exact)
+                                       with_exact=with_exact, kinds=tuple(kinds) if kinds else (settings.kind,))
         if int(missing) == 0:
-            return scores
+            return dict(zip(kinds, scores)) if kinds else scores[0]
         pairs = 1 << (pairs + int(missing) - 1).bit_length()
 
 
@@ -617,11 +631,7 @@ exact_link, sparsity_link, visible_sum_link, paper_visible_sum_link, eq10_link, 
 @functools.partial(jax.jit, static_argnames=("intr", "settings", "pairs", "link"))
 def single_link_kernel(g, uncertainty, intr, R, t, *, settings: LinkSettings, pairs: int, link: str):
     """(P,) one link's scores and () pairs left unexamined (links 1 and 2; 0 for the others)."""
-    var = link_variance(g, uncertainty, settings)
-    mask = planning_mask(g, ground_band=settings.ground_band)
-    u_cls = jnp.asarray(uncertainty, jnp.float32)
-    u_cls = u_cls * u_cls if settings.kind == "sq" else u_cls
-    cls = classify(u_cls, mask)
+    var, cls, u_cls = _kind_inputs(g, uncertainty, settings, settings.kind)
     kw = dict(tile_size=settings.tile_size, tile_capacity=settings.tile_capacity, max_pairs=pairs,
               chunk=settings.chunk, near=settings.near)
 

@@ -40,7 +40,9 @@ def scene():
 @pytest.fixture(scope="module")
 def computed():
     g, u, poses = scene()
-    scores = {k: np.asarray(v) for k, v in info.link_scores(g, u, INTR, poses, settings=SETTINGS).items()}
+    both = info.link_scores(g, u, INTR, poses, settings=SETTINGS, kinds=("l2", "sq"))  # one pass, two Vars
+    scores = {k: np.asarray(v) for k, v in both["l2"].items()}
+    scores.update({f"{k}_sq": np.asarray(v) for k, v in both["sq"].items()})
     kw = dict(tile_size=8, tile_capacity=16, max_pairs=4096, chunk=4, near=0.01)
 
     @jax.jit
@@ -78,6 +80,9 @@ def test_links_1_to_3_equal_the_dense_jacobian(computed):
         sparsity = np.sum(var[:, None] * np.sum(B, axis=(0, 1, 2)))  # Tr(B Var B^T)
         column = np.any(B, axis=(0, 1, 2, 4))
         assert scores["exact"][p] == pytest.approx(exact, rel=1e-4)
+        var_sq = brute_var(g, u, "sq")
+        assert scores["exact_sq"][p] == pytest.approx(np.sum(var_sq[:, None] * np.sum(J**2, axis=(0, 1, 2))), rel=1e-4)
+        assert scores["sparsity_sq"][p] == pytest.approx(np.sum(var_sq[:, None] * np.sum(B, axis=(0, 1, 2))), rel=1e-6)
         assert scores["sparsity"][p] == pytest.approx(sparsity, rel=1e-6)
         assert scores["visible_sum"][p] == pytest.approx(3 * np.sum(var[column]), rel=1e-6)
         assert exact > 0 and column.sum() >= 4 and not column[3]
@@ -172,12 +177,12 @@ def test_single_links_sq_variant_and_no_retrace(computed):
     for p in range(poses.R.shape[0]):
         rows = numpy_visible(means, np.asarray(g.radii, np.float64), alphas, INTR, np.asarray(poses.R[p], np.float64),
                              np.asarray(poses.t[p]))
-        assert got[p] == numpy_eq10(rows, u.astype(np.float64) ** 2, means[:, 2] > 0.1, False)
+        assert got[p] == numpy_eq10(rows, u.astype(np.float64) ** 2, means[:, 2] > 0.1, False) == scores["eq10_sq"][p]
     np.testing.assert_allclose(np.asarray(info.link_variance(g, u, sq)), brute_var(g, u, "sq"), rtol=1e-6)
     # Another u and other poses of the same shapes reuse the compiled kernel.
     before = info.links_kernel._cache_size()
     other = rg.camera_pose(np.array([0.1, 0.0, -0.1]), np.zeros(3), np.array([0.0, 0.2, -0.2]), 0.5)
-    again = info.link_scores(g, u[::-1].copy(), INTR, other, settings=SETTINGS)
+    again = info.link_scores(g, u[::-1].copy(), INTR, other, settings=SETTINGS, kinds=("l2", "sq"))["l2"]
     assert info.links_kernel._cache_size() == before
     assert np.all(np.isfinite(np.asarray(again["exact"])))
     with pytest.raises(ValueError, match="link"):
