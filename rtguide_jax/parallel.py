@@ -141,16 +141,15 @@ def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, 
 
 # ------------------------------------------------------------------ collision (culled index)
 
-@functools.partial(jax.jit, static_argnames=("mesh", "span", "column"))
-def _sharded_query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, *, mesh, span,
-                   column=0.0):
+@functools.partial(jax.jit, static_argnames=("mesh", "planar", "column"))
+def _sharded_query(points, arrays, *, mesh, planar, column=0.0):
     def local(pts, *rest):
-        counts, total = collision.query(pts, *rest, span=span, column=column)
+        counts, total = collision.query(pts, *rest, planar=planar, column=column)
         return counts, jax.lax.pmax(total, ALL)
 
     rep = P()
-    return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(ALL),) + (rep,) * 9, out_specs=(P(ALL), rep))(
-        points, origin, cell, dims, order, start, centres, reach_sq, big, valid)
+    return jax.shard_map(local, mesh=mesh, check_vma=False, in_specs=(P(ALL),) + (rep,) * len(arrays),
+                         out_specs=(P(ALL), rep))(points, *arrays)
 
 
 def index_hit_counts(index: collision.CollisionIndex, points, *, mesh: Mesh) -> jax.Array:
@@ -160,9 +159,7 @@ def index_hit_counts(index: collision.CollisionIndex, points, *, mesh: Mesh) -> 
     own points, in as many chunks as they fill (the single-device query's loop).
     """
     points, m = index.padded(points, _size(mesh, ALL))
-    counts, _ = _sharded_query(points, index.origin, index.cell, index.dims, index.order,
-                               index.cell_start, index.centres, index.reach_sq, index.big, index.valid, mesh=mesh,
-                               span=index.span, column=index.column)
+    counts, _ = _sharded_query(points, index.query_arrays(), mesh=mesh, planar=index.planar, column=index.column)
     return counts[:m]
 
 

@@ -88,13 +88,13 @@ def test_dense_and_culled_collision_equal_brute_force(seed, n, rr, tol):
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10**6), n=st.sampled_from([1, 50, 400]), rr=st.floats(0.05, 0.4), tol=st.integers(0, 3),
-       heights=st.sampled_from([(0.3,), (0.2, 0.6), (0.05, 0.3, 1.2)]), cell=st.sampled_from([0.03, 0.1, 0.5]))
-def test_slab_index_equals_brute_force_at_its_heights(seed, n, rr, tol, heights, cell):
+       heights=st.sampled_from([(0.3,), (0.2, 0.6), (0.05, 0.3, 1.2)]))
+def test_slab_index_equals_brute_force_at_its_heights(seed, n, rr, tol, heights):
     g = random_map(seed, n)
     rng = np.random.default_rng(seed + 2)
     pts = rng.uniform([-0.5, -0.5, 0], [4.5, 4.5, 0], (96, 3)).astype(np.float32)
     pts[:, 2] = rng.choice(np.asarray(heights, np.float32), len(pts))
-    idx = collision.CollisionIndex.build(g, rr, 3.0, tolerance=tol, heights=heights, slab_cell=cell)
+    idx = collision.CollisionIndex.build(g, rr, 3.0, tolerance=tol, heights=heights)
     expected = brute_counts(pts, g, rr, 3.0, 0.1)
     np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
     np.testing.assert_array_equal(np.asarray(idx.check(pts)), expected > tol)
@@ -116,15 +116,15 @@ def brute_column_counts(points, g, robot_radius, scale, band, column):
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10**6), n=st.sampled_from([1, 50, 400]), rr=st.floats(0.05, 0.4), tol=st.integers(0, 3),
-       heights=st.sampled_from([(0.3,), (0.2, 0.6)]), column=st.floats(0.05, 1.0), cell=st.sampled_from([0.03, 0.1, 0.5]))
-def test_column_check_equals_the_distance_to_a_segment(seed, n, rr, tol, heights, column, cell):
+       heights=st.sampled_from([(0.3,), (0.2, 0.6)]), column=st.floats(0.05, 1.0))
+def test_column_check_equals_the_distance_to_a_segment(seed, n, rr, tol, heights, column):
     g = random_map(seed, n)
     rng = np.random.default_rng(seed + 3)
     pts = rng.uniform([-0.5, -0.5, 0], [4.5, 4.5, 0], (96, 3)).astype(np.float32)
     pts[:, 2] = rng.choice(np.asarray(heights, np.float32), len(pts))
     expected = brute_column_counts(pts, g, rr, 3.0, 0.1, column)
     np.testing.assert_array_equal(np.asarray(collision.hit_counts(pts, g, rr, 3.0, column=column)), expected)
-    idx = collision.CollisionIndex.build(g, rr, 3.0, tolerance=tol, heights=heights, slab_cell=cell, column=column)
+    idx = collision.CollisionIndex.build(g, rr, 3.0, tolerance=tol, heights=heights, column=column)
     np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
     np.testing.assert_array_equal(np.asarray(idx.check(pts)), expected > tol)
     # A column holds every ball along it: nothing a check at its foot, middle or top finds is missed.
@@ -155,8 +155,7 @@ def test_a_query_of_many_chunks_equals_brute_force(heights, column):
     g = rg.Gaussians.create(means, rng.uniform(0.005, 0.03, n), np.zeros((n, 3)), np.full(n, 0.5))
     idx = collision.CollisionIndex.build(g, 0.2, heights=heights, column=column)
     pts = rng.uniform([0, 0, 0.3], [1.5, 1.5, 0.3], (301, 3)).astype(np.float32)
-    counts, total = collision.query(jnp.asarray(pts), idx.origin, idx.cell, idx.dims, idx.order, idx.cell_start,
-                                    idx.centres, idx.reach_sq, idx.big, idx.valid, span=idx.span, column=idx.column)
+    counts, total = collision.query(jnp.asarray(pts), *idx.query_arrays(), planar=idx.planar, column=idx.column)
     assert int(total) > 3 * collision.QUERY_CHUNK and int(total) % collision.QUERY_CHUNK
     expected = brute_column_counts(pts, g, 0.2, 3.0, 0.1, column) if column else brute_counts(pts, g, 0.2, 3.0, 0.1)
     np.testing.assert_array_equal(np.asarray(counts), expected)
@@ -183,7 +182,7 @@ def test_queries_of_any_batch_size_share_one_compiled_shape():
     small = map_of(4, 150, 2.0)  # the same capacity, fewer Gaussians in a smaller box
     other = collision.CollisionIndex.build(small, 0.2, heights=(0.3,), column=0.7)
     assert g.capacity == small.capacity
-    assert [a.shape for a in (idx.order, idx.cell_start, idx.big)] == [a.shape for a in (other.order, other.cell_start, other.big)]
+    assert [a.shape for a in idx.query_arrays()] == [a.shape for a in other.query_arrays()]
     pts = rng.uniform([-0.5, -0.5, 0.3], [2.5, 2.5, 0.3], (700, 3)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(other.hit_counts(pts)), brute_column_counts(pts, small, 0.2, 3.0, 0.1, 0.7))
     assert collision.query._cache_size() - before <= 1

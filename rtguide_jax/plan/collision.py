@@ -7,14 +7,15 @@ chance constraint: how many hits count).  Two kernels with identical answers:
 
 * ``check``: dense, every point against every Gaussian (``collides`` for one point, vmapped over
   points, scanning the Gaussians in chunks so memory stays bounded);
-* ``CollisionIndex``: a uniform grid built once per map update; a query looks at the 27 cells
-  around a point (cells as large as the influence radius of ordinary Gaussians, so they hold
-  every Gaussian that can reach it) plus a short dense list of the few Gaussians whose
-  influence is larger than a cell.  Built with ``heights`` (the planner's check heights), it is
-  a *slab* index instead: a 2-D grid of small cells over the ground plane, each listing every
-  Gaussian whose influence ball reaches into the cell's column within the height range, so a
-  query looks at one cell, and only Gaussians near the checked heights are candidates.  The
-  final test is the same 3-D distance test either way, so the answers are those of ``check``.
+* ``CollisionIndex``: grids built once per map update, one per reach class (reaches within a
+  factor of two of each other share a class, and a class's cells are as large as its largest
+  reach), so a query looks at the 27 cells around a point in each class's grid and its
+  candidates are the Gaussians near the point, whatever the mix of sizes.  Built with
+  ``heights`` (the planner's check heights), it is a *slab* index instead: 2-D grids over the
+  ground plane of the Gaussians whose influence ball reaches the height range, classed by the
+  radius of the ball's widest cut there, and a query looks at the 9 cells around a point's
+  column; only Gaussians near the checked heights are candidates.  The final test is the same
+  3-D distance test either way, so the answers are those of ``check``.
 
 ``column`` > 0 checks a vertical capsule instead of a ball: a point p stands for the robot's
 axis from p_z up to p_z + column, and a Gaussian hits it when its centre lies within its reach
@@ -52,6 +53,7 @@ import numpy as np
 from rtguide_jax.types import Gaussians, capacity_bucket
 
 
+@jax.jit
 def obstacles(g: Gaussians, robot_radius, radius_scale, ground_band):
     """Per Gaussian: centre (N, 3), squared influence radius (N,), obstacle mask (N,): the arrays
     the kernels (:func:`dense_counts`, :func:`query`) test points against."""
@@ -136,116 +138,81 @@ def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, 
 
 @dataclasses.dataclass(frozen=True)
 class CollisionIndex:
-    """A uniform grid over the map's obstacles, built once per map update, queried by every plan.
+    """Grids over the map's obstacles, one per reach class, built once per map update, queried by
+    every plan.
 
-    Cells have the edge ``cell`` >= the influence radius of every Gaussian in the grid, so the
-    27 cells around a point hold every Gaussian that can hit it; Gaussians with a larger reach
-    sit in a dense list ``big``.  Queries test their (point, Gaussian) candidates in fixed chunks,
-    as many as the candidates fill, so their work follows the Gaussians near the points.
+    Obstacles are sorted into ``LEVELS`` classes by their reach r (the influence radius; for a
+    slab index, the radius of the ball's widest cut within the slab): class l holds reaches up to
+    2^l times the smallest, and its grid has cells at least as large as the largest reach in it.
+    So a point's neighbourhood of cells (3 x 3 x 3 per class; 3 x 3 over the ground plane for a
+    slab) holds every Gaussian of the class that can hit it, and a cell holds a Gaussian only if
+    its reach is within a factor of two of the cell: a query's candidates are the Gaussians near
+    the points, whatever the mix of sizes (a huge Gaussian sits in a class of its own, with large
+    cells, and is a candidate only of the points around it).  Queries test their (point,
+    Gaussian) candidates in fixed chunks, as many as the candidates fill.
     """
 
-    origin: jax.Array  # (3,)
-    cell: jax.Array  # () edge of a cell (traced: a new map does not recompile the query)
-    dims: jax.Array  # (3,) int32 (nx, ny, nz)
-    order: jax.Array  # (N,) Gaussian slots sorted by cell
-    cell_start: jax.Array  # (C + 1,) offsets into order
+    origin: jax.Array  # (L, 3) lowest corner of each class's grid
+    cell: jax.Array  # (L,) edge of each class's cells (traced: a new map does not recompile the query)
+    dims: jax.Array  # (L, 3) int32 cells per axis of each class's grid (0 for an empty class; nz = 1 in a slab)
+    order: jax.Array  # (N,) Gaussian slots sorted by (class, cell); slots in no grid last
+    cell_start: jax.Array  # (C + 1,) offsets into order, the classes' cells one after another, C a power of two
     capacity: int  # most Gaussians in one cell, rounded up to a power of two (reported, not a bound)
     centres: jax.Array  # (N, 3)
     reach_sq: jax.Array  # (N,)
-    big: jax.Array  # (B,) slots of Gaussians with reach > cell (N = padding)
     valid: jax.Array  # (N,) bool
     tolerance: int = 0
 
-    span: int = 1  # cells searched on each side of a point's cell: 1 (3-D grid), 0 (slab)
+    planar: bool = False  # True: a slab index (2-D grids over the ground plane)
     heights: tuple | None = None  # (lowest, highest) height a slab index answers for
     column: float = 0.0  # > 0: each point checks the segment up to column above it (slab only)
 
     @classmethod
     def build(cls, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
-              tolerance: int = 0, quantile: float = 0.99, heights=None,
-              slab_cell: float = 0.1, column: float = 0.0) -> "CollisionIndex":
+              tolerance: int = 0, heights=None, column: float = 0.0, host_sort: bool = True) -> "CollisionIndex":
         """The index of ``g``'s obstacles.
 
         ``heights``: None for the 3-D grid (any point); a sequence of heights for a slab index,
         which answers only points at heights within [min, max] of them (the planner checks its
-        robot at fixed heights) with ``slab_cell``-metre cells.  ``column`` > 0 (slab only): each
-        point checks the vertical segment up to ``column`` above it (see the module docstring).
+        robot at fixed heights), listing only the Gaussians whose influence reaches that band.
+        ``column`` > 0 (slab only): each point checks the vertical segment up to ``column`` above
+        it (see the module docstring).  ``host_sort`` False sorts in XLA on a CPU too (the sort
+        other backends run, ``render.sort.stable_argsort``).
         """
         column = _column(column)
         if column and heights is None:
             raise ValueError("a column check needs a slab index: build it with the check heights")
+        planar = heights is not None
+        if planar:
+            heights = tuple(float(h) for h in heights)
+            if not heights:
+                raise ValueError(f"a slab index needs heights, got {heights}")
+            # The slab spans every height a check reaches: the points' heights and their columns.
+            zlo, zhi = min(heights), max(heights) + column
+        else:
+            zlo = zhi = 0.0
         centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band)
-        if heights is not None:
-            return cls._build_slab(g, centres, reach_sq, valid, tuple(float(h) for h in heights), float(slab_cell),
-                                   int(tolerance), column)
-        reach = np.sqrt(np.asarray(reach_sq))
-        v = np.asarray(valid)
-        if v.any():
-            cell = float(max(np.quantile(reach[v], quantile), 1e-3))
-            lo = np.asarray(centres)[v].min(0) - 1e-3
-            hi = np.asarray(centres)[v].max(0) + 1e-3
-        else:
-            cell, lo, hi = 1.0, np.zeros(3), np.ones(3)
-        dims = tuple(int(x) for x in np.maximum(np.ceil((hi - lo) / cell), 1))
-        in_grid = valid & (jnp.sqrt(reach_sq) <= cell)
-        order, start, cap = _build(centres, in_grid, jnp.asarray(lo, jnp.float32), cell, dims)
-        big = _pow2_pad(np.flatnonzero(v & ~np.asarray(in_grid)), g.capacity).astype(np.int32)
-        return cls(jnp.asarray(lo, jnp.float32), jnp.float32(cell), jnp.asarray(dims, jnp.int32), order, start, cap,
-                   centres, reach_sq, jnp.asarray(big), valid, int(tolerance))
+        band = (jnp.float32(zlo), jnp.float32(zhi))
+        counts, largest, lo, hi = _octave_summary(centres, reach_sq, valid, *band, planar=planar)
+        lowest, count, most = _classes(counts, largest)
+        origin, cell, dims = _grids(count, most, np.asarray(lo, np.float64), np.asarray(hi, np.float64),
+                                    planar=planar, zlo=zlo)
+        n_cells = int(np.prod(dims, axis=1).sum())
+        # Offsets padded to a power-of-two number of cells above a floor: one query shape (and one
+        # compiled build) per bucket, however the map's extent changes between updates.
+        bucket = max(MIN_CELLS, 1 << n_cells.bit_length())
+        order, start, most = _sort_cells(centres, reach_sq, valid, *band, jnp.int32(lowest),
+                                         jnp.asarray(origin, jnp.float32), jnp.asarray(cell, jnp.float32),
+                                         jnp.asarray(dims, jnp.int32), bucket=bucket, planar=planar, host=host_sort)
+        cap = 1 << int(max(int(most) - 1, 0)).bit_length()
+        return cls(jnp.asarray(origin, jnp.float32), jnp.asarray(cell, jnp.float32), jnp.asarray(dims, jnp.int32),
+                   order, start, cap, centres, reach_sq, valid, int(tolerance), planar=planar,
+                   heights=(zlo, max(heights)) if planar else None, column=column)
 
-    @classmethod
-    def _build_slab(cls, g, centres, reach_sq, valid, heights, cell, tolerance, column=0.0):
-        if not heights or cell <= 0:
-            raise ValueError(f"a slab index needs heights and a positive cell, got {heights} and {cell}")
-        # The slab spans every height a check reaches: the points' heights and their columns.
-        zlo, zhi = min(heights), max(heights) + column
-        c = np.asarray(centres, np.float64)
-        r2 = np.asarray(reach_sq, np.float64)
-        v = np.asarray(valid)
-        # Squared radius of the ball's widest cut within [zlo, zhi]: a point of the slab can only
-        # be hit from within this disk.  Grown by 1 mm so float32 cell rounding cannot lose one.
-        dz = np.maximum(0.0, np.maximum(zlo - c[:, 2], c[:, 2] - zhi))
-        in_slab = v & (r2 - dz * dz > 0)
-        rho = np.sqrt(np.maximum(r2 - dz * dz, 0.0)) + 1e-3
-        n = g.capacity
-        if in_slab.any():
-            lo = (c[in_slab, :2] - rho[in_slab, None]).min(0) - 1e-3
-            hi = (c[in_slab, :2] + rho[in_slab, None]).max(0) + 1e-3
-        else:
-            lo, hi = np.zeros(2), np.ones(2)
-        dims = np.maximum(np.ceil((hi - lo) / cell), 1).astype(np.int64)
-        i0 = np.clip(np.floor((c[:, :2] - rho[:, None] - lo) / cell), 0, dims - 1).astype(np.int64)
-        i1 = np.clip(np.floor((c[:, :2] + rho[:, None] - lo) / cell), 0, dims - 1).astype(np.int64)
-        w = np.where(in_slab[:, None], i1 - i0 + 1, 0)
-        ncells = w[:, 0] * w[:, 1]
-        # Gaussians spanning more than 16 x 16 cells are few (huge ones): a dense list, as the grid's.
-        huge = ncells > 256
-        ncells = np.where(huge, 0, ncells)
-        gid = np.repeat(np.arange(n), ncells)
-        local = np.arange(len(gid)) - np.repeat(np.cumsum(ncells) - ncells, ncells)
-        wx = np.maximum(w[gid, 0], 1)
-        ix, iy = i0[gid, 0] + local % wx, i0[gid, 1] + local // wx
-        cid = ix * dims[1] + iy
-        order = gid[np.argsort(cid, kind="stable")]
-        n_cells = int(dims[0] * dims[1])
-        counts = np.bincount(cid, minlength=n_cells)
-        # Powers of two (cells, list length, big list) above floors: few compiled query shapes
-        # across the map updates of an exploration.
-        # The floors are sized so that an exploration's index changes shape mostly when the map's
-        # capacity does: 2^15 cells of 10 cm (a 330 m2 floor), 64 list entries per slot (an
-        # exploration's maps list 30-40), 256 big Gaussians.  Each new shape recompiles the query
-        # (~1.5 s on a 2-core CPU), and the list sizes cost nothing per query (gathers only).
-        bucket = max(SLAB_MIN_CELLS, 1 << int(n_cells).bit_length())
-        start = np.zeros(bucket + 1, np.int64)
-        start[1: n_cells + 1] = np.cumsum(counts)
-        start[n_cells + 1:] = start[n_cells]
-        order = _pow2_pad(order, 0, floor=max(1 << 16, SLAB_ENTRIES_PER_SLOT * n))
-        big = _pow2_pad(np.flatnonzero(huge), n, floor=SLAB_MIN_BIG)
-        cap = 1 << int(max(int(counts.max()) if n_cells else 1, 1) - 1).bit_length()
-        return cls(jnp.asarray(np.r_[lo, zlo], jnp.float32), jnp.float32(cell),
-                   jnp.asarray([dims[0], dims[1], 1], jnp.int32), jnp.asarray(order, jnp.int32),
-                   jnp.asarray(start, jnp.int32), cap, centres, reach_sq, jnp.asarray(big, jnp.int32), valid,
-                   int(tolerance), span=0, heights=(zlo, max(heights)), column=column)
+    def query_arrays(self) -> tuple:
+        """The arrays :func:`query` takes after the points, in its order (a sharded query
+        replicates them)."""
+        return (self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres, self.reach_sq)
 
     def hit_counts(self, points) -> jax.Array:
         """(M,) hits per point.  Work follows the candidates actually near the points: their
@@ -253,16 +220,15 @@ class CollisionIndex:
         shape for every map and query, traced or not).  A point with a non-finite coordinate
         gets the map's capacity (every slot hits it), as :func:`hit_counts`."""
         points, m = self.padded(points)
-        counts, _ = query(points, self.origin, self.cell, self.dims, self.order, self.cell_start, self.centres,
-                          self.reach_sq, self.big, self.valid, span=self.span, column=self.column)
+        counts, _ = query(points, *self.query_arrays(), planar=self.planar, column=self.column)
         return counts[:m]
 
     def padded(self, points, multiple: int = 1):
         """(rows, 3) float32 points and M, the number of them given: M (checked) points padded to
         a power of two >= ``QUERY_MIN_POINTS`` (then to a multiple of ``multiple``, the devices of
-        a sharded query) with points far outside the index (no cell, out of every big Gaussian's
-        reach), whose answers are 0 and sliced off.  The plan's batches, graph links, viewpoints
-        and contact checks of 1 to ~2000 points share one compiled query per index shape."""
+        a sharded query) with points far outside every grid (no cell), whose answers are 0 and
+        sliced off.  The plan's batches, graph links, viewpoints and contact checks of 1 to ~2000
+        points share one compiled query per index shape."""
         points = jnp.asarray(points, jnp.float32)
         chex.assert_rank(points, 2)
         self._check_heights(points)
@@ -270,7 +236,7 @@ class CollisionIndex:
         rows = capacity_bucket(m, minimum=QUERY_MIN_POINTS)
         rows += (-rows) % multiple
         if rows > m:
-            far = jnp.broadcast_to(self.origin - 1e4, (rows - m, 3))
+            far = jnp.broadcast_to(_far(self.origin), (rows - m, 3))
             points = jnp.concatenate([points, far.astype(jnp.float32)])
         return points, m
 
@@ -294,43 +260,139 @@ class CollisionIndex:
                              f"{float(z.min()):.3f}..{float(z.max()):.3f} (build it with those heights)")
 
 
-def _pow2_pad(ids, fill, floor: int = 1):
-    """``ids`` padded with ``fill`` to the next power of two >= max(len, floor): one compiled query
-    shape per bucket, however the map changes between updates."""
-    size = max(floor, 1 << int(max(len(ids), 1) - 1).bit_length())
-    return np.concatenate([ids, np.full(size - len(ids), fill, dtype=np.asarray(ids).dtype)])
+# Reach classes of an index, one octave each above the lowest (the last class holds every larger
+# reach): eight span a factor 256 (a 0.25 m robot and radii up to ~20 m in their own classes).
+LEVELS = 8
+# Octaves counted for the choice of the lowest class, 2^-OCTAVES to 2^OCTAVES metres.
+OCTAVES = 32
+# Class 0 starts at the octave below which lie at most this fraction of the obstacles: a few
+# tiny reaches (a slab's grazing cuts) do not push the classes below the bulk of the map.
+SMALL_FRACTION = 1e-3
+# A class's grid has at most max(LEVEL_MIN_CELLS, CELLS_PER_GAUSSIAN * its Gaussians) cells (its
+# cells grow past its largest reach where the reaches are tiny against the map's extent), so the
+# cell offsets stay within a few times the map's capacity.
+LEVEL_MIN_CELLS = 1 << 12
+CELLS_PER_GAUSSIAN = 2
+# Floor of the cell-offset bucket: an exploration's index changes shape mostly when the map's
+# capacity does (each new shape recompiles the query, ~1.5 s on a 2-core CPU).
+MIN_CELLS = 1 << 15
+# Relative and absolute margins of a cell over its class's largest reach: float32 rounding of a
+# cell index (up to ~1e-4 of a cell at a few thousand cells per axis) cannot lose a neighbour.
+CELL_MARGIN = (1e-3, 1e-4)
 
 
-def _cell_ids(points, origin, cell, dims):
-    ijk = jnp.floor((points - origin) / cell).astype(jnp.int32)
-    ijk = jnp.clip(ijk, 0, jnp.array(dims) - 1)
-    return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], ijk
+def _far(origin):
+    """(3,) a point far outside every grid of an index (below all their corners)."""
+    return jnp.min(origin, axis=0) - 1e4
 
 
-def _build(centres, in_grid, origin, cell, dims):
-    n_cells = dims[0] * dims[1] * dims[2]
-    # Offsets padded to a power-of-two number of cells: one query shape (and one compiled
-    # build) per bucket, however the map's extent changes between updates.
-    bucket = 1 << int(n_cells).bit_length()
-    order, start, most = _build_jit(centres, in_grid, origin, jnp.float32(cell), jnp.asarray(dims, jnp.int32),
-                                    bucket=bucket)
-    cap = int(most) if n_cells else 1
-    cap = 1 << int(max(cap - 1, 0)).bit_length()
-    return order, start, cap
+def _members(centres, reach_sq, valid, zlo, zhi, planar):
+    """(N,) bool, the obstacles a grid lists, and (N,) their reach.  A slab index lists the
+    Gaussians whose ball reaches into [zlo, zhi], with the radius of the ball's widest cut there
+    (grown by 1 mm so that float32 rounding of the cut cannot lose one)."""
+    if not planar:
+        return valid, jnp.sqrt(reach_sq)
+    z = centres[:, 2]
+    dz = jnp.maximum(0.0, jnp.maximum(zlo - z, z - zhi))
+    cut_sq = reach_sq - dz * dz
+    return valid & (cut_sq > 0), jnp.sqrt(jnp.maximum(cut_sq, 0.0)) + 1e-3
 
 
-@functools.partial(jax.jit, static_argnames=("bucket",))
-def _build_jit(centres, in_grid, origin, cell, dims, *, bucket):
+def _octave(reach):
+    """(N,) int32 floor(log2(reach)), clamped to [-OCTAVES, OCTAVES)."""
+    return jnp.clip(jnp.floor(jnp.log2(jnp.maximum(reach, 1e-30))), -OCTAVES, OCTAVES - 1).astype(jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("planar",))
+def _octave_summary(centres, reach_sq, valid, zlo, zhi, *, planar):
+    """Of the obstacles a grid lists: how many have their reach in each octave [2^k, 2^(k+1))
+    ((2 OCTAVES,) int32), the largest reach in each ((2 OCTAVES,)), and the lowest and highest
+    centre ((3,) each)."""
+    member, reach = _members(centres, reach_sq, valid, zlo, zhi, planar)
+    octave = _octave(reach) + OCTAVES
+    counts = jax.ops.segment_sum(member.astype(jnp.int32), octave, 2 * OCTAVES)
+    largest = jax.ops.segment_max(jnp.where(member, reach, 0.0), octave, 2 * OCTAVES)
+    lo = jnp.min(jnp.where(member[:, None], centres, jnp.inf), axis=0)
+    hi = jnp.max(jnp.where(member[:, None], centres, -jnp.inf), axis=0)
+    return counts, largest, lo, hi
+
+
+def _classes(counts, largest):
+    """Host side: the octave of class 0 (the lowest one below which lie at most
+    ``SMALL_FRACTION`` of the obstacles: they join class 0, whose cells are its largest reach, so
+    they are found), and per class its count (L,) and largest reach (L,).  Class l holds the
+    reaches of octave lowest + l, class 0 every smaller one, the last class every larger one."""
+    counts = np.asarray(counts, np.int64)
+    largest = np.maximum(np.asarray(largest, np.float64), 0.0)
+    below = np.cumsum(counts)
+    lowest = int(np.argmax(below > SMALL_FRACTION * below[-1])) - OCTAVES if below[-1] else 0
+    level = np.clip(np.arange(2 * OCTAVES) - OCTAVES - lowest, 0, LEVELS - 1)
+    count = np.bincount(level, weights=counts, minlength=LEVELS)
+    most = np.zeros(LEVELS)
+    np.maximum.at(most, level, np.where(counts > 0, largest, 0.0))
+    return lowest, count, most
+
+
+def _grids(count, largest, lo, hi, *, planar, zlo):
+    """Per class (host side, float64): the grid's corner (L, 3), cell edge (L,) and cells per
+    axis (L, 3), every grid over the box of the listed centres; an empty class gets no cells."""
+    axes = 2 if planar else 3
+    origin = np.zeros((LEVELS, 3))
+    cell = np.ones(LEVELS)
+    dims = np.zeros((LEVELS, 3), np.int64)
+    if not np.all(np.isfinite(lo)):
+        return origin, cell, dims
+    corner, extent = lo - 1e-3, hi - lo + 2e-3
+    for lvl in range(LEVELS):
+        if count[lvl] <= 0:
+            continue
+        edge = largest[lvl] * (1.0 + CELL_MARGIN[0]) + CELL_MARGIN[1]
+        budget = max(LEVEL_MIN_CELLS, CELLS_PER_GAUSSIAN * int(count[lvl]))
+        while np.prod(np.ceil(extent[:axes] / edge)) > budget:
+            edge *= 1.25
+        n = np.maximum(np.ceil(extent / edge), 1).astype(np.int64)
+        origin[lvl], cell[lvl], dims[lvl] = corner, edge, n
+        if planar:
+            origin[lvl, 2], dims[lvl, 2] = zlo, 1
+    return origin, cell, dims
+
+
+def _level_offsets(dims):
+    """(L,) first flat cell of each class and the number of cells of them all."""
+    sizes = dims[:, 0] * dims[:, 1] * dims[:, 2]
+    ends = jnp.cumsum(sizes)
+    return ends - sizes, ends[-1]
+
+
+def _cell_coords(points, origin, cell, dims):
+    """(..., 3) int32 cell coordinates of points (..., 3) in a grid (its corner (3,), edge (),
+    cells (3,)), clamped to one cell outside the grid (so far points cannot overflow int32)."""
+    f = jnp.floor((points - origin) / cell)
+    return jnp.clip(f, -2.0, (dims + 1).astype(jnp.float32)).astype(jnp.int32)
+
+
+@functools.partial(jax.jit, static_argnames=("bucket", "planar", "host"))
+def _sort_cells(centres, reach_sq, valid, zlo, zhi, lowest, origin, cell, dims, *, bucket, planar, host=True):
+    """(order (N,), cell_start (bucket + 1,), most Gaussians in a cell ()): the obstacles sorted by
+    (class, cell) with a stable sort of their flat cell ids (class ``LEVELS``, none, last)."""
     from rtguide_jax.render.sort import stable_argsort
 
-    n_cells = dims[0] * dims[1] * dims[2]
-    ids, _ = _cell_ids(centres, origin, cell, dims)
-    ids = jnp.where(in_grid, ids, n_cells)
-    order = stable_argsort(ids, int(bucket).bit_length())
-    counts = jnp.zeros((bucket,), jnp.int32).at[ids].add(1)
-    counts = jnp.where(jnp.arange(bucket) < n_cells, counts, 0)
-    start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts)])
-    return order, start, jnp.max(counts)
+    member, reach = _members(centres, reach_sq, valid, zlo, zhi, planar)
+    level = jnp.where(member, jnp.clip(_octave(reach) - lowest, 0, LEVELS - 1), LEVELS)
+    base, total = _level_offsets(dims)
+    lvl = jnp.clip(level, 0, LEVELS - 1)
+    d = dims[lvl]  # (N, 3)
+    ijk = jnp.clip(_cell_coords(centres, origin[lvl], cell[lvl][:, None], d), 0, jnp.maximum(d - 1, 0))
+    if planar:
+        ijk = ijk.at[:, 2].set(0)
+    ids = base[lvl] + (ijk[:, 0] * d[:, 1] + ijk[:, 1]) * d[:, 2] + ijk[:, 2]
+    ids = jnp.where(level < LEVELS, ids, total)
+    order = stable_argsort(ids, int(bucket).bit_length(), host=host)
+    # Cell c's Gaussians are order[start[c]:start[c + 1]]: the first sorted id >= c (the padding
+    # cells past the last all start where the unlisted Gaussians do).
+    cells = jnp.minimum(jnp.arange(bucket + 1, dtype=jnp.int32), total)
+    start = jnp.searchsorted(ids[order], cells, side="left").astype(jnp.int32)
+    return order, start, jnp.max(jnp.diff(start))
 
 
 # Candidate pairs tested per loop iteration of a query: work is ceil(pairs / chunk) chunks.
@@ -339,38 +401,37 @@ QUERY_CHUNK = 1 << 13
 # padded points have no candidates): the explorer's point batches (1, 64, 512, 1920, ...) share
 # one compiled shape.
 QUERY_MIN_POINTS = 1 << 11
-# Floors of a slab index's shapes (see CollisionIndex._build_slab).
-SLAB_MIN_CELLS = 1 << 15
-SLAB_ENTRIES_PER_SLOT = 64
-SLAB_MIN_BIG = 256
 
 
-@functools.partial(jax.jit, static_argnames=("span", "column", "chunk"))
-def query(points, origin, cell, dims, order, start, centres, reach_sq, big, valid, span=1, column=0.0,
-          chunk=QUERY_CHUNK):
-    """Hits per point from the cells around it (27 for span 1, its own for span 0) plus the big
-    list; returns (counts, candidate pairs tested).  ``column`` > 0 (span 0): distances to each
-    point's vertical segment.  The arrays are a :class:`CollisionIndex`'s fields, passed one by
-    one so that the sharded query (``parallel.index_hit_counts``) can replicate them.  A point with
-    a non-finite coordinate takes no candidates and gets N hits, the number of slots."""
+@functools.partial(jax.jit, static_argnames=("planar", "column", "chunk"))
+def query(points, origin, cell, dims, order, start, centres, reach_sq, planar=False, column=0.0, chunk=QUERY_CHUNK):
+    """Hits per point from the cells around it in every class's grid (3 x 3 x 3; 3 x 3 in a slab's
+    2-D grids); returns (counts, candidate pairs tested).  ``column`` > 0 (slab): distances to each
+    point's vertical segment.  The arrays are a :class:`CollisionIndex`'s ``query_arrays()``,
+    passed one by one so that the sharded query (``parallel.index_hit_counts``) can replicate
+    them.  A point with a non-finite coordinate takes no candidates and gets N hits, the number
+    of slots."""
     n = centres.shape[0]
     m = points.shape[0]
     # A point with a non-finite coordinate collides (it gets n hits, below): it is moved outside
-    # the grid first, as the padding points are, so that it takes no candidates.
+    # every grid first, as the padding points are, so that it takes no candidates.
     finite = finite_points(points)
-    points = jnp.where(finite[:, None], points, origin - 1e4)
-    near = tuple(range(-span, span + 1))
-    offsets = jnp.array([(a, b, c) for a in near for b in near for c in near], jnp.int32)
-    k = offsets.shape[0]
-    # A ball of radius <= cell around p lies in the 3 x 3 x 3 block of cells around p's cell (a
-    # slab index lists each Gaussian in every cell its disk reaches: p's own cell suffices).
-    ijk = jnp.floor((points - origin) / cell).astype(jnp.int32)
-    if span == 0:
-        ijk = ijk.at[:, 2].set(0)  # the slab is one cell high
-    nb = ijk[:, None, :] + offsets[None]  # (M, k, 3)
-    inside = jnp.all((nb >= 0) & (nb < dims), axis=-1)
-    cid = jnp.where(inside, (nb[..., 0] * dims[1] + nb[..., 1]) * dims[2] + nb[..., 2], 0).reshape(-1)
-    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * k,)
+    points = jnp.where(finite[:, None], points, _far(origin))
+    near = (-1, 0, 1)
+    offsets = jnp.array([(a, b, c) for a in near for b in near for c in ((0,) if planar else near)], jnp.int32)
+    # A ball of reach <= cell around p has its centre in the 3 x 3 x 3 block of cells around p's
+    # cell (in a slab, its cut's centre in the 3 x 3 block of the one-cell-high grid).
+    ijk = _cell_coords(points[:, None, :], origin[None], cell[None, :, None], dims[None])  # (M, L, 3)
+    if planar:
+        ijk = ijk.at[..., 2].set(0)
+    nb = ijk[:, :, None, :] + offsets[None, None]  # (M, L, k, 3)
+    d = dims[None, :, None, :]
+    inside = jnp.all((nb >= 0) & (nb < d), axis=-1)
+    base, _ = _level_offsets(dims)
+    flat = base[None, :, None] + (nb[..., 0] * d[..., 1] + nb[..., 1]) * d[..., 2] + nb[..., 2]
+    cid = jnp.where(inside, flat, 0).reshape(-1)
+    per_point = inside.shape[1] * inside.shape[2]
+    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * L * k,)
     ends = jnp.cumsum(cnt)
     first = ends - cnt
     total = ends[-1] if m else jnp.int32(0)
@@ -381,17 +442,13 @@ def query(points, origin, cell, dims, order, start, centres, reach_sq, big, vali
     def body(state):
         i, hits = state
         slot = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
-        pair = jnp.clip(jnp.searchsorted(ends, slot, side="right"), 0, m * k - 1)
-        gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, order.shape[0] - 1)]
-        owner = pair // k
+        pair = jnp.clip(jnp.searchsorted(ends, slot, side="right"), 0, cnt.shape[0] - 1)
+        gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, max(n - 1, 0))]
+        owner = pair // per_point
         d2 = _dist_sq(centres[gauss], points[owner], column)
         hit = (slot < total) & (d2 < reach_sq[gauss])
         return i + 1, hits + jax.ops.segment_sum(hit.astype(jnp.int32), owner, m)
 
     rounds = (total + chunk - 1) // chunk
-    _, grid_hits = jax.lax.while_loop(lambda s: s[0] < rounds, body, (jnp.int32(0), jnp.zeros((m,), jnp.int32)))
-    bslot = jnp.clip(big, 0, n - 1)
-    bd2 = _dist_sq(centres[bslot][None], points[:, None], column)
-    big_hits = jnp.sum(((big < n) & valid[bslot])[None] & (bd2 < reach_sq[bslot][None]), axis=1)
-    counts = grid_hits + big_hits.astype(jnp.int32)
+    _, counts = jax.lax.while_loop(lambda s: s[0] < rounds, body, (jnp.int32(0), jnp.zeros((m,), jnp.int32)))
     return jnp.where(finite, counts, jnp.int32(n)), total
