@@ -1,0 +1,125 @@
+"""CollisionIndex on maps of mixed Gaussian sizes, against NumPy brute force.
+
+Three radius mixes (uniform radii in [0.005, 0.05] m, a log-normal mix, a few huge Gaussians
+among small ones); the 3-D grid, the slab index and its column check; the query's candidates
+following the Gaussians near the points, not the size of the map; one compiled shape per
+capacity; the XLA sort other backends run, checked on CPU.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import rtguide_jax as rg
+from rtguide_jax.plan import collision
+
+ROBOT = 0.25
+BAND = 0.1
+
+
+def radii_of(mix, n, rng):
+    if mix == "uniform":
+        return rng.uniform(0.005, 0.05, n)
+    if mix == "lognormal":
+        return np.minimum(np.exp(rng.normal(np.log(0.02), 0.8, n)), 0.5)
+    r = rng.uniform(0.005, 0.05, n)  # "huge": a few Gaussians of 0.5 to 2 m among small ones
+    r[rng.choice(n, 8, replace=False)] = rng.uniform(0.5, 2.0, 8)
+    return r
+
+
+def mixed_map(mix, n, seed, box=(6.0, 6.0, 2.0), capacity=8192):
+    rng = np.random.default_rng(seed)
+    means = rng.uniform([0, 0, 0], box, (n, 3))
+    return rg.Gaussians.create(means, radii_of(mix, n, rng), np.zeros((n, 3)), np.full(n, 0.5), capacity=capacity)
+
+
+def brute_counts(points, g, column=0.0):
+    """Hits per point (its vertical segment up by ``column``) in float64, every Gaussian tested."""
+    m = np.asarray(g.means, np.float64)
+    reach = ROBOT + 3.0 * np.asarray(g.radii, np.float64)
+    keep = (np.asarray(g.active) > 0.5) & (m[:, 2] > BAND)
+    p = np.asarray(points, np.float64)
+    dxy = np.sum((p[:, None, :2] - m[None, :, :2]) ** 2, -1)
+    z = m[None, :, 2] - p[:, None, 2]
+    dz = np.maximum(0.0, np.maximum(-z, z - column))
+    return np.sum((dxy + dz * dz < reach**2) & keep, axis=1)
+
+
+MIXES = ["uniform", "lognormal", "huge"]
+
+
+@pytest.mark.parametrize("mix", MIXES)
+def test_every_radius_mix_equals_brute_force(mix):
+    g = mixed_map(mix, 4000, seed=MIXES.index(mix))
+    rng = np.random.default_rng(10)
+    pts = rng.uniform([-1, -1, 0], [7, 7, 2], (256, 3)).astype(np.float32)
+    grid = collision.CollisionIndex.build(g, ROBOT)
+    expected = brute_counts(pts, g)
+    assert expected.min() == 0 and expected.max() > 5  # free and crowded points both
+    np.testing.assert_array_equal(np.asarray(grid.hit_counts(pts)), expected)
+    if mix == "huge":  # the huge Gaussians have classes of their own, and hit points
+        assert len(set(np.asarray(grid.cell)[np.asarray(grid.dims).prod(1) > 0].round(3))) >= 3
+        big = np.asarray(g.radii) > 0.4
+        assert (brute_counts(pts, g) - brute_counts(pts, dataclasses.replace(g, active=np.where(big, 0.0, g.active)))).max() > 0
+    heights = (0.3, 0.6)
+    flat = pts.copy()
+    flat[:, 2] = rng.choice(np.float32(heights), len(pts))
+    slab = collision.CollisionIndex.build(g, ROBOT, heights=heights, tolerance=2)
+    np.testing.assert_array_equal(np.asarray(slab.hit_counts(flat)), brute_counts(flat, g))
+    np.testing.assert_array_equal(np.asarray(slab.check(flat)), brute_counts(flat, g) > 2)
+    col = collision.CollisionIndex.build(g, ROBOT, heights=heights, column=0.7)
+    np.testing.assert_array_equal(np.asarray(col.hit_counts(flat)), brute_counts(flat, g, 0.7))
+
+
+@pytest.mark.parametrize("heights", [None, (0.3,)])
+def test_candidates_follow_the_gaussians_near_the_points_not_the_map(heights):
+    """Eleven times as many Gaussians, the extra ones far from the points (ten shifted copies of
+    the near ones and four huge ones): the query tests the same candidates, up to the sparse
+    classes (a slab's few grazing cuts) whose cells grow with the map's extent to bound their
+    number of cells, and no more than the (point, near Gaussian) pairs."""
+    rng = np.random.default_rng(3)
+    n = 600
+    near_means = rng.uniform([0, 0, 0.11], [2, 2, 2], (n, 3))
+    near_radii = radii_of("lognormal", n, rng)
+    far_means = np.concatenate([near_means + [10.0 + 3.0 * k, 0.0, 0.0] for k in range(10)]
+                               + [rng.uniform([30, 0, 0.3], [40, 2, 2], (4, 3))])
+    far_radii = np.r_[np.tile(near_radii, 10), np.full(4, 1.5)]
+    pts = rng.uniform([0, 0, 0.3], [2, 2, 0.3], (128, 3)).astype(np.float32)
+
+    def candidates(means, radii):
+        g = rg.Gaussians.create(means, radii, np.zeros((len(radii), 3)), np.full(len(radii), 0.5), capacity=8192)
+        idx = collision.CollisionIndex.build(g, ROBOT, heights=heights)
+        counts, total = collision.query(idx.padded(pts)[0], *idx.query_arrays(), planar=idx.planar)
+        np.testing.assert_array_equal(np.asarray(counts)[: len(pts)], brute_counts(pts, g))
+        return int(total)
+
+    alone = candidates(near_means, near_radii)
+    crowded = candidates(np.r_[near_means, far_means], np.r_[near_radii, far_radii])
+    assert abs(crowded - alone) <= 0.05 * alone
+    assert 0 < alone < len(pts) * n
+
+
+def test_maps_of_one_capacity_share_compiled_shapes():
+    """Maps of every mix, size and extent within one capacity: one compiled build and query."""
+    sort_before = collision._sort_cells._cache_size()
+    query_before = collision.query._cache_size()
+    rng = np.random.default_rng(8)
+    pts = rng.uniform([0, 0, 0], [4, 4, 2], (160, 3)).astype(np.float32)
+    for seed, (mix, n, box) in enumerate([("uniform", 6000, (6, 6, 2)), ("lognormal", 3000, (3, 5, 1.5)),
+                                          ("huge", 5000, (8, 4, 2.5))]):
+        g = mixed_map(mix, n, seed, box=box)
+        np.testing.assert_array_equal(np.asarray(collision.CollisionIndex.build(g, ROBOT).hit_counts(pts)),
+                                      brute_counts(pts, g))
+    assert collision._sort_cells._cache_size() - sort_before <= 1
+    assert collision.query._cache_size() - query_before <= 1
+
+
+def test_the_xla_sort_builds_the_same_index():
+    """The build's sort with ``host_sort`` False is XLA's (what a GPU runs): the same index."""
+    g = mixed_map("huge", 5000, seed=5)
+    for heights in (None, (0.3,)):
+        host = collision.CollisionIndex.build(g, ROBOT, heights=heights)
+        xla = collision.CollisionIndex.build(g, ROBOT, heights=heights, host_sort=False)
+        for a, b in zip(host.query_arrays(), xla.query_arrays()):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
