@@ -51,6 +51,9 @@ LABELS = {"exact": "1 exact Tr(J Var J^T)", "sparsity": "2 sparsity Tr(B Var B^T
 PAIRS = [("exact", "sparsity"), ("sparsity", "visible_sum"), ("visible_sum", "paper_visible_sum"),
          ("paper_visible_sum", "eq10"), ("eq10", "eq10_occluded"), ("visible_sum", "eq10_occluded")]
 STATS = ("spearman", "kendall", "top1", "top5", "regret")
+# Candidates are padded to this many (9 cells x 8 yaws - 1 = 71 at most): one compiled shape per
+# map capacity; the padding poses repeat the first candidate and are dropped from every statistic.
+CANDIDATE_PAD = 80
 # Settings that must match for a finished run to be reused.
 KEEP = ("steps", "iterations", "width", "height", "info_width", "info_height", "densify_stride", "drive")
 
@@ -170,7 +173,7 @@ def run(scene_name, seed, args, timing: bool):
         if not near:
             break
         cands = [c for c in near if c not in visited] or near
-        poses = pad_poses(grid.poses(cands))
+        poses = pad_poses(grid.poses(cands), CANDIDATE_PAD)
         g = mapper.gaussians
         t0 = time.perf_counter()
         both = info.link_scores(g, unc.value, info_intr, poses, settings=settings, kinds=KINDS)
