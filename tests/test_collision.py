@@ -58,8 +58,9 @@ def test_every_radius_mix_equals_brute_force(mix):
     expected = brute_counts(pts, g)
     assert expected.min() == 0 and expected.max() > 5  # free and crowded points both
     np.testing.assert_array_equal(np.asarray(grid.hit_counts(pts)), expected)
-    if mix == "huge":  # the huge Gaussians have classes of their own, and hit points
-        assert len(set(np.asarray(grid.cell)[np.asarray(grid.dims).prod(1) > 0].round(3))) >= 3
+    if mix == "huge":  # the huge Gaussians have grids of their own (the small ones' cells stay small), and hit points
+        cells = np.asarray(grid.cell)[np.asarray(grid.dims).prod(1) > 0]
+        assert cells.min() < 1.01 * (ROBOT + 3 * 0.05) and cells.max() > ROBOT + 3 * 0.5
         big = np.asarray(g.radii) > 0.4
         assert (brute_counts(pts, g) - brute_counts(pts, dataclasses.replace(g, active=np.where(big, 0.0, g.active)))).max() > 0
     heights = (0.3, 0.6)

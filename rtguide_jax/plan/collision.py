@@ -7,8 +7,8 @@ chance constraint: how many hits count).  Two kernels with identical answers:
 
 * ``check``: dense, every point against every Gaussian (``collides`` for one point, vmapped over
   points, scanning the Gaussians in chunks so memory stays bounded);
-* ``CollisionIndex``: grids built once per map update, one per reach class (reaches within a
-  factor of two of each other share a class, and a class's cells are as large as its largest
+* ``CollisionIndex``: grids built once per map update, one per reach class (an octave of the
+  reach, the last class holding every larger one, and a class's cells as large as its largest
   reach), so a query looks at the 27 cells around a point in each class's grid and its
   candidates are the Gaussians near the point, whatever the mix of sizes.  Built with
   ``heights`` (the planner's check heights), it is a *slab* index instead: 2-D grids over the
@@ -142,14 +142,14 @@ class CollisionIndex:
     every plan.
 
     Obstacles are sorted into ``LEVELS`` classes by their reach r (the influence radius; for a
-    slab index, the radius of the ball's widest cut within the slab): class l holds reaches up to
-    2^l times the smallest, and its grid has cells at least as large as the largest reach in it.
-    So a point's neighbourhood of cells (3 x 3 x 3 per class; 3 x 3 over the ground plane for a
-    slab) holds every Gaussian of the class that can hit it, and a cell holds a Gaussian only if
-    its reach is within a factor of two of the cell: a query's candidates are the Gaussians near
-    the points, whatever the mix of sizes (a huge Gaussian sits in a class of its own, with large
-    cells, and is a candidate only of the points around it).  Queries test their (point,
-    Gaussian) candidates in fixed chunks, as many as the candidates fill.
+    slab index, the radius of the ball's widest cut within the slab), one octave of r each (see
+    ``_classes``), and each class gets a grid with cells at least as large as its largest reach.  So a point's neighbourhood of cells (3 x 3 x 3 in each grid;
+    3 x 3 in a slab's 2-D grids) holds every Gaussian that can hit it, and a cell holds a Gaussian
+    only if its reach is within about a factor of two of the cell: a query's candidates are the
+    Gaussians near the points, whatever the mix of sizes (huge Gaussians have a grid of their own,
+    with large cells, and are candidates only of the points around them).  The number of classes
+    is fixed, so every map of one capacity has the same shapes (up to the bucket of its cells).  Queries test their
+    (point, Gaussian) candidates in fixed chunks, as many as the candidates fill.
     """
 
     origin: jax.Array  # (L, 3) lowest corner of each class's grid
@@ -260,14 +260,16 @@ class CollisionIndex:
                              f"{float(z.min()):.3f}..{float(z.max()):.3f} (build it with those heights)")
 
 
-# Reach classes of an index, one octave each above the lowest (the last class holds every larger
-# reach): eight span a factor 256 (a 0.25 m robot and radii up to ~20 m in their own classes).
-LEVELS = 8
+# Reach classes of an index: three octaves from the lowest (which also holds every smaller
+# reach) and a last class for every larger one (huge Gaussians).  A fixed number, so that maps of
+# one capacity share compiled shapes; a query's fixed work (per point, class and cell) grows with it.
+LEVELS = 4
 # Octaves counted for the choice of the lowest class, 2^-OCTAVES to 2^OCTAVES metres.
 OCTAVES = 32
-# Class 0 starts at the octave below which lie at most this fraction of the obstacles: a few
-# tiny reaches (a slab's grazing cuts) do not push the classes below the bulk of the map.
-SMALL_FRACTION = 1e-3
+# Class 0 is the first octave where the count of reaches up to it passes this fraction: the
+# smallest few (a slab's grazing cuts) join it rather than push the classes below the bulk of
+# the map (they are found: class 0's cells are its largest reach).
+SMALL_FRACTION = 0.05
 # A class's grid has at most max(LEVEL_MIN_CELLS, CELLS_PER_GAUSSIAN * its Gaussians) cells (its
 # cells grow past its largest reach where the reaches are tiny against the map's extent), so the
 # cell offsets stay within a few times the map's capacity.
@@ -374,19 +376,18 @@ def _cell_coords(points, origin, cell, dims):
 @functools.partial(jax.jit, static_argnames=("bucket", "planar", "host"))
 def _sort_cells(centres, reach_sq, valid, zlo, zhi, lowest, origin, cell, dims, *, bucket, planar, host=True):
     """(order (N,), cell_start (bucket + 1,), most Gaussians in a cell ()): the obstacles sorted by
-    (class, cell) with a stable sort of their flat cell ids (class ``LEVELS``, none, last)."""
+    (class, cell) with a stable sort of their flat cell ids (those in no grid last)."""
     from rtguide_jax.render.sort import stable_argsort
 
     member, reach = _members(centres, reach_sq, valid, zlo, zhi, planar)
-    level = jnp.where(member, jnp.clip(_octave(reach) - lowest, 0, LEVELS - 1), LEVELS)
+    lvl = jnp.clip(_octave(reach) - lowest, 0, LEVELS - 1)
     base, total = _level_offsets(dims)
-    lvl = jnp.clip(level, 0, LEVELS - 1)
     d = dims[lvl]  # (N, 3)
     ijk = jnp.clip(_cell_coords(centres, origin[lvl], cell[lvl][:, None], d), 0, jnp.maximum(d - 1, 0))
     if planar:
         ijk = ijk.at[:, 2].set(0)
     ids = base[lvl] + (ijk[:, 0] * d[:, 1] + ijk[:, 1]) * d[:, 2] + ijk[:, 2]
-    ids = jnp.where(level < LEVELS, ids, total)
+    ids = jnp.where(member, ids, total)
     order = stable_argsort(ids, int(bucket).bit_length(), host=host)
     # Cell c's Gaussians are order[start[c]:start[c + 1]]: the first sorted id >= c (the padding
     # cells past the last all start where the unlisted Gaussians do).
@@ -417,21 +418,35 @@ def query(points, origin, cell, dims, order, start, centres, reach_sq, planar=Fa
     # every grid first, as the padding points are, so that it takes no candidates.
     finite = finite_points(points)
     points = jnp.where(finite[:, None], points, _far(origin))
-    near = (-1, 0, 1)
-    offsets = jnp.array([(a, b, c) for a in near for b in near for c in ((0,) if planar else near)], jnp.int32)
     # A ball of reach <= cell around p has its centre in the 3 x 3 x 3 block of cells around p's
-    # cell (in a slab, its cut's centre in the 3 x 3 block of the one-cell-high grid).
+    # cell (in a slab, its cut's centre in the 3 x 3 block of the one-cell-high grid).  Cells are
+    # numbered with the last axis fastest (z; y in a slab), so the block is 9 (3) runs of up to 3
+    # consecutive cells, whose Gaussians are consecutive in ``order``: one (point, run) pair each.
     ijk = _cell_coords(points[:, None, :], origin[None], cell[None, :, None], dims[None])  # (M, L, 3)
+    d = dims[None, :, None, :]  # (1, L, 1, 3)
+    axis = 1 if planar else 2  # the runs' axis
+    near = (-1, 0, 1)
+    across = jnp.array([(a, b) for a in near for b in ((0,) if planar else near)], jnp.int32)  # (k, 2)
+    head = ijk[:, :, None, :2] + across[None, None]  # (M, L, k, 2) the other axes' cells
     if planar:
-        ijk = ijk.at[..., 2].set(0)
-    nb = ijk[:, :, None, :] + offsets[None, None]  # (M, L, k, 3)
-    d = dims[None, :, None, :]
-    inside = jnp.all((nb >= 0) & (nb < d), axis=-1)
+        head = head.at[..., 1].set(0)
+    run = ijk[:, :, None, axis]
+    low = jnp.maximum(run - 1, 0)
+    high = jnp.minimum(run + 1, d[..., axis] - 1)
+    other = (0,) if planar else (0, 1)
+    inside = jnp.all(jnp.stack([(head[..., a] >= 0) & (head[..., a] < d[..., a]) for a in other]), axis=0)
+    inside = inside & (low <= high)
     base, _ = _level_offsets(dims)
-    flat = base[None, :, None] + (nb[..., 0] * d[..., 1] + nb[..., 1]) * d[..., 2] + nb[..., 2]
-    cid = jnp.where(inside, flat, 0).reshape(-1)
+    base = base[None, :, None]
+    if planar:  # cells ix * ny + iy (nz = 1)
+        first, last = base + head[..., 0] * d[..., 1] + low, base + head[..., 0] * d[..., 1] + high
+    else:  # cells (ix * ny + iy) * nz + iz
+        row = (head[..., 0] * d[..., 1] + head[..., 1]) * d[..., 2]
+        first, last = base + row + low, base + row + high
+    cid = jnp.where(inside, first, 0).reshape(-1)
+    stop = jnp.where(inside, last + 1, 0).reshape(-1)
     per_point = inside.shape[1] * inside.shape[2]
-    cnt = jnp.where(inside.reshape(-1), start[cid + 1] - start[cid], 0)  # (M * L * k,)
+    cnt = start[stop] - start[cid]  # (M * L * k,) candidates of each (point, run) pair
     ends = jnp.cumsum(cnt)
     first = ends - cnt
     total = ends[-1] if m else jnp.int32(0)
