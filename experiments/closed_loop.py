@@ -22,17 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import shutil
-import time
 
 import numpy as np
-from tqdm import tqdm
 
-from rtguide_jax import explore, io as rio, parallel, report, sim
-from rtguide_jax.explore import config
-from common import machine_info, pool_rows  # beside this script
+from rtguide_jax import parallel, sim
+from common import METHODS, machine_info, pool_rows, run_one, save_run  # beside this script
 
 # The result files: PREFIX{--tag}.json / .md / .png.
 PREFIX = "table3_closed_loop"
@@ -42,28 +37,6 @@ COLUMNS = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_
            ("collisions_unmapped", "unmapped"), ("compute_per_step_s", "s/step"),
            ("plan_per_step_s", "plan s/step"), ("map_per_frame_s", "map s/frame"), ("frames_per_step", "frames/step"),
            ("compute_per_sim_s", "s/sim s")]
-
-
-# Methods: settings (dotted paths of explore.ExploreConfig) over the defaults.  "rtguide" is the
-# explorer's default; "rtguide_paper" the paper's choices where ours differ (the displacement rule,
-# a fresh target at each replanning, straight guidance links, Omega / e^d with d in metres).
-METHODS = {
-    "rtguide": {},
-    "rtguide_paper": {"uncertainty.rule": "displacement", "commitment.hysteresis": 0.0, "guidance.links": "straight",
-                      "guidance.distance_scale": 1.0},
-    "frontier": {"policy": "frontier"},
-    "fisherrf": {"policy": "fisherrf"},
-    "gt": {"policy": "gt"},
-}
-
-
-def method_config(method: str, devices: int = 1):
-    """The ExploreConfig of ``method`` (METHODS), with the mapper on ``devices`` devices.  The A* is
-    bounded by expansions only (no wall-time limit), so a run's path does not follow the machine."""
-    cfg = config.replace(explore.ExploreConfig(), "planner.time_limit", math.inf)
-    for path, value in {**METHODS[method], "mapper.devices": devices}.items():
-        cfg = config.replace(cfg, path, value)
-    return cfg
 
 
 def main():
@@ -113,7 +86,9 @@ def main():
         for method in args.methods:
             if any(r["scene"] == scene_name and r["method"] == method for r in rows):
                 continue
-            res, ex = run_one(scene, scene_name, method, args)
+            res, ex = run_one(scene, scene_name, method, budget=args.budget, seed=args.seed,
+                              folder=run_dir(args, scene_name, method), checkpoint_every=args.checkpoint_every,
+                              devices=args.devices)
             rows.append(res)
             save_run(run_dir(args, scene_name, method), ex, res)
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()
@@ -125,76 +100,8 @@ def main():
     plot(rows, args)
 
 
-def save_run(folder, ex, row) -> None:
-    """A finished run's top-down plot, its row (metrics.json, with the scene and seed), path
-    (trajectory.csv) and map (map.ply, git-ignored: ~10 MB), as ``rtguide explore`` writes them, so
-    that ``rtguide evaluate FOLDER`` can recompute its metrics."""
-    os.makedirs(folder, exist_ok=True)
-    report.write_map_files(folder, ex, {**row, "seed": ex.seed, "scene_file": report.scene_file(ex.scene)})
-
-
 def run_dir(args, scene_name, method) -> str:
     return os.path.join(args.out, "closed_loop_runs", f"{scene_name}_{method}")
-
-
-def run_one(scene, scene_name, method, args, cfg=None):
-    """One run of ``method`` on ``scene`` to ``args.budget``; returns its row and the explorer.
-
-    With ``args.checkpoint_every`` > 0 the run is checkpointed every that many steps (the CLI's
-    format: arrays and JSON, written atomically) under closed_loop_runs/SCENE_METHOD/checkpoint,
-    and a run interrupted there (a kill, a lost machine) goes on from its last checkpoint
-    the next time it is asked for, if that was made with the same scene, method, configuration,
-    budget and seed (else it starts afresh, and says so).  The folder goes once the row is
-    written.  A resumed row's seconds per step are those of the machines it ran on (each step's
-    wall time is kept in the history); its wall_time_s adds up the processes' times.
-    """
-    cfg = cfg or method_config(method, getattr(args, "devices", 1))
-    ckpt = os.path.join(run_dir(args, scene_name, method), "checkpoint")
-    key = {"scene": scene_name, "method": method, "budget": args.budget, "seed": args.seed, "config": config.run_key(cfg)}
-    every = getattr(args, "checkpoint_every", 0)
-    t0 = time.perf_counter()
-    ex = explore.Explorer(scene, cfg, seed=args.seed)
-    spent = 0.0
-    if every > 0 and os.path.exists(os.path.join(ckpt, "state.json")):
-        arrays, meta = rio.load_checkpoint(ckpt)
-        if meta.get("closed_loop") == key:
-            ex.load_state_dict(arrays, meta)
-            spent = float(meta["closed_loop_wall_s"])
-            print(f"{scene_name} {method}: resumed at step {ex.step_count} ({ex.sim_time:.0f} sim s) from {ckpt}",
-                  flush=True)
-        else:
-            print(f"{scene_name} {method}: the checkpoint in {ckpt} was made with other settings; starting afresh",
-                  flush=True)
-
-    def save(ex):
-        if every > 0 and ex.step_count % every == 0 and ex.sim_time < args.budget:
-            arrays, meta = ex.state_dict()
-            meta.update(closed_loop=key, closed_loop_wall_s=spent + time.perf_counter() - t0)
-            rio.save_checkpoint(ckpt, arrays, meta)
-
-    with tqdm(total=args.budget, initial=min(ex.sim_time, args.budget), desc=f"{scene_name} {method}", unit="sim s",
-              bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]{postfix}") as bar:
-        def progress(row, bar=bar):
-            bar.update(min(row["sim_time_s"], args.budget) - bar.n)
-            bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], s_per_step=f"{row['wall_s']:.1f}")
-        ex.run(args.budget, callback=progress, checkpoint=save)
-    res, _ = ex.evaluate()
-    res.update(scene=scene_name, method=method, wall_time_s=spent + time.perf_counter() - t0,
-               compute_per_step_s=float(np.median([h["wall_s"] for h in ex.history])),
-               plan_per_step_s=float(np.median([h["plan_s"] for h in ex.history])),
-               map_per_frame_s=float(np.sum([h["map_s"] for h in ex.history]) /
-                                     max(1, np.sum([h["frames"] for h in ex.history]))),
-               frames_per_step=float(np.mean([h["frames"] for h in ex.history])),
-               # the iterations' pair buffer: median and largest over the steps
-               pairs_median=float(np.median([h.get("max_pairs", 0) for h in ex.history])),
-               pairs_max=int(np.max([h.get("max_pairs", 0) for h in ex.history])),
-               # wall time of the whole loop per simulated second (1 or less: real time)
-               compute_per_sim_s=float(np.sum([h["wall_s"] for h in ex.history]) / max(ex.sim_time, 1e-9)),
-               contacts=ex.contacts, devices=cfg.mapper.devices)
-    if spent:
-        res["resumed"] = True
-    shutil.rmtree(ckpt, ignore_errors=True)
-    return res, ex
 
 
 def write_json(path, rows, args):

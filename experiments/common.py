@@ -7,8 +7,10 @@ script's own folder on ``sys.path``.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
+import shutil
 import time
 
 import jax
@@ -59,3 +61,124 @@ def pool_rows(rows: list[dict], out: str, prefix: str, tags, settings: dict, kee
             if finished(r) and not any(q["scene"] == r["scene"] and q["method"] == r["method"] for q in rows):
                 rows.append(dict(r, **{source_key: tag}) if source_key else r)
     return rows
+
+
+# The closed-loop methods (Table III): settings (dotted paths of explore.ExploreConfig) over the
+# defaults.  "rtguide" is the explorer's default; "rtguide_paper" the paper's choices where ours
+# differ (the displacement rule, a fresh target at each replanning, straight guidance links,
+# Omega / e^d with d in metres).
+METHODS = {
+    "rtguide": {},
+    "rtguide_paper": {"uncertainty.rule": "displacement", "commitment.hysteresis": 0.0, "guidance.links": "straight",
+                      "guidance.distance_scale": 1.0},
+    "frontier": {"policy": "frontier"},
+    "fisherrf": {"policy": "fisherrf"},
+    "ensemble": {"policy": "ensemble"},
+    "gt": {"policy": "gt"},
+}
+
+# The fields of a closed-loop row that follow the machine (wall time); the others are the same on
+# any machine for the same commit, scene, method, budget and seed.
+TIMING_FIELDS = ("wall_time_s", "compute_per_step_s", "plan_per_step_s", "map_per_frame_s", "compute_per_sim_s",
+                 "resumed")
+
+
+def method_config(method: str, devices: int = 1, settings: dict | None = None):
+    """The ExploreConfig of ``method`` (METHODS), with the mapper on ``devices`` devices and the
+    dotted ``settings`` (e.g. {"camera.width": 80}) over it.  The A* is bounded by expansions only
+    (no wall-time limit), so a run's path does not follow the machine."""
+    from rtguide_jax import explore
+    from rtguide_jax.explore import config
+
+    cfg = config.replace(explore.ExploreConfig(), "planner.time_limit", math.inf)
+    for path, value in {**METHODS[method], "mapper.devices": devices}.items():
+        cfg = config.replace(cfg, path, value)
+    return config.from_dict(_nested(settings or {}), base=cfg)
+
+
+def _nested(flat: dict) -> dict:
+    out: dict = {}
+    for path, value in flat.items():
+        *head, last = path.split(".")
+        d = out
+        for h in head:
+            d = d.setdefault(h, {})
+        d[last] = value
+    return out
+
+
+def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, folder: str, checkpoint_every: int = 0,
+            devices: int = 1, cfg=None, progress: bool = True):
+    """One run of ``method`` on ``scene`` to ``budget`` simulated seconds; returns its row and the
+    explorer.
+
+    With ``checkpoint_every`` > 0 the run is checkpointed every that many steps (the CLI's format:
+    arrays and JSON, written atomically) under FOLDER/checkpoint, and a run interrupted there (a
+    kill, a lost machine) goes on from its last checkpoint the next time it is asked for, if that
+    was made with the same scene, method, configuration, budget and seed (else it starts afresh, and
+    says so).  The checkpoint goes once the row is made.  A resumed row's seconds per step are those
+    of the machines it ran on (each step's wall time is kept in the history); its wall_time_s adds
+    up the processes' times.
+    """
+    from tqdm import tqdm
+
+    from rtguide_jax import explore, io as rio
+    from rtguide_jax.explore import config
+
+    cfg = cfg or method_config(method, devices)
+    ckpt = os.path.join(folder, "checkpoint")
+    key = {"scene": scene_name, "method": method, "budget": budget, "seed": seed, "config": config.run_key(cfg)}
+    t0 = time.perf_counter()
+    ex = explore.Explorer(scene, cfg, seed=seed)
+    spent = 0.0
+    if checkpoint_every > 0 and os.path.exists(os.path.join(ckpt, "state.json")):
+        arrays, meta = rio.load_checkpoint(ckpt)
+        if meta.get("closed_loop") == key:
+            ex.load_state_dict(arrays, meta)
+            spent = float(meta["closed_loop_wall_s"])
+            print(f"{scene_name} {method} seed {seed}: resumed at step {ex.step_count} ({ex.sim_time:.0f} sim s) "
+                  f"from {ckpt}", flush=True)
+        else:
+            print(f"{scene_name} {method} seed {seed}: the checkpoint in {ckpt} was made with other settings; "
+                  "starting afresh", flush=True)
+
+    def save(ex):
+        if checkpoint_every > 0 and ex.step_count % checkpoint_every == 0 and ex.sim_time < budget:
+            arrays, meta = ex.state_dict()
+            meta.update(closed_loop=key, closed_loop_wall_s=spent + time.perf_counter() - t0)
+            rio.save_checkpoint(ckpt, arrays, meta)
+
+    with tqdm(total=budget, initial=min(ex.sim_time, budget), desc=f"{scene_name} {method} s{seed}", unit="sim s",
+              disable=not progress,
+              bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]{postfix}") as bar:
+        def step_done(row, bar=bar):
+            bar.update(min(row["sim_time_s"], budget) - bar.n)
+            bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], s_per_step=f"{row['wall_s']:.1f}")
+        ex.run(budget, callback=step_done, checkpoint=save)
+    res, _ = ex.evaluate()
+    hist = ex.history
+    res.update(scene=scene_name, method=method, seed=seed, wall_time_s=spent + time.perf_counter() - t0,
+               compute_per_step_s=float(np.median([h["wall_s"] for h in hist])),
+               plan_per_step_s=float(np.median([h["plan_s"] for h in hist])),
+               map_per_frame_s=float(np.sum([h["map_s"] for h in hist]) / max(1, np.sum([h["frames"] for h in hist]))),
+               frames_per_step=float(np.mean([h["frames"] for h in hist])),
+               # the iterations' pair buffer: median and largest over the steps
+               pairs_median=float(np.median([h.get("max_pairs", 0) for h in hist])),
+               pairs_max=int(np.max([h.get("max_pairs", 0) for h in hist])),
+               # wall time of the whole loop per simulated second (1 or less: real time)
+               compute_per_sim_s=float(np.sum([h["wall_s"] for h in hist]) / max(ex.sim_time, 1e-9)),
+               contacts=ex.contacts, devices=cfg.mapper.devices)
+    if spent:
+        res["resumed"] = True
+    shutil.rmtree(ckpt, ignore_errors=True)
+    return res, ex
+
+
+def save_run(folder, ex, row) -> None:
+    """A finished run's top-down plot, its row (metrics.json, with the scene and seed), path
+    (trajectory.csv) and map (map.ply, git-ignored: ~10 MB), as ``rtguide explore`` writes them, so
+    that ``rtguide evaluate FOLDER`` can recompute its metrics."""
+    from rtguide_jax import report
+
+    os.makedirs(folder, exist_ok=True)
+    report.write_map_files(folder, ex, {**row, "seed": ex.seed, "scene_file": report.scene_file(ex.scene)})

@@ -463,11 +463,12 @@ def compile_cache_dir() -> str:
     return os.path.join(base, "rtguide_jax", "jax")
 
 
-def _use_compile_cache() -> None:
-    """Turns on JAX's persistent compilation cache, so a second run skips most compilation."""
+def use_compile_cache(directory: str | None = None) -> None:
+    """Turns on JAX's persistent compilation cache in ``directory`` (default :func:`compile_cache_dir`),
+    so a second run skips most compilation."""
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", compile_cache_dir())
+    jax.config.update("jax_compilation_cache_dir", directory or compile_cache_dir())
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
@@ -479,7 +480,7 @@ def main(argv=None) -> int:
     except SystemExit as e:  # argparse: usage errors exit 2 with its one-line message
         return int(e.code or 0)
     if not args.no_compile_cache:
-        _use_compile_cache()
+        use_compile_cache()
     try:
         return args.func(args)
     except KeyboardInterrupt:

@@ -397,6 +397,37 @@ class OnlineMapper:
                          added, pruned, losses[0], losses[-1], int(sum(int(m) for m in unexamined)),
                          np.asarray(touched) if self.cfg.iterations else None)
 
+    def fine_tuned(self, frames: list[Frame], iterations: int, *, seed: int) -> Gaussians:
+        """A copy of the map optimised for ``iterations`` more steps over ``frames`` (each step on one
+        of them, drawn with ``seed``), from a fresh optimiser state; the mapper itself is left as it
+        is (an ensemble member: the Ensemble baseline trains its leave-one-out models with it).
+        At most ``cfg.keyframe_window`` frames (the compiled round's window)."""
+        if not 0 < len(frames) <= self.cfg.keyframe_window:
+            raise ValueError(f"fine_tuned takes 1 to {self.cfg.keyframe_window} frames, not {len(frames)}")
+        rng = np.random.default_rng(seed)
+        slots = [self._view_slots(f.pose) for f in frames]
+        budgets = self._pair_budgets(frames)
+        g = self.gaussians
+        g, opt_state = self._spread((g, self.optimizer.init(g)))
+        for _ in range(iterations):
+            k = int(rng.integers(len(frames)))
+            g, opt_state, *_ = self._step(g, opt_state, frames[k], slots[k], max_pairs=budgets[k])
+        return self._home(g)
+
+    def render_gaussians(self, g: Gaussians, pose: Pose):
+        """Renders ``g`` (a map of this mapper's capacity, e.g. :meth:`fine_tuned`'s) at ``pose``
+        with the mapper's camera and compiled renderer."""
+        while True:
+            # Start small (most of a growing map is out of view) and grow on demand.
+            budget = max(self.max_pairs, 64 * self._num_tiles())
+            self.max_pairs = budget
+            out = self._render_jit(self._spread(g), pose, max_pairs=budget)
+            missing = int(out.candidates_unexamined)
+            if missing == 0:
+                return self._home(out)
+            # Powers of two: the kernels compile a handful of times per exploration.
+            self.max_pairs = 1 << (budget + missing - 1).bit_length()
+
     def _spread(self, tree):
         """``tree`` copied onto each of the ``cfg.devices`` devices the renders run over (a program
         over several devices takes no argument that lives on one of them)."""
@@ -448,16 +479,7 @@ class OnlineMapper:
 
     def render(self, pose: Pose):
         """Renders the map, growing the candidate-pair buffer until nothing is left unexamined."""
-        while True:
-            # Start small (most of a growing map is out of view) and grow on demand.
-            budget = max(self.max_pairs, 64 * self._num_tiles())
-            self.max_pairs = budget
-            out = self._render_jit(self._spread(self.gaussians), pose, max_pairs=budget)
-            missing = int(out.candidates_unexamined)
-            if missing == 0:
-                return self._home(out)
-            # Powers of two: the kernels compile a handful of times per exploration.
-            self.max_pairs = 1 << (budget + missing - 1).bit_length()
+        return self.render_gaussians(self.gaussians, pose)
 
     def _num_tiles(self) -> int:
         ts = self.cfg.tile_size

@@ -161,14 +161,14 @@ def test_a_run_resumes_from_its_checkpoint_and_leaves_a_map_that_evaluate_reprod
     # own first one, it leaves it as it was).
     other = _start(tmp_path, tmp_path / "other.log", *run, "--seed", "1")
     lines = iter(other.stdout.readline, "")
-    said = next((line for line in lines if "box_room frontier:" in line), "")
+    said = next((line for line in lines if "box_room frontier seed 1:" in line), "")
     other.kill()
     other.wait()
     assert "made with other settings; starting afresh" in said
     assert json.loads(state.read_text())["step"] == step
     # The same command again goes on from the checkpoint and removes it when done.
     done = _closed_loop(tmp_path, *run)
-    assert f"box_room frontier: resumed at step {step}" in done.stdout
+    assert f"box_room frontier seed 0: resumed at step {step}" in done.stdout
     assert not state.parent.exists()
     (row,) = json.loads((tmp_path / f"{PREFIX}_run.json").read_text())["rows"]
     assert row["resumed"] and (row["scene"], row["method"]) == ("box_room", "frontier")
@@ -186,3 +186,41 @@ def test_a_run_resumes_from_its_checkpoint_and_leaves_a_map_that_evaluate_reprod
     again = json.loads((folder / "evaluation.json").read_text())
     for key in ("psnr", "ssim", "depth_rmse", "coverage", "n_gaussians"):
         assert again[key] == pytest.approx(row[key], rel=1e-3, abs=1e-3), key
+
+
+TABLE3 = ROOT / "experiments" / "table3.py"
+
+
+def _table3(out, *args):
+    proc = subprocess.run([sys.executable, str(TABLE3), "--out", str(out), *args], capture_output=True, text=True,
+                          env=_env(), cwd=ROOT, timeout=TIMEOUT_S)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
+    """Two runs of the table command on a tiny grid, one in this process's worker and one as tasks
+    of a local Ray instance, write the same JSON (nothing in it follows wall time); a third run
+    finds every cell finished and runs nothing; the paired differences are the per-seed
+    differences of the rows."""
+    pytest.importorskip("ray")
+    grid = ["--scenes", "box_room:3", "--methods", "rtguide", "frontier", "--seeds", "0", "1",
+            "--compile-cache", str(tmp_path / "cache"), "--set", "camera.width=48", "camera.height=36",
+            "evaluation.test_views=3", "evaluation.coverage_samples=2000", "evaluation.accuracy_samples=50000",
+            "planner.max_expansions=300"]
+    _table3(tmp_path / "local", *grid, "--workers", "1")
+    _table3(tmp_path / "ray", *grid, "--ray", "local", "--workers", "1")
+    local = (tmp_path / "local" / "table3_closed_loop.json").read_text()
+    assert local == (tmp_path / "ray" / "table3_closed_loop.json").read_text()
+    again = _table3(tmp_path / "local", *grid)
+    assert "0 of 4 cells to run" in again.stdout
+    assert (tmp_path / "local" / "table3_closed_loop.json").read_text() == local
+    table = json.loads(local)
+    assert not table["missing"] and len(table["rows"]) == 4 and "wall_time_s" not in table["rows"][0]
+    rows = {(r["method"], r["seed"]): r for r in table["rows"]}
+    diffs = [rows[("rtguide", s)]["psnr"] - rows[("frontier", s)]["psnr"] for s in (0, 1)]
+    pair = table["paired"]["frontier"]["all"]["psnr"]
+    assert pair["n"] == 2 and pair["mean"] == pytest.approx(np.mean(diffs))
+    assert pair["se"] == pytest.approx(np.std(diffs, ddof=1) / np.sqrt(2))
+    assert (tmp_path / "local" / "table3_closed_loop.png").stat().st_size > 10_000
+    assert "| box_room | rtguide | 2 |" in (tmp_path / "local" / "table3_closed_loop.md").read_text()

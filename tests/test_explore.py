@@ -360,64 +360,114 @@ def test_unknown_policy_uncertainty_rule_or_setting_fails_clearly():
 
 def test_gt_survey_records_when_its_path_is_done(tmp_path):
     """survey_done_at (the GT survey's duration, the unit of the budgets) is the simulated time at
-    which the last survey point was reached, and survives a checkpoint."""
+    which the last stop was done (reached and its yaws faced), and survives a checkpoint."""
     scene = sim.make_scene("box_room")
     ex = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
     gt = ex.policy
-    gt.next_goal(ex)
-    assert gt.points and gt.survey_done_at is None
-    far = np.asarray(gt.points[-1])
-    gt.points = [ex.state[:2] + 0.1, far]  # the first point is reached, the second not yet
+    assert gt.decide(ex, None).finished is None and gt.stops and gt.survey_done_at is None
+    x, y = ex.state[:2] + 0.1
+    far = (float(gt.stops[-1][0]), float(gt.stops[-1][1]))
+    heading = float(ex.state[2])
+    gt.stops = [(x, y, [heading + np.pi]), (far[0], far[1], [])]  # the first stop is reached; one yaw to face there
     ex.sim_time = 12.5
-    gt.next_goal(ex)
-    assert np.allclose(gt.points[0], far) and gt.survey_done_at is None
+    assert gt.decide(ex, None).look_around and gt.survey_done_at is None  # turns towards the yaw first
+    ex.state[2] = heading + np.pi - 0.1
+    d = gt.decide(ex, None)  # the yaw is faced: on to the far stop
+    assert not d.look_around and d.goal is not None and np.allclose(gt.stops[0][:2], far)
     ex.state[:2] = far
     ex.sim_time = 30.0
-    assert gt.next_goal(ex) is None and gt.survey_done_at == 30.0
-    assert gt.decide(ex, None).finished == "survey complete"
+    assert gt.decide(ex, None).finished == "survey complete" and gt.survey_done_at == 30.0
     ex.sim_time = 40.0
-    assert gt.next_goal(ex) is None and gt.survey_done_at == 30.0  # the first completion counts
+    assert gt.decide(ex, None).finished and gt.survey_done_at == 30.0  # the first completion counts
     arrays, meta = ex.state_dict()
     again = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
     again.load_state_dict(arrays, meta)
     assert again.policy.survey_done_at == 30.0 and again.policy.summary() == {"survey_done_at_s": 30.0}
 
 
-def test_gt_survey_is_planned_on_the_true_free_floor():
-    """GT's survey points are the lawnmower points the robot fits at that are connected to the
-    start over the true free floor (a flood fill as reference), visited nearest first by travel
-    distance, and the goal handed to the primitives lies on the free floor within the horizon,
-    through the doors of the apartment (some points are behind walls)."""
+def test_greedy_cover_and_tour_against_brute_force():
+    """greedy_cover sees every sample some view sees, each pick adds a sample, and it is within the
+    greedy bound H(largest set) of the smallest cover (brute force over subsets); tour visits every
+    point once, no longer than the nearest-neighbour tour and no shorter than the best (brute force
+    over orders)."""
+    import itertools
+
+    from rtguide_jax.policies import gt_survey
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        seen = rng.uniform(size=(7, 12)) < 0.3
+        chosen = gt_survey.greedy_cover(seen)
+        assert np.array_equal(seen[chosen].any(axis=0), seen.any(axis=0))
+        covered = np.zeros(12, bool)
+        for k in chosen:
+            assert (seen[k] & ~covered).any()
+            covered |= seen[k]
+        best = next(r for r in range(8) for sub in itertools.combinations(range(7), r)
+                    if np.array_equal(seen[list(sub)].any(axis=0), seen.any(axis=0)))
+        h = sum(1 / i for i in range(1, int(seen.sum(axis=1).max()) + 1))
+        assert best <= len(chosen) <= best * h + 1e-9
+        pts = rng.uniform(0, 5, (6, 2))
+        dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+        order = gt_survey.tour(dist)
+        assert sorted(order) == [1, 2, 3, 4, 5]
+
+        def length(o):
+            return sum(dist[a, b] for a, b in zip([0, *o], o))
+        nn, left = [0], set(range(1, 6))
+        while left:
+            nn.append(min(left, key=lambda j: dist[nn[-1], j]))
+            left.remove(nn[-1])
+        optimum = min(length(list(p)) for p in itertools.permutations(range(1, 6)))
+        assert optimum - 1e-9 <= length(order) <= length(nn[1:]) + 1e-9
+
+
+def test_gt_views_cover_every_observable_sample_from_the_true_free_floor():
+    """GT's stops are positions of the reachable true free floor (a flood fill as reference) and its
+    views, rendered anew, see every surface sample that some candidate view sees; the goal handed to
+    the primitives lies on the free floor within the horizon."""
     from scipy import ndimage
 
+    import rtguide_jax as rg
     from rtguide_jax.baselines import FREE
+    from rtguide_jax.policies import gt_survey
 
-    scene = sim.make_scene("apartment0")
+    scene = sim.make_scene("box_room")
     ex = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
-    goal = ex.policy.next_goal(ex)
+    goal = ex.policy.decide(ex, None).goal
+    stops = list(ex.policy.stops)
     grid = ex.policy.grid()
     centres = grid.origin + (np.indices(grid.shape).reshape(2, -1).T + 0.5) * grid.res
     free = scene.is_free(centres, SMALL.robot_radius + 0.05).reshape(grid.shape)
     assert np.array_equal(grid.grid == FREE, free)
     labels, _ = ndimage.label(free, structure=np.ones((3, 3)))
     home = labels[tuple(grid.cell(ex.state[:2]))]
-    lo, hi = scene.bounds
-    xs, ys = np.arange(lo[0] + 0.75, hi[0], 1.25), np.arange(lo[1] + 0.75, hi[1], 1.25)
-    lawn = np.array([(x, y) for x in xs for y in ys])
-    lawn = lawn[scene.is_free(lawn, SMALL.robot_radius + 0.1)]
-    ij = grid.cell(lawn)
-    want = {tuple(np.round(p, 6)) for p in lawn[labels[ij[:, 0], ij[:, 1]] == home]}
-    survey = np.asarray(ex.policy.points)
-    assert {tuple(np.round(p, 6)) for p in survey} == want and len(want) > 10
-    dist = grid.distances(ex.state[:2])
-    sij = grid.cell(survey)
-    assert dist[tuple(sij[0])] == dist[sij[:, 0], sij[:, 1]].min()
-    assert free[tuple(grid.cell(goal))]
-    assert np.linalg.norm(goal - ex.state[:2]) <= SMALL.guidance.frontier_horizon + grid.res
-    # Some survey point is behind a wall: the straight segment to it leaves the free floor.
-    f = np.linspace(0, 1, 200)[:, None]
-    blocked = [not free[tuple(grid.cell(ex.state[:2] + f * (p - ex.state[:2])).T)].all() for p in survey]
-    assert any(blocked)
+    xy = np.array([s[:2] for s in stops])
+    ij = grid.cell(xy)
+    assert (labels[ij[:, 0], ij[:, 1]] == home).all() and 1 < len(stops)
+    assert goal is None or (free[tuple(grid.cell(goal))]
+                            and np.linalg.norm(goal - ex.state[:2]) <= SMALL.guidance.frontier_horizon + grid.res)
+    # Every sample a candidate sees, a chosen view sees (each chosen view rendered again).
+    pts = np.asarray(scene.surface_samples(gt_survey.SAMPLES, seed=0))
+    intr = rg.Intrinsics.from_fov(gt_survey.VIEW_WIDTH, gt_survey.VIEW_HEIGHT, SMALL.camera.hfov)
+    views = ex.policy.candidates(grid, grid.distances(ex.state[:2]))
+    seen_any = ex.policy.visibility(views).any(axis=0)
+    seen = np.zeros(len(pts), bool)
+    n_views = 0
+    for x, y, yaws in stops:
+        for w in yaws:
+            pose = rg.camera_pose(x, y, w, SMALL.camera.height_m)
+            _, depth = scene.render(intr, pose)
+            d = np.asarray(depth)
+            pc = (pts - np.asarray(pose.t)) @ np.asarray(pose.R)
+            z = np.maximum(pc[:, 2], 1e-9)
+            u, v = intr.fx * pc[:, 0] / z + intr.cx, intr.fy * pc[:, 1] / z + intr.cy
+            inside = (pc[:, 2] > 0.05) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+            i, j = np.clip(v.astype(int), 0, intr.height - 1), np.clip(u.astype(int), 0, intr.width - 1)
+            seen |= inside & (d[i, j] > 0) & (np.abs(d[i, j] - pc[:, 2]) < 0.03 + 0.01 * pc[:, 2])
+            n_views += 1
+    assert seen_any.sum() > 0.5 * len(pts) and np.array_equal(seen, seen_any)
+    assert n_views < len(views) / 4
 
 
 def test_grid_links_reach_viewpoints_behind_a_doorway():

@@ -165,3 +165,68 @@ def test_fisherrf_scores_rgb_information_with_h_train_at_the_current_map():
     assert len(picked) == fisherrf.TRAIN_VIEWS and picked[0] == 0 and picked[-1] == 99
     assert float(jnp.max(jnp.abs(policy.h_train(world).means - jnp.asarray(train[0]["means"] + train[1]["means"])))) < \
         1e-3 * float(np.max(train[0]["means"] + train[1]["means"]))
+
+
+def test_ensemble_patch_variance_and_leave_one_out_sets():
+    """The Ensemble's score: the variance over the models of each 8 x 8 patch's mean colour, summed
+    over the channels and averaged over the patches (NumPy loops); its training sets leave out one
+    keyframe each, a different one per model."""
+    from rtguide_jax.policies import ensemble
+
+    rng = np.random.default_rng(0)
+    images = rng.uniform(0, 1, (5, 20, 27, 3)).astype(np.float32)  # 2 x 3 whole patches; the rest is cut
+    patches = []
+    for i in range(2):
+        for j in range(3):
+            block = images[:, 8 * i:8 * i + 8, 8 * j:8 * j + 8].reshape(5, -1, 3).mean(axis=1)  # (K, 3)
+            patches.append(sum(np.mean((block[:, c] - block[:, c].mean()) ** 2) for c in range(3)))
+    np.testing.assert_allclose(float(ensemble.patch_variance(images)), np.mean(patches), rtol=1e-5)
+    assert float(ensemble.patch_variance(np.repeat(images[:1], 5, axis=0))) < 1e-12  # models that agree
+    sets = ensemble.leave_one_out(9)  # the latest 5 keyframes, each model without one of them
+    assert [sorted(set(range(5)) - set(s)) for s in sets] == [[0], [1], [2], [3], [4]]
+    assert [sorted(set(range(3)) - set(s)) for s in ensemble.leave_one_out(3)] == [[0], [1], [2], [0], [1]]
+    assert ensemble.leave_one_out(1) == [[0]] * 5
+
+
+def test_ensemble_models_fine_tune_copies_and_leave_the_mapper_as_it_was():
+    """``OnlineMapper.fine_tuned`` optimises a copy: the mapper's map and optimiser state are
+    untouched, no iterations give the map itself, and leave-one-out models differ from each other;
+    the policy's scores follow the renders of its models (the patch variance of each candidate,
+    divided by e^(d / D))."""
+    import jax
+
+    import rtguide_jax as rg
+    from rtguide_jax import mapping
+    from rtguide_jax.policies import Ensemble, ensemble
+
+    scene = sim.make_scene("box_room")
+    intr = rg.Intrinsics.from_fov(48, 36, 90.0)
+    mapper = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=3), capacity=4096)
+    for x, yaw in ((1.0, 0.0), (1.5, 0.8), (2.0, 1.6)):
+        pose = rg.camera_pose(x, 1.5, yaw, 0.5)
+        rgb, depth = scene.render(intr, pose)
+        mapper.add_frame(rgb, depth, pose)
+    before = jax.tree_util.tree_map(np.asarray, (mapper.gaussians, mapper.opt_state))
+    same = mapper.fine_tuned(mapper.keyframes[:2], 0, seed=0)
+    np.testing.assert_array_equal(np.asarray(same.means), before[0].means)
+    world = SimpleNamespace(state=np.array([1.5, 1.5, 0.0]), mapper=mapper)
+    policy = Ensemble(config.replace(SMALL, "policy", "ensemble"), scene, seed=0)
+    models = policy.models(world)
+    after = jax.tree_util.tree_map(np.asarray, (mapper.gaussians, mapper.opt_state))
+    for a, b in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(after)):
+        np.testing.assert_array_equal(a, b)
+    assert len(models) == ensemble.MODELS
+    assert not np.array_equal(np.asarray(models[0].means), np.asarray(models[1].means))
+    assert not np.array_equal(np.asarray(models[0].means), before[0].means)
+    clusters = [{"centroid": (3.0, 2.0), "distance": 1.6, "size": 5}, {"centroid": (0.5, 0.6), "distance": 1.3, "size": 8}]
+    policy.scorings = 0  # the same draws as the models above
+    got = policy.score(world, clusters)
+    want = []
+    for c in clusters:
+        x, y = c["centroid"]
+        pose = rg.camera_pose(x, y, np.arctan2(y - 1.5, x - 1.5), SMALL.camera.height_m)
+        images = np.stack([np.asarray(mapper.render_gaussians(g, pose).color) for g in models])
+        pooled = images[:, :32, :48].reshape(len(models), 4, 8, 6, 8, 3).mean(axis=(2, 4))
+        want.append(pooled.var(axis=0).sum(-1).mean() / np.exp(c["distance"] / SMALL.guidance.distance_scale))
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+    assert got[0] != got[1]

@@ -193,7 +193,7 @@ class Flag(NamedTuple):
 
 # The settings `rtguide explore` takes as flags; their defaults are the config's.
 FLAGS = (
-    Flag("--policy", "policy", str, None, "exploration method", ("rtguide", "frontier", "fisherrf", "gt")),
+    Flag("--policy", "policy", str, None, "exploration method", ("rtguide", "frontier", "fisherrf", "ensemble", "gt")),
     Flag("--uncertainty-rule", "uncertainty.rule", str, None,
          "RT-GuIDE's uncertainty bookkeeping: per_step (displacement per gradient step) or displacement "
          "(the paper's)", ("per_step", "displacement")),

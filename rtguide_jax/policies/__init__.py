@@ -7,12 +7,13 @@ class following :class:`Policy` and one entry in :data:`POLICIES`.
 
 from rtguide_jax.policies.base import Decision, Policy, PolicyBase
 from rtguide_jax.policies.commitment import Commitment
+from rtguide_jax.policies.ensemble import Ensemble
 from rtguide_jax.policies.fisherrf import FisherRF
 from rtguide_jax.policies.frontier import Frontier
 from rtguide_jax.policies.gt_survey import GTSurvey
 from rtguide_jax.policies.rtguide import RTGuide
 
-POLICIES = {"rtguide": RTGuide, "frontier": Frontier, "fisherrf": FisherRF, "gt": GTSurvey}
+POLICIES = {"rtguide": RTGuide, "frontier": Frontier, "fisherrf": FisherRF, "ensemble": Ensemble, "gt": GTSurvey}
 
 
 def make(cfg, scene, *, seed: int) -> Policy:
@@ -25,5 +26,5 @@ def make(cfg, scene, *, seed: int) -> Policy:
     return policy
 
 
-__all__ = ["Commitment", "Decision", "FisherRF", "Frontier", "GTSurvey", "POLICIES", "Policy", "PolicyBase",
+__all__ = ["Commitment", "Decision", "Ensemble", "FisherRF", "Frontier", "GTSurvey", "POLICIES", "Policy", "PolicyBase",
            "RTGuide", "make"]

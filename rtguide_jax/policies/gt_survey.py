@@ -1,22 +1,83 @@
-"""GT: a uniform survey of the free space, planned on the ground truth (the paper's GT knows the scene).
+"""GT: a survey planned on the ground truth, the upper reference of Table III (the paper's GT was
+tele-operated to survey the scene uniformly; this one knows the scene exactly).
 
-Lawnmower points 1.25 m apart where the robot fits, those reachable from the start over the true
-free floor (a 5 cm grid of the cells where the robot's disc plus 5 cm fits), visited nearest first
-by travel distance; the primitives follow the grid path to the current point (its furthest point
-within ``frontier_horizon``), so a point behind a wall is reached through the door.  A point is
-dropped when reached or after three failed plans towards it; when none is left the method has
-finished (the run ends), and ``survey_done_at`` records the simulated time at which the last point went.
+The views are chosen by greedy set cover: candidate views stand on a ``SPACING`` lattice of the
+floor reachable from the start (the true free floor on a 5 cm grid, the cells where the robot's
+disc plus 5 cm fits) facing ``YAWS`` directions; the surface samples are ``SAMPLES`` area-uniform
+points of the scene's surfaces, and a view sees a sample when the sample is in its image at the
+camera's field of view, in front of it and at the scene's depth there (:func:`sim.seen_from`, at
+``VIEW_WIDTH`` x ``VIEW_HEIGHT``, within the sensor's range).  The samples no candidate sees are not
+observable; the view that sees the most of those still unseen is taken until every observable sample
+is seen.  The chosen views' positions are visited in a short order (nearest neighbour by travel
+distance from the start, then 2-opt on the travel distances), each reached along the grid path with
+the same primitive planner as every method; at a position the robot turns in place until it has
+faced each of the position's chosen yaws.  A position is dropped when its yaws are done or after
+``FAILED_PLANS`` failed plans in a row towards it; when none is left the method has finished (the
+run ends), and ``survey_done_at`` records the simulated time.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from rtguide_jax.baselines import FREE, OCCUPIED, FrontierMap
 from rtguide_jax.policies.base import Decision, PolicyBase, along
 
-SPACING = 1.25  # metres between survey points
-FAILED_PLANS = 3  # failed plans in a row after which a point is dropped
+SPACING = 0.5  # metres between candidate positions
+YAWS = 8  # candidate headings per position
+SAMPLES = 3000  # surface samples the views must cover
+VIEW_WIDTH, VIEW_HEIGHT = 80, 60  # the visibility renders (the camera's field of view)
+FAILED_PLANS = 3  # failed plans in a row after which a position is dropped
+REACHED = 0.5  # metres: a position this near is reached
+FACED = math.radians(30.0)  # a chosen yaw this near the heading is faced
+TURN_STEPS = 10  # steps of turning at a stop after which its yaws left are given up (more than a full turn)
+
+_VISIBILITY: dict = {}  # (scene name, settings) -> (candidate views, visibility matrix): one per process
+
+
+def greedy_cover(seen: np.ndarray) -> list[int]:
+    """Rows of the (views, samples) bool matrix ``seen`` that together see every sample some row
+    sees: each time the row seeing the most of the samples still unseen (the lowest index on ties)."""
+    left = seen.any(axis=0)
+    chosen = []
+    while left.any():
+        gain = (seen & left).sum(axis=1)
+        k = int(np.argmax(gain))
+        chosen.append(k)
+        left &= ~seen[k]
+    return chosen
+
+
+def tour(dist: np.ndarray) -> list[int]:
+    """An open tour of the points 1..n-1 from point 0 under the (n, n) travel distances ``dist``:
+    nearest neighbour, then 2-opt until no reversal shortens it.  Returns the visiting order of
+    1..n-1 (point 0 is the start, not visited)."""
+    n = len(dist)
+    order, left = [0], set(range(1, n))
+    while left:
+        nxt = min(left, key=lambda j: (dist[order[-1], j], j))
+        order.append(nxt)
+        left.remove(nxt)
+    improved = True
+    while improved:
+        improved = False
+        for i in range(1, n - 1):
+            for j in range(i + 1, n):
+                a, b = order[i - 1], order[i]
+                c = order[j]
+                d = order[j + 1] if j + 1 < n else None
+                before = dist[a, b] + (dist[c, d] if d is not None else 0.0)
+                after = dist[a, c] + (dist[b, d] if d is not None else 0.0)
+                if after < before - 1e-9:
+                    order[i:j + 1] = order[i:j + 1][::-1]
+                    improved = True
+    return order[1:]
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 class GTSurvey(PolicyBase):
@@ -25,47 +86,94 @@ class GTSurvey(PolicyBase):
     def __init__(self, cfg, scene, *, seed: int):
         self.cfg = cfg
         self.scene = scene
-        self.points: list | None = None  # the survey points left, the current one first
+        self.stops: list | None = None  # [(x, y, [yaws left])], the current one first
+        self.arrived = False  # at the current stop, turning to its yaws
+        self.turns = 0  # steps turned at the current stop
         self.survey_done_at: float | None = None
         self._grid = None
 
-    def decide(self, world, pmap) -> Decision:
-        goal = self.next_goal(world)
-        return Decision(goal, [], finished="survey complete" if goal is None else None)
-
-    def next_goal(self, world):
-        grid = self.grid()
-        dist = grid.distances(world.state[:2])
-        if self.points is None:
-            self.points = self.lawnmower(grid, dist)
-            self._nearest_first(grid, dist)
-        # World.stuck counts the loop's failed plans in a row; a dropped point starts it afresh.
-        while self.points and (np.linalg.norm(np.asarray(self.points[0]) - world.state[:2]) < 0.5
-                               or world.stuck >= FAILED_PLANS):
-            self.points.pop(0)
-            world.stuck = 0
-            self._nearest_first(grid, dist)
-            if not self.points and self.survey_done_at is None:
-                self.survey_done_at = world.sim_time
-        if not self.points:
-            return None
-        return along(grid.path(dist, self.points[0]), self.points[0], self.cfg.guidance.frontier_horizon)
-
-    def lawnmower(self, grid, dist) -> list:
+    # -- the plan -------------------------------------------------------------------------
+    def candidates(self, grid, dist) -> np.ndarray:
+        """(m, 3) candidate views (x, y, yaw): lattice positions reachable over the true floor."""
         lo, hi = self.scene.bounds
-        xs = np.arange(lo[0] + 0.75, hi[0], SPACING)
-        ys = np.arange(lo[1] + 0.75, hi[1], SPACING)
-        pts = np.asarray([(x, y) for i, x in enumerate(xs) for y in (ys if i % 2 == 0 else ys[::-1])])
-        pts = pts[self.scene.is_free(pts, self.cfg.robot_radius + 0.1)]
+        xs = np.arange(lo[0] + SPACING / 2, hi[0], SPACING)
+        ys = np.arange(lo[1] + SPACING / 2, hi[1], SPACING)
+        pts = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+        pts = pts[np.asarray(self.scene.is_free(pts, self.cfg.robot_radius + 0.1), bool)]
         ij = grid.cell(pts)
-        return list(pts[np.isfinite(dist[ij[:, 0], ij[:, 1]])])
+        pts = pts[np.isfinite(dist[ij[:, 0], ij[:, 1]])]
+        yaws = 2 * np.pi * np.arange(YAWS) / YAWS
+        return np.asarray([(x, y, w) for x, y in pts for w in yaws], np.float64).reshape(-1, 3)
 
-    def _nearest_first(self, grid, dist):
-        """Moves the survey point nearest by travel distance to the front (the next target)."""
-        if len(self.points) > 1:
-            ij = grid.cell(np.asarray(self.points))
-            k = int(np.argmin(dist[ij[:, 0], ij[:, 1]]))
-            self.points.insert(0, self.points.pop(k))
+    def visibility(self, views: np.ndarray) -> np.ndarray:
+        """(views, SAMPLES) bool: which surface samples each view sees (cached per scene and views)."""
+        from rtguide_jax import sim
+        from rtguide_jax.types import Intrinsics, Pose, camera_pose
+
+        key = (getattr(self.scene, "name", id(self.scene)), views.tobytes(), self.cfg.camera.hfov,
+               self.cfg.camera.height_m)
+        if key not in _VISIBILITY:
+            intr = Intrinsics.from_fov(VIEW_WIDTH, VIEW_HEIGHT, self.cfg.camera.hfov)
+            pts = np.asarray(self.scene.surface_samples(SAMPLES, seed=0), np.float64)
+            rows = []
+            for x, y, w in views:
+                pose = camera_pose(x, y, w, self.cfg.camera.height_m)
+                rows.append(sim.seen_from(self.scene, intr, Pose(pose.R, pose.t), pts))
+            _VISIBILITY.clear()
+            _VISIBILITY[key] = np.asarray(rows, bool).reshape(len(views), len(pts))
+        return _VISIBILITY[key]
+
+    def plan_survey(self, world) -> list:
+        """The stops: the greedy cover's views grouped by position, in tour order."""
+        grid = self.grid()
+        start = world.state[:2]
+        dist0 = grid.distances(start)
+        views = self.candidates(grid, dist0)
+        if not len(views):
+            return []
+        chosen = views[greedy_cover(self.visibility(views))]
+        positions = np.unique(chosen[:, :2], axis=0)
+        pts = np.vstack([start[None], positions])
+        d = np.zeros((len(pts), len(pts)))
+        for i, p in enumerate(pts):
+            field = grid.distances(p)
+            ij = grid.cell(pts)
+            d[i] = field[ij[:, 0], ij[:, 1]]
+        d = np.where(np.isfinite(d), d, 1e6)
+        d = np.minimum(d, d.T)
+        stops = []
+        for k in tour(d):
+            p = positions[k - 1]
+            yaws = chosen[np.all(chosen[:, :2] == p, axis=1), 2]
+            stops.append((float(p[0]), float(p[1]), [float(w) for w in yaws]))
+        return stops
+
+    # -- the loop's questions ---------------------------------------------------------------
+    def decide(self, world, pmap) -> Decision:
+        if self.stops is None:
+            self.stops = self.plan_survey(world)
+        while self.stops:
+            x, y, yaws = self.stops[0]
+            near = np.linalg.norm(np.array([x, y]) - world.state[:2]) < REACHED
+            if near:
+                self.arrived = True
+            if self.arrived:  # turn in place until every yaw of the stop has been faced
+                yaws[:] = [w for w in yaws if abs(float(wrap(w - world.state[2]))) > FACED]
+                if yaws and self.turns < TURN_STEPS:
+                    self.turns += 1
+                    return Decision(None, [], look_around=True)
+            if self.arrived or world.stuck >= FAILED_PLANS:
+                self.stops.pop(0)
+                self.arrived, self.turns = False, 0
+                world.stuck = 0
+                continue
+            grid = self.grid()
+            dist = grid.distances(world.state[:2])
+            goal = along(grid.path(dist, (x, y)), (x, y), self.cfg.guidance.frontier_horizon)
+            return Decision(goal, [tuple(world.state[:2]), (x, y)])
+        if self.survey_done_at is None:
+            self.survey_done_at = world.sim_time
+        return Decision(None, [], finished="survey complete")
 
     def grid(self) -> FrontierMap:
         """The true free floor on a 5 cm grid (cells where the robot's disc plus 5 cm fits)."""
@@ -81,9 +189,12 @@ class GTSurvey(PolicyBase):
         return {"survey_done_at_s": self.survey_done_at}
 
     def state_dict(self):
-        return {}, {"survey": None if self.points is None else [list(map(float, p)) for p in self.points],
+        return {}, {"survey_stops": self.stops, "survey_arrived": self.arrived, "survey_turns": self.turns,
                     "survey_done_at": self.survey_done_at}
 
     def load_state_dict(self, arrays, meta):
-        self.points = None if meta.get("survey") is None else [np.asarray(p) for p in meta["survey"]]
+        stops = meta.get("survey_stops")
+        self.stops = None if stops is None else [(float(x), float(y), [float(w) for w in ws]) for x, y, ws in stops]
+        self.arrived = bool(meta.get("survey_arrived", False))
+        self.turns = int(meta.get("survey_turns", 0))
         self.survey_done_at = meta.get("survey_done_at")

@@ -55,19 +55,29 @@ def observable_samples(scene, n: int, seed: int = 0, *, intr=None, positions: in
         offset = rng.uniform(0, 2 * math.pi)
         for k in range(yaws):
             pose = camera_pose(x, y, offset + 2 * math.pi * k / yaws, height)
-            _, depth = scene.render(intr, Pose(pose.R, pose.t))
-            depth = np.asarray(depth)
-            pc = (pts - np.asarray(pose.t)) @ np.asarray(pose.R)
-            z = pc[:, 2]
-            ok = z > 0.05
-            u = np.where(ok, intr.fx * pc[:, 0] / np.where(ok, z, 1) + intr.cx, -1)
-            v = np.where(ok, intr.fy * pc[:, 1] / np.where(ok, z, 1) + intr.cy, -1)
-            ok &= (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
-            i = np.clip(v.astype(int), 0, intr.height - 1)
-            j = np.clip(u.astype(int), 0, intr.width - 1)
-            d = depth[i, j]
-            seen |= ok & (d > 0) & (np.abs(d - z) < tolerance + 0.01 * z)
+            seen |= seen_from(scene, intr, Pose(pose.R, pose.t), pts, tolerance=tolerance)
     return pts[seen]
+
+
+def seen_from(scene, intr, pose, pts, *, tolerance: float = 0.03, depth=None):
+    """(n,) bool: which of the world points ``pts`` (n, 3) the camera at ``pose`` sees: in front of
+    it, in the image, and within ``tolerance`` + 1% of the range of the scene's depth there (its
+    ray-cast depth image at ``pose``, rendered unless given as ``depth``)."""
+    import numpy as np
+
+    if depth is None:
+        _, depth = scene.render(intr, pose)
+    depth = np.asarray(depth)
+    pc = (np.asarray(pts, np.float64) - np.asarray(pose.t)) @ np.asarray(pose.R)
+    z = pc[:, 2]
+    ok = z > 0.05
+    u = np.where(ok, intr.fx * pc[:, 0] / np.where(ok, z, 1) + intr.cx, -1)
+    v = np.where(ok, intr.fy * pc[:, 1] / np.where(ok, z, 1) + intr.cy, -1)
+    ok &= (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    i = np.clip(v.astype(int), 0, intr.height - 1)
+    j = np.clip(u.astype(int), 0, intr.width - 1)
+    d = depth[i, j]
+    return ok & (d > 0) & (np.abs(d - z) < tolerance + 0.01 * z)
 
 
 def load_scene_file(path: str, **sensor):
@@ -92,4 +102,4 @@ def make_scene(name: str = DEFAULT_SCENE, **sensor):
     return ProceduralScene(make_apartment(**SCENES[name]), name=name, **sensor)
 
 
-__all__ = ["observable_samples", "load_scene_file", "Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_scene", "SCENES", "DEFAULT_SCENE"]
+__all__ = ["observable_samples", "seen_from", "load_scene_file", "Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_scene", "SCENES", "DEFAULT_SCENE"]
