@@ -81,8 +81,10 @@ def cell_name(scene: str, method: str, seed: int) -> str:
 
 
 def cells_of(grid: dict) -> list[dict]:
+    """The cells in running order: scene by scene, each seed's methods together (a partial grid
+    holds whole (scene, seed) blocks, the pairs of the paired differences)."""
     return [dict(scene=sc, budget=float(b), method=m, seed=int(s))
-            for sc, b in grid["scenes"] for m in grid["methods"] for s in grid["seeds"]]
+            for sc, b in grid["scenes"] for s in grid["seeds"] for m in grid["methods"]]
 
 
 def _write_json(path: str, obj) -> None:

@@ -368,10 +368,11 @@ def test_gt_survey_records_when_its_path_is_done(tmp_path):
     x, y = ex.state[:2] + 0.1
     far = (float(gt.stops[-1][0]), float(gt.stops[-1][1]))
     heading = float(ex.state[2])
-    gt.stops = [(x, y, [heading + np.pi]), (far[0], far[1], [])]  # the first stop is reached; one yaw to face there
+    gt.stops = [(x, y, [heading - 2.0]), (far[0], far[1], [])]  # the first stop is reached; one yaw to face there
     ex.sim_time = 12.5
-    assert gt.decide(ex, None).look_around and gt.survey_done_at is None  # turns towards the yaw first
-    ex.state[2] = heading + np.pi - 0.1
+    d = gt.decide(ex, None)
+    assert d.look_around and d.turn == -1 and gt.survey_done_at is None  # turns towards the yaw first, clockwise
+    ex.state[2] = heading - 2.0 + 0.1
     d = gt.decide(ex, None)  # the yaw is faced: on to the far stop
     assert not d.look_around and d.goal is not None and np.allclose(gt.stops[0][:2], far)
     ex.state[:2] = far

@@ -176,7 +176,7 @@ class Explorer:
             branch = "finished"
         elif decision.look_around:
             branch = "look_around"
-            self.execute(np.array([0.0, self.cfg.planner.omega_max], np.float32))
+            self.execute(np.array([0.0, self.cfg.planner.omega_max * (1 if decision.turn >= 0 else -1)], np.float32))
             self.observe("look_around")
         elif res is None or res.chosen is None or len(res.chosen.controls) == 0:
             if res is not None and res.chosen is not None:  # a plan of no motion: the robot is at its goal

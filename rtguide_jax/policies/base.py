@@ -26,6 +26,7 @@ class Decision(NamedTuple):
     regions: Any = None  # plan.regions.RegionUtilities of this step, for plots (RT-GuIDE only)
     finished: str | None = None  # why the method has nothing left to do: the run ends here
     look_around: bool = False  # no goal, but turn in place to see more (not a recovery)
+    turn: int = 1  # the look-around's direction: +1 counter-clockwise, -1 clockwise
 
 
 class Policy(Protocol):

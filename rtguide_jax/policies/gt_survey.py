@@ -10,8 +10,8 @@ camera's field of view, in front of it and at the scene's depth there (:func:`si
 observable; the view that sees the most of those still unseen is taken until every observable sample
 is seen.  The chosen views' positions are visited in a short order (nearest neighbour by travel
 distance from the start, then 2-opt on the travel distances), each reached along the grid path with
-the same primitive planner as every method; at a position the robot turns in place until it has
-faced each of the position's chosen yaws.  A position is dropped when its yaws are done or after
+the same primitive planner as every method; at a position the robot turns in place (towards the
+nearest) until it has faced each of the position's chosen yaws.  A position is dropped when its yaws are done or after
 ``FAILED_PLANS`` failed plans in a row towards it; when none is left the method has finished (the
 run ends), and ``survey_done_at`` records the simulated time.
 """
@@ -161,7 +161,8 @@ class GTSurvey(PolicyBase):
                 yaws[:] = [w for w in yaws if abs(float(wrap(w - world.state[2]))) > FACED]
                 if yaws and self.turns < TURN_STEPS:
                     self.turns += 1
-                    return Decision(None, [], look_around=True)
+                    nearest = min(yaws, key=lambda w: abs(float(wrap(w - world.state[2]))))
+                    return Decision(None, [], look_around=True, turn=1 if wrap(nearest - world.state[2]) >= 0 else -1)
             if self.arrived or world.stuck >= FAILED_PLANS:
                 self.stops.pop(0)
                 self.arrived, self.turns = False, 0
