@@ -19,6 +19,8 @@ Methods (Table I: the heuristic against the exact metrics; Table II: the heurist
                        accumulated when a view is taken (FisherRF recomputes it over all
                        training views at the current parameters each selection; accumulation
                        is what an online robot can afford)
+* ``ensemble``         the Ensemble baseline: 5 leave-one-out models of the latest keyframes
+                       (``policies.ensemble``), the patch-wise variance of their renders
 * ``random``           a random reachable neighbour
 
 Variants of the bookkeeping (info.update_uncertainty), not in the paper's tables:
@@ -52,6 +54,7 @@ from tqdm import tqdm
 
 import rtguide_jax as rg
 from rtguide_jax import info, mapping, metrics, parallel, sim
+from rtguide_jax.policies import ensemble
 from common import machine_info, pool_rows  # beside this script
 
 # The result files: PREFIX{--tag}.json / .md / .png (Table I and the Table II ablation).
@@ -65,6 +68,7 @@ METHODS = {
     "rtguide_sq_noise": dict(metric="heuristic", mode="count", kind="sq", noise=0.1, label="RT-GuIDE-sq (noise 0.1)"),
     "exact_trace": dict(metric="exact", kind="l2", noise=0.0, label="exact trace"),
     "fisherrf": dict(metric="fisher", kind="l2", noise=0.0, label="FisherRF"),
+    "ensemble": dict(metric="ensemble", kind="l2", noise=0.0, label="Ensemble"),
     "random": dict(metric="random", kind="l2", noise=0.0, label="random"),
     # Variants of the bookkeeping (not in the paper's tables; see info.update_uncertainty).
     "rtguide_fresh": dict(metric="heuristic", mode="count", kind="l2", noise=0.0, fresh="mean",
@@ -217,6 +221,9 @@ def run(scene_name, method, args, intr, info_intr, mesh):
         elif spec["metric"] == "fisher":
             scores = parallel.information_scores(g, info.conform(h_train, g), info_intr, poses, mesh=mesh,
                                                  metric="fisher")
+        elif spec["metric"] == "ensemble":
+            models = ensemble.loo_models(mapper, 1_000_003 * args.seed + ensemble.MODELS * len(path))
+            scores = ensemble.ensemble_scores(mapper, models, grid.poses(cands))
         else:
             scores = rng.uniform(size=poses.R.shape[0])
         scores = np.asarray(scores)[: len(cands)]

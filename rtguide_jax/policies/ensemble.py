@@ -49,6 +49,24 @@ def leave_one_out(n_frames: int, models: int = MODELS) -> list[list[int]]:
     return [[i for i in range(m) if i != k % m] for k in range(models)]
 
 
+def loo_models(mapper, seed: int, models: int = MODELS, iterations: int = ITERATIONS) -> list:
+    """The leave-one-out ensemble of ``mapper``'s current map: ``models`` maps, model k optimised
+    for ``iterations`` steps over the latest ``models`` keyframes less the k-th of them (frames
+    drawn with seed ``seed + k``)."""
+    frames = mapper.keyframes[-models:]
+    return [mapper.fine_tuned([frames[i] for i in keep], iterations, seed=(seed + k) % (2 ** 32))
+            for k, keep in enumerate(leave_one_out(len(frames), models))]
+
+
+def ensemble_scores(mapper, models: list, poses) -> np.ndarray:
+    """(P,) the patch-wise variance of the models' renders at each of the P ``poses`` (a batched Pose)."""
+    out = []
+    for i in range(poses.R.shape[0]):
+        pose = type(poses)(poses.R[i], poses.t[i])
+        out.append(float(patch_variance(jnp.stack([mapper.render_gaussians(g, pose).color for g in models]))))
+    return np.asarray(out)
+
+
 class Ensemble(Frontier):
     name = "ensemble"
 
@@ -59,12 +77,7 @@ class Ensemble(Frontier):
 
     def models(self, world) -> list:
         """The leave-one-out ensemble of the current map (MODELS maps)."""
-        mapper = world.mapper
-        frames = mapper.keyframes[-MODELS:]
-        out = []
-        for k, keep in enumerate(leave_one_out(len(frames))):
-            seed = (self.seed * 1_000_003 + self.scorings * MODELS + k) % (2 ** 32)
-            out.append(mapper.fine_tuned([frames[i] for i in keep], ITERATIONS, seed=seed))
+        out = loo_models(world.mapper, self.seed * 1_000_003 + self.scorings * MODELS)
         self.scorings += 1
         return out
 
@@ -76,13 +89,9 @@ class Ensemble(Frontier):
                             math.atan2(c["centroid"][1] - world.state[1], c["centroid"][0] - world.state[0])]
                            for c in top])
         poses = camera_pose(states[:, 0], states[:, 1], states[:, 2], self.cfg.camera.height_m)
-        models = self.models(world)
-        scores = []
-        for i, c in enumerate(top):
-            pose = type(poses)(poses.R[i], poses.t[i])
-            images = jnp.stack([world.mapper.render_gaussians(g, pose).color for g in models])
-            scores.append(float(patch_variance(images)) / math.exp(c["distance"] / self.cfg.guidance.distance_scale))
-        return np.asarray(scores)
+        variance = ensemble_scores(world.mapper, self.models(world), poses)
+        return np.asarray([float(v) / math.exp(c["distance"] / self.cfg.guidance.distance_scale)
+                           for v, c in zip(variance, top)])
 
     def state_dict(self):
         arrays, meta = super().state_dict()
