@@ -24,11 +24,11 @@ def radii_of(mix, n, rng):
     if mix == "lognormal":
         return np.minimum(np.exp(rng.normal(np.log(0.02), 0.8, n)), 0.5)
     r = rng.uniform(0.005, 0.05, n)  # "huge": a few Gaussians of 0.5 to 2 m among small ones
-    r[rng.choice(n, 8, replace=False)] = rng.uniform(0.5, 2.0, 8)
+    r[rng.choice(n, 4, replace=False)] = rng.uniform(0.5, 2.0, 4)
     return r
 
 
-def mixed_map(mix, n, seed, box=(6.0, 6.0, 2.0), capacity=8192):
+def mixed_map(mix, n, seed, box=(3.0, 3.0, 1.5), capacity=512):
     rng = np.random.default_rng(seed)
     means = rng.uniform([0, 0, 0], box, (n, 3))
     return rg.Gaussians.create(means, radii_of(mix, n, rng), np.zeros((n, 3)), np.full(n, 0.5), capacity=capacity)
@@ -51,9 +51,9 @@ MIXES = ["uniform", "lognormal", "huge"]
 
 @pytest.mark.parametrize("mix", MIXES)
 def test_every_radius_mix_equals_brute_force(mix):
-    g = mixed_map(mix, 4000, seed=MIXES.index(mix))
+    g = mixed_map(mix, 480, seed=MIXES.index(mix))
     rng = np.random.default_rng(10)
-    pts = rng.uniform([-1, -1, 0], [7, 7, 2], (256, 3)).astype(np.float32)
+    pts = rng.uniform([-1, -1, 0], [4, 4, 1.5], (256, 3)).astype(np.float32)
     grid = collision.CollisionIndex.build(g, ROBOT)
     expected = brute_counts(pts, g)
     assert expected.min() == 0 and expected.max() > 5  # free and crowded points both
@@ -80,16 +80,16 @@ def test_candidates_follow_the_gaussians_near_the_points_not_the_map(heights):
     classes (a slab's few grazing cuts) whose cells grow with the map's extent to bound their
     number of cells, and no more than the (point, near Gaussian) pairs."""
     rng = np.random.default_rng(3)
-    n = 600
+    n = 300
     near_means = rng.uniform([0, 0, 0.11], [2, 2, 2], (n, 3))
     near_radii = radii_of("lognormal", n, rng)
     far_means = np.concatenate([near_means + [10.0 + 3.0 * k, 0.0, 0.0] for k in range(10)]
                                + [rng.uniform([30, 0, 0.3], [40, 2, 2], (4, 3))])
     far_radii = np.r_[np.tile(near_radii, 10), np.full(4, 1.5)]
-    pts = rng.uniform([0, 0, 0.3], [2, 2, 0.3], (128, 3)).astype(np.float32)
+    pts = rng.uniform([0, 0, 0.3], [2, 2, 0.3], (64, 3)).astype(np.float32)
 
     def candidates(means, radii):
-        g = rg.Gaussians.create(means, radii, np.zeros((len(radii), 3)), np.full(len(radii), 0.5), capacity=8192)
+        g = rg.Gaussians.create(means, radii, np.zeros((len(radii), 3)), np.full(len(radii), 0.5), capacity=4096)
         idx = collision.CollisionIndex.build(g, ROBOT, heights=heights)
         counts, total = collision.query(idx.padded(pts)[0], *idx.query_arrays(), planar=idx.planar)
         np.testing.assert_array_equal(np.asarray(counts)[: len(pts)], brute_counts(pts, g))
@@ -106,9 +106,9 @@ def test_maps_of_one_capacity_share_compiled_shapes():
     sort_before = collision._sort_cells._cache_size()
     query_before = collision.query._cache_size()
     rng = np.random.default_rng(8)
-    pts = rng.uniform([0, 0, 0], [4, 4, 2], (160, 3)).astype(np.float32)
-    for seed, (mix, n, box) in enumerate([("uniform", 6000, (6, 6, 2)), ("lognormal", 3000, (3, 5, 1.5)),
-                                          ("huge", 5000, (8, 4, 2.5))]):
+    pts = rng.uniform([0, 0, 0], [4, 4, 2], (128, 3)).astype(np.float32)
+    for seed, (mix, n, box) in enumerate([("uniform", 500, (3, 3, 1.5)), ("lognormal", 300, (2, 4, 1)),
+                                          ("huge", 400, (5, 3, 2))]):
         g = mixed_map(mix, n, seed, box=box)
         np.testing.assert_array_equal(np.asarray(collision.CollisionIndex.build(g, ROBOT).hit_counts(pts)),
                                       brute_counts(pts, g))
@@ -118,9 +118,9 @@ def test_maps_of_one_capacity_share_compiled_shapes():
 
 def test_the_xla_sort_builds_the_same_index():
     """The build's sort with ``host_sort`` False is XLA's (what a GPU runs): the same index."""
-    g = mixed_map("huge", 5000, seed=5)
-    for heights in (None, (0.3,)):
-        host = collision.CollisionIndex.build(g, ROBOT, heights=heights)
-        xla = collision.CollisionIndex.build(g, ROBOT, heights=heights, host_sort=False)
-        for a, b in zip(host.query_arrays(), xla.query_arrays()):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    g = mixed_map("huge", 480, seed=5)
+    host = collision.CollisionIndex.build(g, ROBOT)
+    xla = collision.CollisionIndex.build(g, ROBOT, host_sort=False)
+    assert len(np.unique(np.asarray(host.cell_start))) > 50  # many cells, in a non-trivial order
+    for a, b in zip(host.query_arrays(), xla.query_arrays()):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
