@@ -360,14 +360,16 @@ def test_unknown_policy_uncertainty_rule_or_setting_fails_clearly():
 
 def test_gt_survey_records_when_its_path_is_done(tmp_path):
     """survey_done_at (the GT survey's duration, the unit of the budgets) is the simulated time at
-    which the last stop was done (reached and its yaws faced), and survives a checkpoint."""
+    which the last stop of the first pass was done (reached and its yaws faced); the survey then
+    begins again in the reverse order; both survive a checkpoint."""
     scene = sim.make_scene("box_room")
     ex = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
     gt = ex.policy
-    assert gt.decide(ex, None).finished is None and gt.stops and gt.survey_done_at is None
+    assert gt.decide(ex, None).finished is None and gt.stops and gt.survey_done_at is None and gt.passes == 1
     x, y = ex.state[:2] + 0.1
     far = (float(gt.stops[-1][0]), float(gt.stops[-1][1]))
     heading = float(ex.state[2])
+    gt.plan = [(x, y, [heading - 2.0]), (far[0], far[1], [heading])]
     gt.stops = [(x, y, [heading - 2.0]), (far[0], far[1], [])]  # the first stop is reached; one yaw to face there
     ex.sim_time = 12.5
     d = gt.decide(ex, None)
@@ -376,14 +378,20 @@ def test_gt_survey_records_when_its_path_is_done(tmp_path):
     d = gt.decide(ex, None)  # the yaw is faced: on to the far stop
     assert not d.look_around and d.goal is not None and np.allclose(gt.stops[0][:2], far)
     ex.state[:2] = far
+    ex.state[2] = heading
     ex.sim_time = 30.0
-    assert gt.decide(ex, None).finished == "survey complete" and gt.survey_done_at == 30.0
+    d = gt.decide(ex, None)  # the pass is done; the next pass begins at the far stop, its yaw already faced
+    assert gt.survey_done_at == 30.0 and gt.passes == 2 and d.finished is None
+    assert np.allclose(gt.stops[0][:2], (x, y)) and d.goal is not None
     ex.sim_time = 40.0
-    assert gt.decide(ex, None).finished and gt.survey_done_at == 30.0  # the first completion counts
+    gt.stops = []
+    gt.decide(ex, None)
+    assert gt.survey_done_at == 30.0 and gt.passes == 3  # the first completion counts
     arrays, meta = ex.state_dict()
     again = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
     again.load_state_dict(arrays, meta)
-    assert again.policy.survey_done_at == 30.0 and again.policy.summary() == {"survey_done_at_s": 30.0}
+    assert again.policy.survey_done_at == 30.0 and again.policy.passes == 3 and again.policy.plan == gt.plan
+    assert again.policy.summary() == {"survey_done_at_s": 30.0, "survey_passes": 3, "survey_views": 2}
 
 
 def test_greedy_cover_and_tour_against_brute_force():

@@ -12,8 +12,12 @@ is seen.  The chosen views' positions are visited in a short order (nearest neig
 distance from the start, then 2-opt on the travel distances), each reached along the grid path with
 the same primitive planner as every method; at a position the robot turns in place (towards the
 nearest) until it has faced each of the position's chosen yaws.  A position is dropped when its yaws are done or after
-``FAILED_PLANS`` failed plans in a row towards it; when none is left the method has finished (the
-run ends), and ``survey_done_at`` records the simulated time.
+``FAILED_PLANS`` failed plans in a row towards it.  When none is left, ``survey_done_at`` records
+the simulated time and the survey starts again in the reverse order (from where the robot is), so
+the reference spends the same budget as every method: the paper's GT map is built from its
+survey's data offline, trained for as long as it needs, and a second pass is the closed-loop
+equivalent (more frames and iterations over every part of the scene).  ``passes`` counts the
+passes begun; a scene with no reachable view ends the run at once ("nothing to survey").
 """
 
 from __future__ import annotations
@@ -87,6 +91,8 @@ class GTSurvey(PolicyBase):
         self.cfg = cfg
         self.scene = scene
         self.stops: list | None = None  # [(x, y, [yaws left])], the current one first
+        self.plan: list = []  # the survey's stops in tour order, as planned
+        self.passes = 0  # passes of the survey begun
         self.arrived = False  # at the current stop, turning to its yaws
         self.turns = 0  # steps turned at the current stop
         self.survey_done_at: float | None = None
@@ -151,11 +157,28 @@ class GTSurvey(PolicyBase):
     # -- the loop's questions ---------------------------------------------------------------
     def decide(self, world, pmap) -> Decision:
         if self.stops is None:
-            self.stops = self.plan_survey(world)
+            self.plan = self.plan_survey(world)
+            self.stops = [(x, y, list(ws)) for x, y, ws in self.plan]
+            self.passes = 1
+        if not self.plan:
+            return Decision(None, [], finished="nothing to survey")
+        for _ in range(2):  # this pass's next stop, or the next pass's first
+            if not self.stops:  # a pass is done: the next one in the reverse order
+                if self.survey_done_at is None:
+                    self.survey_done_at = world.sim_time
+                order = self.plan if self.passes % 2 == 0 else self.plan[::-1]
+                self.stops = [(x, y, list(ws)) for x, y, ws in order]
+                self.passes += 1
+            decision = self.next_stop(world)
+            if decision is not None:
+                return decision
+        return Decision(None, [], look_around=True)
+
+    def next_stop(self, world) -> Decision | None:
+        """The step towards (or at) the current stop; None when the pass has no stop left."""
         while self.stops:
             x, y, yaws = self.stops[0]
-            near = np.linalg.norm(np.array([x, y]) - world.state[:2]) < REACHED
-            if near:
+            if np.linalg.norm(np.array([x, y]) - world.state[:2]) < REACHED:
                 self.arrived = True
             if self.arrived:  # turn in place until every yaw of the stop has been faced
                 yaws[:] = [w for w in yaws if abs(float(wrap(w - world.state[2]))) > FACED]
@@ -172,9 +195,7 @@ class GTSurvey(PolicyBase):
             dist = grid.distances(world.state[:2])
             goal = along(grid.path(dist, (x, y)), (x, y), self.cfg.guidance.frontier_horizon)
             return Decision(goal, [tuple(world.state[:2]), (x, y)])
-        if self.survey_done_at is None:
-            self.survey_done_at = world.sim_time
-        return Decision(None, [], finished="survey complete")
+        return None
 
     def grid(self) -> FrontierMap:
         """The true free floor on a 5 cm grid (cells where the robot's disc plus 5 cm fits)."""
@@ -187,15 +208,18 @@ class GTSurvey(PolicyBase):
         return self._grid
 
     def summary(self) -> dict:
-        return {"survey_done_at_s": self.survey_done_at}
+        return {"survey_done_at_s": self.survey_done_at, "survey_passes": self.passes,
+                "survey_views": int(sum(len(ws) for _, _, ws in self.plan))}
 
     def state_dict(self):
-        return {}, {"survey_stops": self.stops, "survey_arrived": self.arrived, "survey_turns": self.turns,
-                    "survey_done_at": self.survey_done_at}
+        return {}, {"survey_stops": self.stops, "survey_plan": self.plan, "survey_passes": self.passes,
+                    "survey_arrived": self.arrived, "survey_turns": self.turns, "survey_done_at": self.survey_done_at}
 
     def load_state_dict(self, arrays, meta):
         stops = meta.get("survey_stops")
         self.stops = None if stops is None else [(float(x), float(y), [float(w) for w in ws]) for x, y, ws in stops]
+        self.plan = [(float(x), float(y), [float(w) for w in ws]) for x, y, ws in meta.get("survey_plan", [])]
+        self.passes = int(meta.get("survey_passes", 0))
         self.arrived = bool(meta.get("survey_arrived", False))
         self.turns = int(meta.get("survey_turns", 0))
         self.survey_done_at = meta.get("survey_done_at")
