@@ -143,13 +143,14 @@ class CollisionIndex:
 
     Obstacles are sorted into ``LEVELS`` classes by their reach r (the influence radius; for a
     slab index, the radius of the ball's widest cut within the slab), one octave of r each (see
-    ``_classes``), and each class gets a grid with cells at least as large as its largest reach.  So a point's neighbourhood of cells (3 x 3 x 3 in each grid;
-    3 x 3 in a slab's 2-D grids) holds every Gaussian that can hit it, and a cell holds a Gaussian
-    only if its reach is within about a factor of two of the cell: a query's candidates are the
-    Gaussians near the points, whatever the mix of sizes (huge Gaussians have a grid of their own,
-    with large cells, and are candidates only of the points around them).  The number of classes
-    is fixed, so every map of one capacity has the same shapes (up to the bucket of its cells).  Queries test their
-    (point, Gaussian) candidates in fixed chunks, as many as the candidates fill.
+    ``_class_of``), and each class gets a grid with cells at least as large as its largest reach.
+    So a point's neighbourhood of cells (3 x 3 x 3 in each grid; 3 x 3 in a slab's 2-D grids)
+    holds every Gaussian that can hit it, and a cell holds a Gaussian only if its reach is within
+    about a factor of two of the cell: a query's candidates are the Gaussians near the points,
+    whatever the mix of sizes (huge Gaussians have a grid of their own, with large cells, and are
+    candidates only of the points around them).  The number of classes is fixed, so every map of
+    one capacity has the same shapes (up to the bucket of its cells).  Queries test their (point,
+    Gaussian) candidates in fixed chunks, as many as the candidates fill.
     """
 
     origin: jax.Array  # (L, 3) lowest corner of each class's grid
@@ -193,10 +194,11 @@ class CollisionIndex:
             zlo = zhi = 0.0
         centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band)
         band = (jnp.float32(zlo), jnp.float32(zhi))
-        counts, largest, lo, hi = _octave_summary(centres, reach_sq, valid, *band, planar=planar)
-        lowest, count, most = _classes(counts, largest)
-        origin, cell, dims = _grids(count, most, np.asarray(lo, np.float64), np.asarray(hi, np.float64),
-                                    planar=planar, zlo=zlo)
+        stride = max(1, g.capacity // CLASS_SAMPLE)
+        lowest = _lowest_octave(_octave_counts(centres, reach_sq, valid, *band, planar=planar, stride=stride))
+        count, most, lo, hi = (np.asarray(a, np.float64) for a in
+                               _class_summary(centres, reach_sq, valid, *band, jnp.int32(lowest), planar=planar))
+        origin, cell, dims = _grids(count, most, lo, hi, planar=planar, zlo=zlo)
         n_cells = int(np.prod(dims, axis=1).sum())
         # Offsets padded to a power-of-two number of cells above a floor: one query shape (and one
         # compiled build) per bucket, however the map's extent changes between updates.
@@ -266,6 +268,8 @@ class CollisionIndex:
 LEVELS = 4
 # Octaves counted for the choice of the lowest class, 2^-OCTAVES to 2^OCTAVES metres.
 OCTAVES = 32
+# Slots sampled (every capacity // CLASS_SAMPLE-th) to place the classes.
+CLASS_SAMPLE = 1 << 16
 # Class 0 is the first octave where the count of reaches up to it passes this fraction: the
 # smallest few (a slab's grazing cuts) join it rather than push the classes below the bulk of
 # the map (they are found: class 0's cells are its largest reach).
@@ -305,34 +309,50 @@ def _octave(reach):
     return jnp.clip(jnp.floor(jnp.log2(jnp.maximum(reach, 1e-30))), -OCTAVES, OCTAVES - 1).astype(jnp.int32)
 
 
+@functools.partial(jax.jit, static_argnames=("planar", "stride"))
+def _octave_counts(centres, reach_sq, valid, zlo, zhi, *, planar, stride):
+    """(2 OCTAVES,) int32: how many listed obstacles among every ``stride``-th slot have their
+    reach in each octave [2^k, 2^(k+1)) (a sample is enough to place the classes: any placement
+    gives the same answers)."""
+    member, reach = _members(centres[::stride], reach_sq[::stride], valid[::stride], zlo, zhi, planar)
+    return jax.ops.segment_sum(member.astype(jnp.int32), _octave(reach) + OCTAVES, 2 * OCTAVES)
+
+
+def _lowest_octave(counts) -> int:
+    """Host side: the octave of class 0, the first one where the count of reaches up to it
+    passes ``SMALL_FRACTION`` of them all (0 for none)."""
+    below = np.cumsum(np.asarray(counts, np.int64))
+    return int(np.argmax(below > SMALL_FRACTION * below[-1])) - OCTAVES if below[-1] else 0
+
+
+def _class_of(reach, lowest):
+    """(N,) int32 reach class: octave ``lowest`` + l for class l, class 0 every smaller reach,
+    the last class every larger one."""
+    return jnp.clip(_octave(reach) - lowest, 0, LEVELS - 1)
+
+
 @functools.partial(jax.jit, static_argnames=("planar",))
-def _octave_summary(centres, reach_sq, valid, zlo, zhi, *, planar):
-    """Of the obstacles a grid lists: how many have their reach in each octave [2^k, 2^(k+1))
-    ((2 OCTAVES,) int32), the largest reach in each ((2 OCTAVES,)), and the lowest and highest
-    centre ((3,) each)."""
+def _class_summary(centres, reach_sq, valid, zlo, zhi, lowest, *, planar):
+    """Per class, of the obstacles a grid lists: count (L,), largest reach (L,); and the lowest
+    and highest listed centre ((3,) each).  Masked reductions (no scatter: XLA fuses them)."""
     member, reach = _members(centres, reach_sq, valid, zlo, zhi, planar)
-    octave = _octave(reach) + OCTAVES
-    counts = jax.ops.segment_sum(member.astype(jnp.int32), octave, 2 * OCTAVES)
-    largest = jax.ops.segment_max(jnp.where(member, reach, 0.0), octave, 2 * OCTAVES)
-    lo = jnp.min(jnp.where(member[:, None], centres, jnp.inf), axis=0)
-    hi = jnp.max(jnp.where(member[:, None], centres, -jnp.inf), axis=0)
-    return counts, largest, lo, hi
+    level = jnp.where(member, _class_of(reach, lowest), LEVELS)
+    # One variadic reduction (a single pass over the map): per class its count and largest
+    # reach, then the box of the listed centres.
+    ops = ([(level == lvl).astype(jnp.int32) for lvl in range(LEVELS)]
+           + [jnp.where(level == lvl, reach, 0.0) for lvl in range(LEVELS)]
+           + [jnp.where(member, centres[:, a], jnp.inf) for a in range(3)]
+           + [jnp.where(member, centres[:, a], -jnp.inf) for a in range(3)])
+    init = [jnp.int32(0)] * LEVELS + [jnp.float32(0.0)] * LEVELS + [jnp.float32(jnp.inf)] * 3 + [jnp.float32(-jnp.inf)] * 3
 
+    def combine(x, y):
+        return tuple([x[i] + y[i] for i in range(LEVELS)] + [jnp.maximum(x[i], y[i]) for i in range(LEVELS, 2 * LEVELS)]
+                     + [jnp.minimum(x[i], y[i]) for i in range(2 * LEVELS, 2 * LEVELS + 3)]
+                     + [jnp.maximum(x[i], y[i]) for i in range(2 * LEVELS + 3, 2 * LEVELS + 6)])
 
-def _classes(counts, largest):
-    """Host side: the octave of class 0 (the lowest one below which lie at most
-    ``SMALL_FRACTION`` of the obstacles: they join class 0, whose cells are its largest reach, so
-    they are found), and per class its count (L,) and largest reach (L,).  Class l holds the
-    reaches of octave lowest + l, class 0 every smaller one, the last class every larger one."""
-    counts = np.asarray(counts, np.int64)
-    largest = np.maximum(np.asarray(largest, np.float64), 0.0)
-    below = np.cumsum(counts)
-    lowest = int(np.argmax(below > SMALL_FRACTION * below[-1])) - OCTAVES if below[-1] else 0
-    level = np.clip(np.arange(2 * OCTAVES) - OCTAVES - lowest, 0, LEVELS - 1)
-    count = np.bincount(level, weights=counts, minlength=LEVELS)
-    most = np.zeros(LEVELS)
-    np.maximum.at(most, level, np.where(counts > 0, largest, 0.0))
-    return lowest, count, most
+    out = jax.lax.reduce(tuple(ops), tuple(init), combine, (0,))
+    return (jnp.stack(out[:LEVELS]), jnp.stack(out[LEVELS:2 * LEVELS]), jnp.stack(out[2 * LEVELS:2 * LEVELS + 3]),
+            jnp.stack(out[2 * LEVELS + 3:]))
 
 
 def _grids(count, largest, lo, hi, *, planar, zlo):
@@ -380,13 +400,20 @@ def _sort_cells(centres, reach_sq, valid, zlo, zhi, lowest, origin, cell, dims, 
     from rtguide_jax.render.sort import stable_argsort
 
     member, reach = _members(centres, reach_sq, valid, zlo, zhi, planar)
-    lvl = jnp.clip(_octave(reach) - lowest, 0, LEVELS - 1)
+    lvl = _class_of(reach, lowest)
     base, total = _level_offsets(dims)
-    d = dims[lvl]  # (N, 3)
-    ijk = jnp.clip(_cell_coords(centres, origin[lvl], cell[lvl][:, None], d), 0, jnp.maximum(d - 1, 0))
+
+    def pick(table):  # table[lvl] (N, ...) from a (L, ...) table: selects, cheaper than a gather on a CPU
+        out = jnp.broadcast_to(table[0], lvl.shape + table.shape[1:])
+        for k in range(1, LEVELS):
+            out = jnp.where((lvl == k).reshape(lvl.shape + (1,) * (table.ndim - 1)), table[k], out)
+        return out
+
+    d = pick(dims)  # (N, 3)
+    ijk = jnp.clip(_cell_coords(centres, pick(origin), pick(cell)[:, None], d), 0, jnp.maximum(d - 1, 0))
     if planar:
         ijk = ijk.at[:, 2].set(0)
-    ids = base[lvl] + (ijk[:, 0] * d[:, 1] + ijk[:, 1]) * d[:, 2] + ijk[:, 2]
+    ids = pick(base) + (ijk[:, 0] * d[:, 1] + ijk[:, 1]) * d[:, 2] + ijk[:, 2]
     ids = jnp.where(member, ids, total)
     order = stable_argsort(ids, int(bucket).bit_length(), host=host)
     # Cell c's Gaussians are order[start[c]:start[c + 1]]: the first sorted id >= c (the padding
