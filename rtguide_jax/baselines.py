@@ -5,6 +5,11 @@ to 2-D, as ground robots use), built by casting a subsample of each depth image'
 frontier cells are known-free cells next to unknown ones, clustered by connectivity, with their
 travel distance on the grid (8-connected shortest paths over free cells, occupied cells
 inflated by the robot's radius) and the grid path there, which the motion primitives follow.
+
+The grid covers either a given box (``bounds``) or, with ``bounds=None``, what the depth images
+have reached: it starts empty and grows in whole chunks of ``chunk`` x ``chunk`` cells, aligned to
+a world lattice of chunk-sized squares, so that every cell keeps its world position and the
+grid's cost per step (Dijkstra, clusters) follows the mapped area, not the scene's extent.
 """
 
 from __future__ import annotations
@@ -20,11 +25,18 @@ _STEPS = ((1, 0), (0, 1), (1, 1), (1, -1), (-1, 0), (0, -1), (-1, -1), (-1, 1)) 
 class FrontierMap:
     def __init__(self, bounds, *, resolution: float = 0.05, max_range: float = 5.0, band=(0.1, 2.0),
                  ray_stride: int = 4, min_cluster: int = 8, robot_radius: float = 0.0, column_stride: int = 1,
-                 obstacle_range: float | None = None):
-        lo, hi = bounds
-        self.origin = np.asarray(lo[:2], np.float64)
+                 obstacle_range: float | None = None, chunk: int = 64, margin: float = 1.0):
         self.res = float(resolution)
-        self.shape = tuple(int(x) for x in np.ceil((np.asarray(hi[:2]) - self.origin) / self.res) + 1)
+        self.growing = bounds is None
+        self.chunk = int(chunk)  # cells per side of a growth chunk (growing grid only)
+        self.margin = float(margin)  # metres of unknown cells kept around what the rays reached (growing grid)
+        if self.growing:
+            self.origin = np.zeros(2)
+            self.shape = (0, 0)
+        else:
+            lo, hi = bounds
+            self.origin = np.asarray(lo[:2], np.float64)
+            self.shape = tuple(int(x) for x in np.ceil((np.asarray(hi[:2]) - self.origin) / self.res) + 1)
         self.grid = np.zeros(self.shape, np.uint8)
         self.max_range = max_range  # metres along a ray marked free (ROS costmap_2d's raytrace_range)
         # Metres within which a return marks its cell occupied (costmap_2d's obstacle_range); None: max_range.
@@ -39,6 +51,37 @@ class FrontierMap:
     def cell(self, xy):
         ij = np.floor((np.asarray(xy, np.float64) - self.origin) / self.res).astype(int)
         return np.clip(ij, 0, np.array(self.shape) - 1)
+
+    def contains(self, xy):
+        """(M,) bool: which floor positions (M, 2) lie on the grid (elsewhere :meth:`cell` clips)."""
+        ij = np.floor((np.atleast_2d(np.asarray(xy, np.float64)) - self.origin) / self.res)
+        return np.all((ij >= 0) & (ij < np.array(self.shape)), axis=1)
+
+    def set_grid(self, grid, origin=None):
+        """Replaces the cells (a checkpoint's), with their origin for a growing grid."""
+        self.grid = np.array(grid, np.uint8)
+        self.shape = self.grid.shape
+        if origin is not None:
+            self.origin = np.asarray(origin, np.float64).reshape(2)
+
+    def ensure(self, lo_xy, hi_xy):
+        """Grows a growing grid (whole chunks, unknown cells) to cover the box [lo_xy, hi_xy]."""
+        if not self.growing:
+            return
+        side = self.chunk * self.res
+        lo = np.floor(np.asarray(lo_xy, np.float64) / side) * side
+        hi = np.ceil(np.asarray(hi_xy, np.float64) / side) * side
+        if self.grid.size:
+            old_hi = self.origin + np.array(self.shape) * self.res
+            if np.all(lo >= self.origin - 1e-9) and np.all(hi <= old_hi + 1e-9):
+                return
+            lo, hi = np.minimum(lo, self.origin), np.maximum(hi, old_hi)
+        shape = tuple(int(x) for x in np.round((hi - lo) / self.res))
+        grid = np.zeros(shape, np.uint8)
+        if self.grid.size:
+            off = np.round((self.origin - lo) / self.res).astype(int)
+            grid[off[0]:off[0] + self.shape[0], off[1]:off[1] + self.shape[1]] = self.grid
+        self.origin, self.shape, self.grid = lo, shape, grid
 
     def integrate(self, depth, pose, intr):
         """Marks cells along each (subsampled) ray free up to ``max_range``, and a return in the
@@ -57,6 +100,9 @@ class FrontierMap:
         far = d > self.max_range  # a return beyond the range: the ray is free up to the range only
         if far.any():
             end[far] = (rays[far] * self.max_range) @ R.T + t
+        if self.growing:  # the rays' reach plus a rim of unknown cells (frontiers need unknown neighbours)
+            xy = np.vstack([end[:, :2], t[None, :2]])
+            self.ensure(xy.min(0) - self.margin, xy.max(0) + self.margin)
         start = self.cell(t[:2])
         stop = self.cell(end[:, :2])
         n = int(np.max(np.abs(stop - start).max(1), initial=1)) + 1
@@ -70,6 +116,16 @@ class FrontierMap:
         self.grid[free_cells[~known_occ, 0], free_cells[~known_occ, 1]] = FREE
         occ = stop[hit]
         self.grid[occ[:, 0], occ[:, 1]] = OCCUPIED
+
+    def known_box(self):
+        """(lo (2,), hi (2,)) of the cells the rays have marked free or occupied; None if none."""
+        known = self.grid != UNKNOWN
+        rows, cols = np.flatnonzero(known.any(1)), np.flatnonzero(known.any(0))
+        if not len(rows):
+            return None
+        lo = self.origin + np.array([rows[0], cols[0]]) * self.res
+        hi = self.origin + (np.array([rows[-1], cols[-1]]) + 1) * self.res
+        return lo, hi
 
     def frontier_mask(self):
         free = self.grid == FREE
@@ -100,6 +156,7 @@ class FrontierMap:
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import dijkstra
 
+        self.ensure(np.asarray(xy[:2]) - self.margin, np.asarray(xy[:2]) + self.margin)
         start = tuple(self.cell(xy))
         passable = self.passable(unknown)
         passable[start] = True

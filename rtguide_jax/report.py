@@ -112,7 +112,7 @@ def plot_topdown(path, explorer):
     fig, ax = plt.subplots(figsize=(7, 6))
     reg = explorer.last_regions
     if reg is not None:
-        lo, _ = explorer.scene.bounds
+        lo = reg.lo  # the known box's corner
         cx, cy = reg.cell[0], reg.cell[1]
         om = np.asarray(reg.omega).reshape(reg.dims).max(axis=2)
         ax.imshow(om.T, origin="lower", extent=(lo[0], lo[0] + cx * reg.dims[0], lo[1], lo[1] + cy * reg.dims[1]),

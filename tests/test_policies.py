@@ -230,3 +230,73 @@ def test_ensemble_models_fine_tune_copies_and_leave_the_mapper_as_it_was():
         want.append(pooled.var(axis=0).sum(-1).mean() / np.exp(c["distance"] / SMALL.guidance.distance_scale))
     np.testing.assert_allclose(got, want, rtol=1e-4)
     assert got[0] != got[1]
+
+
+# ------------------------------------------------------------------ RT-GuIDE in large scenes
+
+def _look_around(scene, intr, xy, yaws=4):
+    """(depths, poses) of ``yaws`` views around the circle from ``xy`` at the camera height."""
+    import rtguide_jax as rg
+
+    out = []
+    for k in range(yaws):
+        pose = rg.camera_pose(xy[0], xy[1], 2 * np.pi * k / yaws + 0.1, 0.5)
+        out.append((np.asarray(scene.render(intr, pose)[1]), pose))
+    return out
+
+
+def test_guidance_sizes_follow_the_mapped_area_not_the_scene():
+    """A 3 x 3 m closed room at the corner of a 4 m and of a 200 m box: after the same views, the
+    floor grid, the regions and the collision index have the same sizes in both (the bounds-sized
+    grid of the big box would hold 4000 x 4000 cells), and the grid covers every cell a ray reached."""
+    import rtguide_jax as rg
+    from rtguide_jax.plan import collision, regions
+    from rtguide_jax.policies.rtguide import new_floor_grid
+
+    intr = rg.Intrinsics.from_fov(48, 36, 90.0)
+    sizes = []
+    for box in (4.0, 200.0):
+        scene = sim.ProceduralScene(sim.make_patch_box(box, 3.0, seed=1))
+        fm = new_floor_grid(scene, SMALL)
+        pts = []
+        for depth, pose in _look_around(scene, intr, (1.5, 1.5)):
+            fm.integrate(depth, pose, intr)
+            ii, jj = np.nonzero(depth > 0)
+            cam = np.stack([(jj + 0.5 - intr.cx) / intr.fx, (ii + 0.5 - intr.cy) / intr.fy, np.ones(len(ii))], 1)
+            pts.append((cam * depth[ii, jj, None]) @ np.asarray(pose.R).T + np.asarray(pose.t))
+        pts = np.concatenate(pts)
+        assert np.all(fm.contains(pts[:, :2]))
+        known = regions.known_box(pts, np.ones(len(pts), bool), fm.known_box())
+        dims = regions.region_grid(*known)[0]
+        g = rg.Gaussians.create(pts.astype(np.float32), np.full(len(pts), 0.03), np.full((len(pts), 3), 0.5),
+                                np.full(len(pts), 0.9))
+        index = collision.CollisionIndex.build(g, 0.2, heights=(0.3,))
+        sizes.append((fm.grid.shape, dims, index.cell_start.shape, tuple(np.asarray(index.dims).ravel())))
+    assert sizes[0] == sizes[1]
+    assert fm.grid.size <= 192 * 192  # the room, its 1 m rim, whole 3.2 m chunks
+
+
+def test_guidance_in_open_space_goes_to_the_known_space_boundary():
+    """In an empty 40 x 40 m box (walls and ceiling out of the sensor's 5 m), after a look around,
+    no Gaussian rises above the ground band: the regions offer no viewpoint, and the boundary
+    viewpoints put the chosen one on a known-free cell within 3 cells (15 cm) of an unknown one,
+    3 m or more out."""
+    scene = sim.ProceduralScene(sim.make_box_room(size=(40.0, 40.0), height=20.0))
+    cfg = config.replace(config.replace(SMALL, "guidance.boundary_viewpoints", True), "commitment.hysteresis", 0.0)
+    ex = explore.Explorer(scene, cfg, seed=0, start=(20.0, 20.0, 0.0))
+    for k in range(4):
+        ex.state = np.array([20.0, 20.0, 0.1 + k * np.pi / 2])
+        ex.observe()
+    policy, pmap = ex.policy, ex.planning_map()
+    choice = policy.choose(ex, pmap, policy.candidates(ex, pmap))
+    assert choice.reason == "ok"
+    x, y = choice.chosen[:2]
+    fm = policy.floor
+    i, j = fm.cell(np.array([[x, y]]))[0]
+    grid = fm.grid
+    assert grid[i, j] == FREE
+    assert any(grid[i + di, j + dj] == UNKNOWN for di in range(-3, 4) for dj in range(-3, 4))  # within 15 cm
+    assert 3.0 <= np.hypot(x - 20.0, y - 20.0) <= 5.5
+    plain = config.replace(cfg, "guidance.boundary_viewpoints", False)
+    policy.cfg = plain
+    assert policy.choose(ex, pmap, policy.candidates(ex, pmap)).reason == "no_candidates"

@@ -150,3 +150,62 @@ def test_sampling_stays_on_the_walkable_floor():
     assert np.all(np.asarray(scene.test_poses(50, seed=3).t)[:, 0] < 2.25)
     roomy = scene.sample_free(100, np.random.default_rng(1), 0.2, clearance=0.3)
     assert scene.is_free(roomy, 0.5).all() and np.all(roomy[:, 0] < 2.5)
+
+
+# ------------------------------------------------------------------ the large scenes
+
+def _pieces_at(scene, step, radius=0.25):
+    """Connected pieces (4-connected cells of ``step`` metres) of a robot's free floor."""
+    from scipy import ndimage
+
+    lo, hi = scene.bounds
+    X, Y = np.meshgrid(np.arange(lo[0], hi[0], step), np.arange(lo[1], hi[1], step), indexing="ij")
+    free = np.asarray(scene.is_free(np.c_[X.ravel(), Y.ravel()], radius)).reshape(X.shape)
+    return ndimage.label(free)[1], free.sum() * step * step
+
+
+@pytest.mark.parametrize("name, area", [("plaza0", (400, 500)), ("warehouse0", (1100, 1500))])
+def test_large_scenes_free_floor_is_one_piece(name, area):
+    """The robot's free floor (radius 0.25 m, 10 cm cells: every passage is wider) is one piece,
+    of the advertised size (free area in m^2, obstacles taken out)."""
+    n, free_area = _pieces_at(sim.make_scene(name), 0.1)
+    assert n == 1 and area[0] <= free_area <= area[1]
+
+
+def _clear_shot(scene, start, end):
+    """Whether the straight segment start -> end (2-D) touches no solid (2 cm probe)."""
+    ts = np.linspace(0, 1, 200)[:, None]
+    return bool(np.all(scene.is_free(np.asarray(start) + ts * (np.asarray(end) - start), 0.02)))
+
+
+@pytest.mark.parametrize("name", ["plaza0", "warehouse0"])
+def test_large_scenes_depth_hits_boxes_and_cylinders_where_geometry_says(name):
+    """A camera 2 m in front of a box face (or a cylinder's nearest point) along +x reads z-depth
+    2 m at the image centre (both rays of the central columns straddle the face's centre), and
+    the plaza's sky (its ceiling, 7.5 m above the camera) never returns within 5 m."""
+    scene = sim.make_scene(name)
+    g = scene.geometry
+    intr = rg.Intrinsics.from_fov(64, 48, 60.0)
+    checked = 0
+    targets = [(lo[0], 0.5 * (lo[1] + hi[1]), hi[2]) for lo, hi in zip(g.box_lo, g.box_hi) if hi[1] - lo[1] > 0.4]
+    targets += [(c[0] - c[2], c[1], c[3]) for c in g.cyl]
+    for x, y, top in targets:
+        cam = np.array([x - 2.0, y])
+        if top < 0.9 or not scene.is_free(cam[None], 0.05)[0] or not _clear_shot(scene, cam, [x - 0.05, y]):
+            continue
+        _, depth = scene.render(intr, rg.camera_pose(cam[0], cam[1], 0.0, 0.5))
+        np.testing.assert_allclose(np.asarray(depth)[23:25, 31:33], 2.0, atol=2e-3)
+        checked += 1
+    assert checked >= 3
+    if name == "plaza0":
+        wide = rg.Intrinsics.from_fov(64, 48, 90.0)
+        sky = 0
+        for x, y in scene.sample_free(4, np.random.default_rng(0)):
+            pose = rg.camera_pose(x, y, 0.3, 0.5)
+            _, depth = scene.render(wide, pose)
+            d = np.asarray(depth)
+            jj, ii = np.meshgrid(np.arange(64) + 0.5, np.arange(48) + 0.5)
+            z = 0.5 - d * (ii - wide.cy) / wide.fy  # camera y points down: height of each return
+            assert np.all(z[d > 0] <= max(g.box_hi[:, 2].max(), g.cyl[:, 3].max()) + 1e-3)
+            sky += int(np.sum(d[:5] == 0))  # rows looking up: no return where no solid stands in front
+        assert sky > 0

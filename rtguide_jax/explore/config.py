@@ -45,6 +45,14 @@ class GuidanceConfig:
     # Metres of a grid path the baselines' primitives aim along (their goal is the furthest point
     # of the path within it).
     frontier_horizon: float = 2.5
+    # Metres the known box (which the regions partition) extends past the map's Gaussians and the
+    # floor grid's known cells.
+    known_margin: float = 0.5
+    # Besides the regions' viewpoints, one on each reachable frontier cluster of the floor grid
+    # (the known space's boundary), facing the unknown, scored with the larger of its region's
+    # Omega and the mean uncertainty of the map: the robot keeps going outward in open space,
+    # where few Gaussians rise above the ground band (ours; docs/architecture.md).
+    boundary_viewpoints: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,7 @@ import numpy as np
 
 from rtguide_jax import info, parallel
 from rtguide_jax.plan import collision, search
-from rtguide_jax.types import camera_pose
+from rtguide_jax.types import camera_pose, capacity_bucket
 
 
 class PlanningMap:
@@ -39,7 +39,7 @@ class PlanningMap:
     def collides(self, pts) -> np.ndarray:
         """(M, 3) points -> (M,) bool, True where a robot centred there collides."""
         if self.mesh is None:
-            hit = np.asarray(self.index.check(pts))
+            hit = np.asarray(self.index.check(self._padded(pts)))[: len(pts)]
         else:
             hit = np.asarray(parallel.index_check(self.index, pts, mesh=self.mesh))
         if not len(self.bumps):
@@ -49,6 +49,19 @@ class PlanningMap:
         xy = np.asarray(pts, np.float64)[:, :2]
         d2 = np.min(np.sum((xy[:, None, :] - self.bumps[None]) ** 2, -1), axis=1)
         return hit | (d2 < reach * reach)
+
+    def _padded(self, pts) -> np.ndarray:
+        """(M, 3) points padded on the host to a power of two (>= the index's query floor) with
+        points far outside the index at the first check height: the index's own padding and
+        slicing of a device array run as eager ops, which compile once per distinct M (~70 ms each
+        on a 2-core CPU, several per step); on the host every query of a step shares a shape."""
+        pts = np.asarray(pts, np.float32).reshape(-1, 3)
+        rows = capacity_bucket(len(pts), minimum=collision.QUERY_MIN_POINTS)
+        if rows == len(pts):
+            return pts
+        far = np.asarray(self.index.origin).min(0)[:2] - 1e4
+        pad = np.tile(np.array([far[0], far[1], self.planner.check_heights[0]], np.float32), (rows - len(pts), 1))
+        return np.concatenate([pts, pad])
 
     def segment_free(self, a, b) -> np.ndarray:
         """(K, 2), (K, 2) -> (K,) bool: each straight segment a -> b sampled every 10 cm is free."""

@@ -1,4 +1,7 @@
-"""Regions (paper Sec. IV-B, high level): the known enclosing box cut evenly into cuboids.
+"""Regions (paper Sec. IV-B, high level): the known box cut evenly into cuboids.
+
+The known box is the map's extent (:func:`known_box`: the Gaussians and the floor grid's known
+cells), not the scene's: it grows as the robot sees more, and so do the regions.
 
 Omega of a region is the mean uncertainty of the (planning) Gaussians inside it,
 Omega_k = 1 / M_k sum_{mu in o} |mu_k - mu_{k-1}|, one segment-sum kernel.
@@ -13,21 +16,25 @@ then keeps looking at the ceiling of its start room).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rtguide_jax.types import capacity_bucket
+
 
 class Regions(NamedTuple):
-    omega: jax.Array  # (R,) mean uncertainty (0 for empty regions)
-    counts: jax.Array  # (R,) planning Gaussians inside
-    centroids: jax.Array  # (R, 3) mean of the Gaussians inside (cell centre when empty)
+    omega: np.ndarray  # (R,) float32 mean uncertainty (0 for empty regions)
+    counts: np.ndarray  # (R,) int32 planning Gaussians inside
+    centroids: np.ndarray  # (R, 3) float32 mean of the Gaussians inside (cell centre when empty)
     centres: np.ndarray  # (R, 3) cell centres
     size: float  # the nominal cell size
     dims: tuple
     cell: np.ndarray  # (3,) the cells' actual extent along x, y, z
+    lo: np.ndarray  # (3,) the partitioned box's lowest corner
 
 
 def region_grid(lo, hi, size: float = 2.5):
@@ -48,18 +55,62 @@ def region_index(points, lo, cell, dims):
     return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
 
 
+def known_box(means, active, floor_box=None, *, margin: float = 0.5, height: float = 0.0):
+    """(lo (3,), hi (3,)): the known space's box, which the regions partition (the paper's regions
+    come from the map's extent): the active Gaussians' means (N, 3) with ``active`` (N,) and the
+    floor grid's known cells ``floor_box`` ((lo (2,), hi (2,)) or None), grown by ``margin``
+    metres in x and y, from the floor (z = 0) up to the highest mean (at least ``height``)."""
+    pts = np.asarray(means, np.float64)[np.asarray(active, bool)]
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    xy = [pts[:, :2]] if len(pts) else []
+    if floor_box is not None:
+        xy.append(np.asarray(floor_box, np.float64).reshape(2, 2))
+    if not xy:
+        return np.zeros(3), np.array([margin, margin, max(height, 1e-3)])
+    xy = np.concatenate(xy)
+    top = max(float(pts[:, 2].max()) if len(pts) else 0.0, height, 1e-3)
+    lo = np.array([*(xy.min(0) - margin), 0.0])
+    hi = np.array([*(xy.max(0) + margin), top])
+    return lo, hi
+
+
+@functools.partial(jax.jit, static_argnames=("n_segments",))
+def _region_sums(means, uncertainty, mask, lo, cell, dims, *, n_segments: int):
+    """Counts, uncertainty sums and mean sums per region, over ``n_segments`` (a capacity bucket
+    of the regions, + 1 for the Gaussians outside ``mask``): one compiled shape per bucket."""
+    ijk = jnp.clip(jnp.floor((means - lo) / cell).astype(jnp.int32), 0, dims - 1)
+    idx = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    idx = jnp.where(mask, idx, n_segments - 1)
+    counts = jax.ops.segment_sum(mask.astype(jnp.float32), idx, n_segments)
+    total = jax.ops.segment_sum(jnp.where(mask, uncertainty, 0.0), idx, n_segments)
+    sums = jax.ops.segment_sum(jnp.where(mask[:, None], means, 0.0), idx, n_segments)
+    return counts, total, sums
+
+
 def region_utilities(means, uncertainty, mask, bounds, *, size: float = 2.5) -> Regions:
-    """Omega per region over the Gaussians in ``mask`` (planning Gaussians)."""
+    """Omega per region of the box ``bounds`` over the Gaussians in ``mask`` (planning Gaussians).
+
+    The kernel's segment count is a power-of-two bucket of the regions, so a box that grows with
+    the map recompiles it only when the bucket does."""
     lo, hi = bounds
     dims, centres, cell = region_grid(lo, hi, size)
     n_regions = int(np.prod(dims))
-    means = jnp.asarray(means, jnp.float32)
-    idx = region_index(means, lo, cell, dims)
-    m = jnp.asarray(mask, bool)
-    idx = jnp.where(m, idx, n_regions)
-    counts = jax.ops.segment_sum(m.astype(jnp.float32), idx, n_regions + 1)[:n_regions]
-    total = jax.ops.segment_sum(jnp.where(m, uncertainty, 0.0), idx, n_regions + 1)[:n_regions]
-    sums = jax.ops.segment_sum(jnp.where(m[:, None], means, 0.0), idx, n_regions + 1)[:n_regions]
-    omega = jnp.where(counts > 0, total / jnp.maximum(counts, 1), 0.0)
-    centroids = jnp.where(counts[:, None] > 0, sums / jnp.maximum(counts, 1)[:, None], jnp.asarray(centres, jnp.float32))
-    return Regions(omega, counts.astype(jnp.int32), centroids, centres, float(size), dims, cell)
+    counts, total, sums = _region_sums(jnp.asarray(means, jnp.float32), jnp.asarray(uncertainty, jnp.float32),
+                                       jnp.asarray(mask, bool), jnp.asarray(lo, jnp.float32),
+                                       jnp.asarray(cell, jnp.float32), jnp.asarray(dims, jnp.int32),
+                                       n_segments=capacity_bucket(n_regions + 1, minimum=16))
+    counts, total, sums = (np.asarray(x)[:n_regions] for x in (counts, total, sums))
+    omega = np.where(counts > 0, total / np.maximum(counts, 1), 0.0).astype(np.float32)
+    centroids = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], centres).astype(np.float32)
+    return Regions(omega, counts.astype(np.int32), centroids, centres, float(size), dims, cell,
+                   np.asarray(lo, np.float64))
+
+
+def region_at(reg: Regions, xy) -> np.ndarray:
+    """(M,) flat index of the region over each floor position ``xy`` (M, 2) (clipped to the
+    grid): of the regions stacked above it, the one of largest Omega."""
+    xy = np.atleast_2d(np.asarray(xy, np.float64))
+    dims = np.array(reg.dims)
+    ij = np.clip(np.floor((xy - reg.lo[:2]) / reg.cell[:2]).astype(int), 0, dims[:2] - 1)
+    column = (ij[:, 0] * dims[1] + ij[:, 1])[:, None] * dims[2] + np.arange(dims[2])[None]  # (M, nz)
+    return column[np.arange(len(xy)), np.argmax(np.asarray(reg.omega)[column], axis=1)]

@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 
+from rtguide_jax.plan import graph, regions
 from rtguide_jax.policies.base import Decision, PolicyBase
 
 
@@ -34,6 +35,13 @@ class Commitment(PolicyBase):
 
     def decide(self, world, pmap) -> Decision:
         c = self.inner.candidates(world, pmap)
+        if self.target is not None:  # the regions follow the map's growing extent: find the target's anew
+            x, y, yaw, _, best, since = self.target
+            intr = world.intr
+            far = graph.viewing_distance(c.regions.size, 2 * math.atan(0.5 * intr.width / intr.fx),
+                                         2 * math.atan(0.5 * intr.height / intr.fy))
+            k = int(regions.region_at(c.regions, [[x + far * math.cos(yaw), y + far * math.sin(yaw)]])[0])
+            self.target = (x, y, yaw, k, best, since)
         vps, om, rid = self.keep_target(world, c.viewpoints, c.omega, c.region, c.region_omega, c.travel)
         choice = self.inner.choose(world, pmap, c._replace(viewpoints=vps, omega=om, region=rid))
         if choice.chosen is None:

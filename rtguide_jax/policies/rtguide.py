@@ -16,7 +16,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from rtguide_jax import info
-from rtguide_jax.baselines import FrontierMap
+from rtguide_jax.baselines import FREE, UNKNOWN, FrontierMap
 from rtguide_jax.plan import graph, regions, search
 from rtguide_jax.policies.base import Decision, PolicyBase, arc_length, rng_state
 
@@ -43,11 +43,15 @@ class RTGuide(PolicyBase):
         if cfg.guidance.links not in ("straight", "grid"):
             raise ValueError(f"unknown guidance links {cfg.guidance.links!r}; use straight or grid")
         self.cfg = cfg
-        self.bounds = scene.bounds
+        # The robot is not told the scene's extent: regions, viewpoints and the floor grid follow
+        # the map's (regions.known_box), so their cost per step follows the mapped area.
         self.graph = graph.GuidanceGraph(spacing=0.5)
         self.rng = np.random.default_rng(seed)
-        # The floor grid of the "grid" links (FrontierMap: seen free / occupied / unknown cells).
-        self.floor = new_floor_grid(scene, cfg) if cfg.guidance.links == "grid" else None
+        # The floor grid of the "grid" links and the boundary viewpoints (FrontierMap: seen free /
+        # occupied / unknown cells), grown in chunks over what the depth images reached.
+        use_floor = cfg.guidance.links == "grid" or cfg.guidance.boundary_viewpoints
+        self.floor = new_floor_grid(scene, cfg) if use_floor else None
+        self.known = None  # (lo (3,), hi (3,)) the known box of the last decision
 
     # ------------------------------------------------------------ the loop's hooks
     def observe(self, world, depth, pose) -> None:
@@ -62,7 +66,10 @@ class RTGuide(PolicyBase):
         self.graph.add_odometry(world.state[:2], pmap.segment_free)
         g, gc = world.mapper.gaussians, self.cfg.guidance
         mask = info.planning_mask(g, ground_band=self.cfg.ground_band)
-        reg = regions.region_utilities(g.means, world.uncertainty.value, mask, self.bounds, size=gc.region_size)
+        active = np.asarray(g.active) > 0.5
+        self.known = regions.known_box(np.asarray(g.means), active,
+                                       None if self.floor is None else self.floor.known_box(), margin=gc.known_margin)
+        reg = regions.region_utilities(g.means, world.uncertainty.value, mask, self.known, size=gc.region_size)
         vps, om, rid = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, world.intr,
                                                size=gc.region_size, n_per_region=gc.viewpoints_per_region,
                                                top_regions=gc.top_regions, rng=self.rng, return_regions=True)
@@ -70,6 +77,17 @@ class RTGuide(PolicyBase):
         # plans against the map); cells near a seen obstacle (robot radius) do not.
         dist = self.floor.distances(world.state[:2], unknown=True) if self.floor is not None else None
         self._dist = dist
+        if gc.boundary_viewpoints:
+            u = np.asarray(world.uncertainty.value)[active]
+            prior = float(u.mean()) if len(u) else 0.0
+            bv = boundary_viewpoints(self.floor, dist, limit=gc.top_regions * gc.viewpoints_per_region,
+                                     piece=gc.region_size)
+            if len(bv):
+                ijk = np.clip(np.floor((np.c_[bv[:, :2], np.zeros(len(bv))] - reg.lo) / reg.cell).astype(int), 0,
+                              np.array(reg.dims) - 1)
+                brid = (ijk[:, 0] * reg.dims[1] + ijk[:, 1]) * reg.dims[2] + ijk[:, 2]
+                bom = np.maximum(np.asarray(reg.omega)[brid], prior)
+                vps, om, rid = np.vstack([vps, bv]), np.concatenate([om, bom]), np.concatenate([rid, brid])
         return Candidates(vps, om, rid, np.asarray(reg.omega), lambda x, y: self.travel(world.state, x, y, dist), reg)
 
     def choose(self, world, pmap, c: Candidates) -> Choice:
@@ -77,7 +95,7 @@ class RTGuide(PolicyBase):
         vps, om, rid, reg = c.viewpoints, c.omega, c.region, c.regions
         if len(vps) == 0:
             return Choice(Decision(None, [], True, reg), None, "no_candidates")
-        lo, hi = self.bounds
+        lo, hi = self.known
         inside = np.all((vps[:, :2] >= lo[:2]) & (vps[:, :2] <= hi[:2]), 1)
         heights = self.cfg.planner.check_heights
         pts = np.c_[vps[:, :2], np.full(len(vps), heights[0])].astype(np.float32)
@@ -103,7 +121,7 @@ class RTGuide(PolicyBase):
     def travel(self, state, x, y, dist=None) -> float:
         """The robot's travel distance to (x, y): over the floor grid's distances ``dist`` where
         given and finite there, else straight."""
-        if dist is not None:
+        if dist is not None and self.floor.contains(np.array([[x, y]]))[0]:
             i, j = self.floor.cell(np.array([[x, y]]))[0]
             if np.isfinite(dist[i, j]):
                 return float(dist[i, j])
@@ -115,7 +133,9 @@ class RTGuide(PolicyBase):
         the path is the grid's)."""
         fm = self.floor
         ij = fm.cell(vps[:, :2])
-        grid = graph.cost_benefit(om, dist[ij[:, 0], ij[:, 1]], scale=self.cfg.guidance.distance_scale)
+        on = fm.contains(vps[:, :2])  # off the grid: unknown, no grid distance
+        grid = graph.cost_benefit(om, np.where(on, dist[ij[:, 0], ij[:, 1]], np.inf),
+                                  scale=self.cfg.guidance.distance_scale)
         k = int(np.argmax(grid))
         if grid[k] <= 0 or (best >= 0 and grid[k] <= scores[best]):
             return best, path, False  # the tree's path is as good (or nothing is reachable)
@@ -124,7 +144,7 @@ class RTGuide(PolicyBase):
 
     # ------------------------------------------------------------ checkpoints
     def state_dict(self):
-        arrays = {} if self.floor is None else {"floor_grid": self.floor.grid}
+        arrays = {} if self.floor is None else {"floor_grid": self.floor.grid, "floor_origin": self.floor.origin}
         meta = {"graph": {"odom": self.graph.odom, "edges": {str(k): v for k, v in self.graph.odom_edges.items()}},
                 "rng": rng_state(self.rng)}
         return arrays, meta
@@ -134,9 +154,53 @@ class RTGuide(PolicyBase):
         self.graph.odom_edges = {int(k): [tuple(e) for e in v] for k, v in meta["graph"]["edges"].items()}
         self.rng.bit_generator.state = meta["rng"]
         if self.floor is not None and "floor_grid" in arrays:
-            self.floor.grid = np.array(arrays["floor_grid"])
+            self.floor.set_grid(arrays["floor_grid"], arrays.get("floor_origin"))
 
 
 def new_floor_grid(scene, cfg) -> FrontierMap:
-    """The 5 cm floor grid over the scene's bounds, built from the depth images."""
-    return FrontierMap(scene.bounds, resolution=0.05, max_range=5.0, robot_radius=cfg.planner.robot_radius)
+    """The 5 cm floor grid built from the depth images, grown in 3.2 m chunks over what they
+    reached (``scene`` is not consulted: the robot is not told the scene's extent)."""
+    return FrontierMap(None, resolution=0.05, max_range=5.0, robot_radius=cfg.planner.robot_radius)
+
+
+def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float = 2.5) -> np.ndarray:
+    """(V <= limit, 3) viewpoints (x, y, yaw) on the known space's boundary: one per frontier
+    cluster of the floor grid (known-free cells within 3 cells of unknown space, joined up to 7 cells apart, at least
+    ``fm.min_cluster`` cells, cut by a ``piece`` metre lattice) that ``dist`` (the travel
+    distances from the robot) reaches, at the cell nearest the piece's mean, facing the unknown
+    side; the nearest first."""
+    from scipy import ndimage
+
+    # Unknown space is the unknown cells left after closing the known ones over 2 cells: specks
+    # between the subsampled rays (they fan out past a cell apart a few metres out) are no boundary.
+    unknown = (fm.grid == UNKNOWN) & ~ndimage.binary_closing(fm.grid != UNKNOWN, np.ones((3, 3)), iterations=2,
+                                                             border_value=1)
+    beside = ndimage.binary_dilation(unknown, np.ones((3, 3)), iterations=3)  # within 3 cells (the closing's reach)
+    mask = (fm.grid == FREE) & beside & np.isfinite(dist)
+    # Clusters join cells up to 7 cells apart (the ends of neighbouring rays) into one.
+    labels, n = ndimage.label(ndimage.binary_dilation(mask, np.ones((3, 3)), iterations=3), structure=np.ones((3, 3)))
+    labels = np.where(mask, labels, 0)
+    if n == 0:
+        return np.zeros((0, 3))
+    # The outward direction: the gradient of the unknown space's share over 9 x 9 cells.
+    out_i, out_j = np.gradient(ndimage.uniform_filter(unknown.astype(np.float64), size=9))
+    # A cluster is cut into pieces of one ``piece`` x ``piece`` metre lattice square each, so a
+    # ring of boundary around the robot gives a viewpoint on every side, each facing outward.
+    cells = np.argwhere(labels > 0)
+    square = np.floor((fm.origin + (cells + 0.5) * fm.res) / piece).astype(np.int64)
+    _, lab = np.unique(np.c_[labels[cells[:, 0], cells[:, 1]], square], axis=0, return_inverse=True)
+    lab = lab.reshape(-1)
+    n = int(lab.max()) + 1
+    size = np.bincount(lab, minlength=n)
+    mean = np.stack([np.bincount(lab, cells[:, k], n) for k in range(2)], 1) / np.maximum(size, 1)[:, None]
+    d2 = np.sum((cells - mean[lab]) ** 2, 1)
+    order = np.lexsort((d2, lab))  # by piece, nearest to its mean first
+    first = order[np.searchsorted(lab[order], np.arange(n))]  # (n,) each piece's nearest cell
+    gi, gj = (np.bincount(lab, g[cells[:, 0], cells[:, 1]], n) for g in (out_i, out_j))
+    vps = []
+    for k in np.flatnonzero(size >= fm.min_cluster):
+        i, j = cells[first[k]]
+        xy = fm.origin + (np.array([i, j]) + 0.5) * fm.res
+        vps.append((xy[0], xy[1], math.atan2(gj[k], gi[k]), dist[i, j]))
+    vps = np.asarray(vps, np.float64).reshape(-1, 4)
+    return vps[np.argsort(vps[:, 3])][:limit, :3]

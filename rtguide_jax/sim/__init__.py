@@ -10,7 +10,8 @@
     test_poses(n, seed) -> Pose batch     uniformly sampled reachable views
 """
 
-from rtguide_jax.sim.procedural import Geometry, ProceduralScene, make_apartment, make_box_room
+from rtguide_jax.sim.procedural import (Geometry, ProceduralScene, make_apartment, make_box_room, make_patch_box,
+                                        make_plaza, make_warehouse)
 
 SCENES = {
     "apartment0": dict(seed=0, rooms=(2, 2)),
@@ -26,6 +27,12 @@ SCENES = {
     "room3": dict(seed=13, rooms=(1, 1), room_size=(4.0, 6.0), furniture_per_room=(3, 5)),
     "room4": dict(seed=14, rooms=(1, 1), room_size=(4.0, 6.0), furniture_per_room=(3, 5)),
 }
+# Large scenes (``generator`` names the function of sim.procedural, make_<generator>): an outdoor
+# yard of 25 x 20 m (500 m^2, the paper's Outdoor 2) with scattered boxes and cylinders, and a
+# 50 x 30 m indoor floor (1500 m^2) with aisles of shelves and shops.
+SCENES["plaza0"] = dict(generator="plaza", seed=0)
+SCENES["warehouse0"] = dict(generator="warehouse", seed=0)
+GENERATORS = {"apartment": make_apartment, "plaza": make_plaza, "warehouse": make_warehouse}
 DEFAULT_SCENE = "apartment0"
 
 
@@ -99,7 +106,9 @@ def make_scene(name: str = DEFAULT_SCENE, **sensor):
         return ProceduralScene(make_box_room(), name=name, **sensor)
     if name not in SCENES:
         raise KeyError(f"unknown scene {name!r}; built-in scenes: {', '.join(['box_room', *SCENES, 'apartment'])}")
-    return ProceduralScene(make_apartment(**SCENES[name]), name=name, **sensor)
+    kwargs = dict(SCENES[name])
+    make = GENERATORS[kwargs.pop("generator", "apartment")]
+    return ProceduralScene(make(**kwargs), name=name, **sensor)
 
 
-__all__ = ["observable_samples", "seen_from", "load_scene_file", "Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_scene", "SCENES", "DEFAULT_SCENE"]
+__all__ = ["observable_samples", "seen_from", "load_scene_file", "Geometry", "ProceduralScene", "make_apartment", "make_box_room", "make_patch_box", "make_plaza", "make_warehouse", "make_scene", "SCENES", "GENERATORS", "DEFAULT_SCENE"]

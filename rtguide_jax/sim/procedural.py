@@ -171,6 +171,8 @@ class ProceduralScene:
     def is_free(self, xy, robot_radius: float):
         """(M, 2) floor positions -> (M,) bool: the robot disc touches no solid and stays inside."""
         xy = np.atleast_2d(np.asarray(xy, np.float64))
+        if len(xy) > 8192:  # in chunks: the (points, solids, 2) arrays of a large scene stay small
+            return np.concatenate([self.is_free(xy[k:k + 8192], robot_radius) for k in range(0, len(xy), 8192)])
         g = self.geometry
         inside = np.all((xy >= g.interior_lo + robot_radius) & (xy <= g.interior_hi - robot_radius), axis=1)
         lo, hi = g.box_lo[None, :, :2], g.box_hi[None, :, :2]
@@ -400,3 +402,146 @@ def make_box_room(size=(4.0, 3.0), height=2.5, wall=0.1, seed=0) -> Geometry:
         interior_hi=np.array([L - half, W - half]), floor_color=np.array([0.5, 0.5, 0.5]),
         ceiling_color=np.array([0.9, 0.9, 0.9]), phases=rng.uniform(0, 2 * np.pi, 8),
     )
+
+
+# ------------------------------------------------------- large scenes (issue: scaling)
+
+def _rect_gap(a, b) -> float:
+    """Distance between the rectangles (x0, y0, x1, y1) a and b (0 where they overlap)."""
+    dx = max(b[0] - a[2], a[0] - b[2], 0.0)
+    dy = max(b[1] - a[3], a[1] - b[3], 0.0)
+    return math.hypot(dx, dy)
+
+
+def _scatter(rng, n_boxes, n_cylinders, area, taken, *, gap=1.2, box_side=(0.5, 2.5), box_height=(0.5, 2.5),
+             radius=(0.2, 0.6), cyl_height=(0.6, 3.0), attempts=200):
+    """Boxes [(lo (3,), hi (3,))] and cylinders [(cx, cy, r, h)] drawn uniformly in ``area``
+    (x0, y0, x1, y1), each footprint at least ``gap`` metres from every other and from the
+    rectangles ``taken`` (appended to).  Convex solids kept that far apart from each other and
+    from the boundary leave the free floor of a robot narrower than ``gap`` one connected piece."""
+    boxes, cyls = [], []
+    for kind in ["box"] * n_boxes + ["cyl"] * n_cylinders:
+        for _ in range(attempts):
+            if kind == "box":
+                w, d = rng.uniform(*box_side, 2)
+                if w >= area[2] - area[0] or d >= area[3] - area[1]:
+                    continue
+                cx, cy = rng.uniform(area[0] + w / 2, area[2] - w / 2), rng.uniform(area[1] + d / 2, area[3] - d / 2)
+                rect = (cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2)
+            else:
+                r = rng.uniform(*radius)
+                if 2 * r >= min(area[2] - area[0], area[3] - area[1]):
+                    continue
+                cx, cy = rng.uniform(area[0] + r, area[2] - r), rng.uniform(area[1] + r, area[3] - r)
+                rect = (cx - r, cy - r, cx + r, cy + r)
+            if all(_rect_gap(rect, t) >= gap for t in taken):
+                break
+        else:
+            continue  # no room left for it
+        taken.append(rect)
+        if kind == "box":
+            boxes.append(([rect[0], rect[1], 0.0], [rect[2], rect[3], rng.uniform(*box_height)]))
+        else:
+            cyls.append([cx, cy, r, rng.uniform(*cyl_height)])
+    return boxes, cyls
+
+
+def _perimeter(L, W, height, wall):
+    """The four walls of a rectangle [0, L] x [0, W] (inner faces at wall / 2 inside it): (lo, hi)."""
+    h = wall / 2
+    return [([-h, -h, 0], [h, W + h, height]), ([L - h, -h, 0], [L + h, W + h, height]),
+            ([-h, -h, 0], [L + h, h, height]), ([-h, W - h, 0], [L + h, W + h, height])]
+
+
+def _geometry(rng, walls, solids, cyls, *, L, W, height, wall, wall_color=None):
+    """A Geometry of walls (one colour), other boxes and cylinders (random colours)."""
+    lo = np.array([b[0] for b in walls + solids], float).reshape(-1, 3)
+    hi = np.array([b[1] for b in walls + solids], float).reshape(-1, 3)
+    wall_color = rng.uniform(0.55, 0.95, 3) if wall_color is None else np.asarray(wall_color)
+    colors = np.concatenate([np.tile(wall_color, (len(walls), 1)), rng.uniform(0.15, 0.95, (len(solids), 3))])
+    return Geometry(box_lo=lo, box_hi=hi, box_color=colors.reshape(-1, 3), cyl=np.array(cyls, float).reshape(-1, 4),
+                    cyl_color=rng.uniform(0.2, 0.9, (len(cyls), 3)), height=float(height),
+                    interior_lo=np.array([wall / 2, wall / 2]), interior_hi=np.array([L - wall / 2, W - wall / 2]),
+                    floor_color=rng.uniform(0.4, 0.7, 3), ceiling_color=np.array([0.9, 0.9, 0.88]),
+                    phases=rng.uniform(0, 2 * np.pi, 8))
+
+
+def make_plaza(seed: int = 0, *, size=(25.0, 20.0), n_boxes: int = 14, n_cylinders: int = 10, fence: float = 1.5,
+               height: float = 8.0, wall: float = 0.1, gap: float = 1.2) -> Geometry:
+    """An outdoor yard of size[0] x size[1] metres (500 m^2 by default, the paper's Outdoor 2)
+    inside a ``fence`` metres high, with scattered boxes and cylinders at least ``gap`` apart.
+
+    The scene keeps the ray caster's ceiling, at ``height``: from the 0.5 m camera with a
+    vertical half field of view up to 37 degrees (4:3 at 90 degrees across) the first ceiling
+    return lies beyond (height - 0.5) / 0.75 = 10 m, past the 5 m sensor range, so the camera sees
+    an open sky."""
+    rng = np.random.default_rng(seed)
+    L, W = size
+    walls = _perimeter(L, W, fence, wall)
+    taken = [(-1.0, -1.0, L + 1.0, wall / 2), (-1.0, W - wall / 2, L + 1.0, W + 1.0),
+             (-1.0, -1.0, wall / 2, W + 1.0), (L - wall / 2, -1.0, L + 1.0, W + 1.0)]
+    boxes, cyls = _scatter(rng, n_boxes, n_cylinders, (wall, wall, L - wall, W - wall), taken, gap=gap)
+    return _geometry(rng, walls, boxes, cyls, L=L, W=W, height=height, wall=wall)
+
+
+def make_warehouse(seed: int = 0, *, size=(50.0, 30.0), height: float = 4.0, wall: float = 0.1,
+                   shop_depth: float = 6.0, shop_width=(6.0, 9.0), door: float = 1.2, shelf_depth: float = 0.8,
+                   shelf_length: float = 8.0, aisle: float = 2.8, cross_aisle: float = 3.0) -> Geometry:
+    """An indoor floor of size[0] x size[1] metres (1500 m^2 by default): a hall with rows of
+    shelves (``shelf_length`` x ``shelf_depth``, 1.8-2.6 m high, ``aisle`` metres apart, cut by
+    ``cross_aisle`` wide cross aisles, a few left out), pallets and pillars in the open floor, and
+    shops along the far wall (``shop_depth`` deep), each with a ``door`` wide doorway onto the hall
+    and a counter at its back wall."""
+    rng = np.random.default_rng(seed)
+    L, W = size
+    h = wall / 2
+    walls = _perimeter(L, W, height, wall)
+    front = W - shop_depth  # the shops' front wall
+    # Shops: walls between them and a front wall with one doorway each.
+    xs = [0.0]
+    while L - xs[-1] > shop_width[1] + shop_width[0]:
+        xs.append(xs[-1] + rng.uniform(*shop_width))
+    xs.append(L)
+    solids, taken = [], []
+    for a, b in zip(xs[:-1], xs[1:]):
+        c = rng.uniform(a + 1.0 + door / 2, b - 1.0 - door / 2)
+        walls.append(([a, front - h, 0], [c - door / 2, front + h, height]))
+        walls.append(([c + door / 2, front - h, 0], [b, front + h, height]))
+        if b < L:
+            walls.append(([b - h, front, 0], [b + h, W, height]))
+        # A counter along the back wall, clear of the doorway's approach.
+        w = rng.uniform(1.5, min(3.0, b - a - 2.0))
+        cx = rng.uniform(a + 0.5 + w / 2, b - 0.5 - w / 2)
+        solids.append(([cx - w / 2, W - h - 0.9, 0], [cx + w / 2, W - h - 0.3, rng.uniform(0.9, 1.2)]))
+    # Shelves: rows from 2.5 m off the near wall, 2.5 m margin at both ends and before the shops.
+    y = 2.5
+    while y + shelf_depth <= front - 3.5:
+        x = 2.5
+        while x + shelf_length <= L - 2.5:
+            if rng.uniform() > 0.15:  # a few left out: open bays
+                solids.append(([x, y, 0], [x + shelf_length, y + shelf_depth, rng.uniform(1.8, 2.6)]))
+            taken.append((x, y, x + shelf_length, y + shelf_depth))
+            x += shelf_length + cross_aisle
+        y += shelf_depth + aisle
+    # Pallets and pillars in the open floor before the shops, clear of walls and doorways.
+    taken += [(-1.0, -1.0, L + 1.0, 1.5), (-1.0, -1.0, 1.5, W + 1.0), (L - 1.5, -1.0, L + 1.0, W + 1.0),
+              (-1.0, front - 1.0, L + 1.0, W + 1.0)]
+    boxes, cyls = _scatter(rng, 6, 6, (1.0, 1.0, L - 1.0, front - 1.0), taken, gap=1.5, box_side=(0.8, 1.4),
+                           box_height=(0.6, 1.5), radius=(0.2, 0.35), cyl_height=(height, height))
+    return _geometry(rng, walls, solids + boxes, cyls, L=L, W=W, height=height, wall=wall)
+
+
+def make_patch_box(box: float = 100.0, patch: float = 10.0, *, seed: int = 0, height: float = 2.5,
+                   wall: float = 0.1) -> Geometry:
+    """A ``patch`` x ``patch`` m closed room with a few boxes and cylinders at the corner of a
+    ``box`` x ``box`` m box room (the room alone when ``box`` <= ``patch``): what a robot in the
+    room sees is the same whatever ``box`` is, while the scene's bounds follow ``box``."""
+    rng = np.random.default_rng(seed)
+    walls = _perimeter(box, box, height, wall)
+    if box > patch + wall:
+        h = wall / 2
+        walls += [([patch - h, -h, 0], [patch + h, patch + h, height]), ([-h, patch - h, 0], [patch + h, patch + h, height])]
+    taken = [(-1.0, -1.0, patch + 1, 0.5), (-1.0, -1.0, 0.5, patch + 1), (patch - 0.5, -1.0, patch + 1, patch + 1),
+             (-1.0, patch - 0.5, patch + 1, patch + 1)]
+    boxes, cyls = _scatter(rng, 4, 3, (0.5, 0.5, patch - 0.5, patch - 0.5), taken, gap=1.2, box_height=(0.5, 1.5))
+    return _geometry(rng, walls, boxes, cyls, L=box, W=box, height=height, wall=wall)
