@@ -34,10 +34,10 @@ def mixed_map(mix, n, seed, box=(3.0, 3.0, 1.5), capacity=512):
     return rg.Gaussians.create(means, radii_of(mix, n, rng), np.zeros((n, 3)), np.full(n, 0.5), capacity=capacity)
 
 
-def brute_counts(points, g, column=0.0):
+def brute_counts(points, g, column=0.0, robot=ROBOT):
     """Hits per point (its vertical segment up by ``column``) in float64, every Gaussian tested."""
     m = np.asarray(g.means, np.float64)
-    reach = ROBOT + 3.0 * np.asarray(g.radii, np.float64)
+    reach = robot + 3.0 * np.asarray(g.radii, np.float64)
     keep = (np.asarray(g.active) > 0.5) & (m[:, 2] > BAND)
     p = np.asarray(points, np.float64)
     dxy = np.sum((p[:, None, :2] - m[None, :, :2]) ** 2, -1)
@@ -71,6 +71,32 @@ def test_every_radius_mix_equals_brute_force(mix):
     np.testing.assert_array_equal(np.asarray(slab.check(flat)), brute_counts(flat, g) > 2)
     col = collision.CollisionIndex.build(g, ROBOT, heights=heights, column=0.7)
     np.testing.assert_array_equal(np.asarray(col.hit_counts(flat)), brute_counts(flat, g, 0.7))
+
+
+def test_a_long_thin_map_far_from_the_origin():
+    """Tiny reaches along a 300 m line 700 m from the origin (cells capped per axis, float32
+    cell indices of large coordinates): still the brute-force counts, points on the hits' edges
+    included."""
+    rng = np.random.default_rng(6)
+    n = 480
+    means = np.c_[rng.uniform(700, 1000, n), rng.uniform(-0.05, 0.05, n), rng.uniform(0.2, 0.4, n)]
+    g = rg.Gaussians.create(means, rng.uniform(0.002, 0.006, n), np.zeros((n, 3)), np.full(n, 0.5), capacity=512)
+    # Points just inside and just outside the reach of a Gaussian, in random directions.
+    direction = rng.normal(size=(256, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    k = rng.integers(0, n, 256)
+    reach = 0.02 + 3.0 * np.asarray(g.radii, np.float64)[k]
+    pts = (np.asarray(g.means, np.float64)[k] + direction * reach[:, None] * rng.choice([0.99, 1.01], 256)[:, None])
+    pts = pts.astype(np.float32)
+    expected = brute_counts(pts, g, robot=0.02)
+    assert expected.min() == 0 and expected.max() > 0
+    idx = collision.CollisionIndex.build(g, 0.02)
+    assert np.asarray(idx.dims).max() > 1000  # many cells along the line
+    np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
+    flat = pts.copy()
+    flat[:, 2] = 0.3
+    slab = collision.CollisionIndex.build(g, 0.02, heights=(0.3,))
+    np.testing.assert_array_equal(np.asarray(slab.hit_counts(flat)), brute_counts(flat, g, robot=0.02))
 
 
 @pytest.mark.parametrize("heights", [None, (0.3,)])

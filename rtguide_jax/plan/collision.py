@@ -282,9 +282,11 @@ CELLS_PER_GAUSSIAN = 2
 # Floor of the cell-offset bucket: an exploration's index changes shape mostly when the map's
 # capacity does (each new shape recompiles the query, ~1.5 s on a 2-core CPU).
 MIN_CELLS = 1 << 15
-# Relative and absolute margins of a cell over its class's largest reach: float32 rounding of a
-# cell index (up to ~1e-4 of a cell at a few thousand cells per axis) cannot lose a neighbour.
-CELL_MARGIN = (1e-3, 1e-4)
+# Relative and absolute margins of a cell over its class's largest reach, and the most cells
+# along one axis: float32 rounding of a cell index (about 2.4e-7 of it, at most ~1e-3 of a cell
+# at 4096 cells, plus the rounding of coordinates up to ~1 km) cannot lose a neighbour.
+CELL_MARGIN = (4e-3, 1e-4)
+MAX_AXIS_CELLS = 1 << 12
 
 
 def _far(origin):
@@ -370,7 +372,8 @@ def _grids(count, largest, lo, hi, *, planar, zlo):
             continue
         edge = largest[lvl] * (1.0 + CELL_MARGIN[0]) + CELL_MARGIN[1]
         budget = max(LEVEL_MIN_CELLS, CELLS_PER_GAUSSIAN * int(count[lvl]))
-        while np.prod(np.ceil(extent[:axes] / edge)) > budget:
+        while (np.prod(np.ceil(extent[:axes] / edge)) > budget
+               or np.max(np.ceil(extent[:axes] / edge)) > MAX_AXIS_CELLS):
             edge *= 1.25
         n = np.maximum(np.ceil(extent / edge), 1).astype(np.int64)
         origin[lvl], cell[lvl], dims[lvl] = corner, edge, n
