@@ -41,8 +41,8 @@ def test_resume_equals_running_through(tmp_path, hysteresis):
     # viewpoint must be 11x better) holds each target until it is given up, with the distance
     # scale of 4 m and of 8 m alike (with 0.5 and 8 m the targets changed before any was given up).
     cfg = config.from_dict({"commitment": {"hysteresis": hysteresis, "patience": 2, "progress": 10.0}}, SMALL)
-    straight = explore.Explorer(scene, cfg, seed=2).run(7.0)
-    first = explore.Explorer(scene, cfg, seed=2).run(4.0)
+    straight = explore.Explorer(scene, cfg, seed=2).run(9.0)
+    first = explore.Explorer(scene, cfg, seed=2).run(7.0)
     arrays, meta = first.state_dict()
     if hysteresis:
         assert meta["policy"]["target"] is not None and meta["policy"]["abandoned"]  # both cross the checkpoint
@@ -50,7 +50,7 @@ def test_resume_equals_running_through(tmp_path, hysteresis):
     arrays, meta = rio.load_checkpoint(str(tmp_path / "ck"))
     resumed = explore.Explorer(scene, cfg, seed=2)
     resumed.load_state_dict(arrays, meta)
-    resumed.run(7.0)
+    resumed.run(9.0)
     a = np.array([[r["x"], r["y"], r["theta"]] for r in straight.log])
     b = np.array([[r["x"], r["y"], r["theta"]] for r in resumed.log])
     np.testing.assert_allclose(a, b, atol=1e-5)

@@ -106,11 +106,12 @@ def region_utilities(means, uncertainty, mask, bounds, *, size: float = 2.5) -> 
                    np.asarray(lo, np.float64))
 
 
-def region_at(reg: Regions, xy) -> np.ndarray:
-    """(M,) flat index of the region over each floor position ``xy`` (M, 2) (clipped to the
-    grid): of the regions stacked above it, the one of largest Omega."""
-    xy = np.atleast_2d(np.asarray(xy, np.float64))
-    dims = np.array(reg.dims)
-    ij = np.clip(np.floor((xy - reg.lo[:2]) / reg.cell[:2]).astype(int), 0, dims[:2] - 1)
-    column = (ij[:, 0] * dims[1] + ij[:, 1])[:, None] * dims[2] + np.arange(dims[2])[None]  # (M, nz)
-    return column[np.arange(len(xy)), np.argmax(np.asarray(reg.omega)[column], axis=1)]
+def region_near(reg: Regions, xy) -> int:
+    """The region (flat index) of ``reg`` holding planning Gaussians whose centroid lies nearest
+    the floor position ``xy`` (x, y) (0 when none holds any): where a viewpoint facing a
+    centroid of an earlier partition of a smaller known box looks in this one."""
+    held = np.flatnonzero(np.asarray(reg.counts) > 0)
+    if not len(held):
+        return 0
+    d = np.linalg.norm(np.asarray(reg.centroids)[held, :2] - np.asarray(xy, np.float64)[:2], axis=1)
+    return int(held[np.argmin(d)])

@@ -40,7 +40,7 @@ class Commitment(PolicyBase):
             intr = world.intr
             far = graph.viewing_distance(c.regions.size, 2 * math.atan(0.5 * intr.width / intr.fx),
                                          2 * math.atan(0.5 * intr.height / intr.fy))
-            k = int(regions.region_at(c.regions, [[x + far * math.cos(yaw), y + far * math.sin(yaw)]])[0])
+            k = regions.region_near(c.regions, (x + far * math.cos(yaw), y + far * math.sin(yaw)))
             self.target = (x, y, yaw, k, best, since)
         vps, om, rid = self.keep_target(world, c.viewpoints, c.omega, c.region, c.region_omega, c.travel)
         choice = self.inner.choose(world, pmap, c._replace(viewpoints=vps, omega=om, region=rid))

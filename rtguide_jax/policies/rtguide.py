@@ -95,8 +95,12 @@ class RTGuide(PolicyBase):
         vps, om, rid, reg = c.viewpoints, c.omega, c.region, c.regions
         if len(vps) == 0:
             return Choice(Decision(None, [], True, reg), None, "no_candidates")
+        # Viewpoints in the known box, or on a cell of the floor grid seen free.
         lo, hi = self.known
         inside = np.all((vps[:, :2] >= lo[:2]) & (vps[:, :2] <= hi[:2]), 1)
+        if self.floor is not None:
+            ij = self.floor.cell(vps[:, :2])
+            inside |= self.floor.contains(vps[:, :2]) & (self.floor.grid[ij[:, 0], ij[:, 1]] == FREE)
         heights = self.cfg.planner.check_heights
         pts = np.c_[vps[:, :2], np.full(len(vps), heights[0])].astype(np.float32)
         free = ~np.asarray(pmap.collides(pts)) & inside
