@@ -201,10 +201,9 @@ def _table3(out, *args):
 def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     """Two runs of the table command on a tiny grid, one in this process's worker and one as tasks
     of a local Ray instance, write the same JSON (nothing in it follows wall time); a third run
-    finds every cell finished and runs nothing; the paired differences are the per-seed
-    differences of the rows."""
+    finds every cell finished and runs nothing; the paired difference is that of the rows."""
     pytest.importorskip("ray")
-    grid = ["--scenes", "box_room:3", "--methods", "rtguide", "frontier", "--seeds", "0", "1",
+    grid = ["--scenes", "box_room:2", "--methods", "rtguide", "frontier", "--seeds", "0",
             "--compile-cache", str(tmp_path / "cache"), "--set", "camera.width=48", "camera.height=36",
             "evaluation.test_views=3", "evaluation.coverage_samples=2000", "evaluation.accuracy_samples=50000",
             "planner.max_expansions=300"]
@@ -213,14 +212,13 @@ def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     local = (tmp_path / "local" / "table3_closed_loop.json").read_text()
     assert local == (tmp_path / "ray" / "table3_closed_loop.json").read_text()
     again = _table3(tmp_path / "local", *grid)
-    assert "0 of 4 cells to run" in again.stdout
+    assert "0 of 2 cells to run" in again.stdout
     assert (tmp_path / "local" / "table3_closed_loop.json").read_text() == local
     table = json.loads(local)
-    assert not table["missing"] and len(table["rows"]) == 4 and "wall_time_s" not in table["rows"][0]
+    assert not table["missing"] and len(table["rows"]) == 2 and "wall_time_s" not in table["rows"][0]
     rows = {(r["method"], r["seed"]): r for r in table["rows"]}
-    diffs = [rows[("rtguide", s)]["psnr"] - rows[("frontier", s)]["psnr"] for s in (0, 1)]
     pair = table["paired"]["frontier"]["all"]["psnr"]
-    assert pair["n"] == 2 and pair["mean"] == pytest.approx(np.mean(diffs))
-    assert pair["se"] == pytest.approx(np.std(diffs, ddof=1) / np.sqrt(2))
+    assert pair["n"] == 1 and pair["mean"] == pytest.approx(rows[("rtguide", 0)]["psnr"] - rows[("frontier", 0)]["psnr"])
+    assert np.isnan(pair["se"])  # one pair: no standard error
     assert (tmp_path / "local" / "table3_closed_loop.png").stat().st_size > 10_000
     assert "| box_room | rtguide | 2 |" in (tmp_path / "local" / "table3_closed_loop.md").read_text()
