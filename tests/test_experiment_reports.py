@@ -221,4 +221,4 @@ def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     assert pair["n"] == 1 and pair["mean"] == pytest.approx(rows[("rtguide", 0)]["psnr"] - rows[("frontier", 0)]["psnr"])
     assert np.isnan(pair["se"])  # one pair: no standard error
     assert (tmp_path / "local" / "table3_closed_loop.png").stat().st_size > 10_000
-    assert "| box_room | rtguide | 2 |" in (tmp_path / "local" / "table3_closed_loop.md").read_text()
+    assert "| box_room | rtguide | 1 |" in (tmp_path / "local" / "table3_closed_loop.md").read_text()
