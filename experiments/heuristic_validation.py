@@ -39,7 +39,7 @@ from scipy import spatial, stats
 
 import rtguide_jax as rg
 from rtguide_jax import info, mapping, sim
-from common import machine_info  # beside this script
+from common import machine_info, median_time  # beside this script
 from view_selection import Grid, pad_poses
 
 PREFIX = "heuristic_validation"
@@ -93,14 +93,7 @@ def time_links(g, u, intr, poses, settings, reps=3):
     p = poses.R.shape[0]
     out = {}
     for link in LINKS:
-        fn = lambda: info.single_link(g, u, intr, poses, link, settings=settings)  # noqa: E731
-        jax.block_until_ready(fn())
-        ts = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            ts.append(time.perf_counter() - t0)
-        out[link] = float(np.median(ts)) / p
+        out[link] = median_time(lambda: info.single_link(g, u, intr, poses, link, settings=settings), reps) / p
     return out
 
 
