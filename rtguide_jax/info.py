@@ -297,17 +297,23 @@ def _project_one(theta, intr, pose, near):
                       intr.fx * r / d, intr.fy * r / d, jax.nn.sigmoid(logit), p[2]])
 
 
-@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "rgb_only"))
-def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, rgb_only=False):
-    """The jitted kernel of :func:`jacobian_sq_norms` for a fixed candidate-pair buffer
-    ``max_pairs``: returns (diag(J^T J) as a Gaussians-shaped pytree, () candidate pairs left
-    unexamined, 0 when the buffer sufficed).  Runs under ``vmap`` / ``shard_map`` (``parallel``)."""
+def _binned(g, intr, pose, tile_size, tile_capacity, max_pairs, chunk, near):
+    """The renderer's projection and tile binning at one pose, as the replay kernels take them:
+    (projection, tiles, loop steps, tile pixels, the projected parameters)."""
     proj = project(g, intr, pose, near=near)
     tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity,
                           max_pairs=max_pairs)
     n_steps = (jnp.minimum(jnp.max(tiles.counts), tile_capacity) + chunk - 1) // chunk
     pixels = tile_pixels(intr.width, intr.height, tile_size)
-    params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
+    return proj, tiles, n_steps, pixels, (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "rgb_only"))
+def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, rgb_only=False):
+    """The jitted kernel of :func:`jacobian_sq_norms` for a fixed candidate-pair buffer
+    ``max_pairs``: returns (diag(J^T J) as a Gaussians-shaped pytree, () candidate pairs left
+    unexamined, 0 when the buffer sufficed).  Runs under ``vmap`` / ``shard_map`` (``parallel``)."""
+    proj, tiles, n_steps, pixels, params = _binned(g, intr, pose, tile_size, tile_capacity, max_pairs, chunk, near)
     col, dep, _ = composite(*params, tiles.ids, n_steps, chunk, pixels)
     M, b, c = jacobian_moments(params, tiles.ids, n_steps, pixels, chunk, (col, dep), intr.width, intr.height,
                                rgb_only=rgb_only)
@@ -503,12 +509,7 @@ def footprint_counts_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pair
     """For one pose: (used (N,), unclamped (N,), () pairs left unexamined): per Gaussian, the
     pixels where its contribution is used, and those where it is not clamped at a = 0.99
     (``render.compositing.contribution_counts``), after the renderer's projection and binning."""
-    proj = project(g, intr, pose, near=near)
-    tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity,
-                          max_pairs=max_pairs)
-    n_steps = (jnp.minimum(jnp.max(tiles.counts), tile_capacity) + chunk - 1) // chunk
-    pixels = tile_pixels(intr.width, intr.height, tile_size)
-    params = (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
+    proj, tiles, n_steps, pixels, params = _binned(g, intr, pose, tile_size, tile_capacity, max_pairs, chunk, near)
     used, unclamped = contribution_counts(params, tiles.ids, n_steps, pixels, chunk, intr.width, intr.height)
     ok = proj.visible
     return jnp.where(ok, used, 0.0), jnp.where(ok, unclamped, 0.0), tiles.candidates_unexamined
