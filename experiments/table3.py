@@ -132,7 +132,7 @@ def finished_row(out: str, cell: dict, commit: str, any_commit: bool, settings: 
     return row
 
 
-def run_cells(todo: list[dict], args, commit: str) -> None:
+def run_cells(todo: list[dict], args, commit: str, settings: dict) -> None:
     """The cells not yet finished, on local worker processes (spawned: JAX does not survive a fork)
     or as Ray tasks; each row is on disk as soon as its cell ends."""
     if not todo:
@@ -140,7 +140,7 @@ def run_cells(todo: list[dict], args, commit: str) -> None:
     from rtguide_jax.cli import compile_cache_dir
 
     cache = None if args.no_compile_cache else (args.compile_cache or compile_cache_dir())
-    call = (args.out, commit, args.checkpoint_every, cache, grid_settings(args))
+    call = (args.out, commit, args.checkpoint_every, cache, settings)
     if args.ray:
         import ray
 
@@ -246,7 +246,8 @@ def report(args, grid: dict, commit: str) -> None:
     write_markdown(base + ".md", det, grid, stats, missing, commits)
     if rows:
         plot(base + ".png", det, grid, stats, args.out)
-    print(open(base + ".md").read())
+    with open(base + ".md") as f:
+        print(f.read())
 
 
 def _fmt(d: dict, digits: int) -> str:
@@ -415,7 +416,7 @@ def main(argv=None):
     if not args.report_only:
         todo = [c for c in cells_of(grid) if finished_row(args.out, c, commit, args.any_commit, grid["settings"]) is None]
         print(f"{len(todo)} of {len(cells_of(grid))} cells to run (commit {commit})", flush=True)
-        run_cells(todo, args, commit)
+        run_cells(todo, args, commit, grid["settings"])
     report(args, grid, commit)
 
 

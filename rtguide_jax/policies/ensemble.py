@@ -22,9 +22,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from rtguide_jax.policies.fisherrf import CANDIDATES
+from rtguide_jax.policies.fisherrf import CANDIDATES, candidate_poses
 from rtguide_jax.policies.frontier import Frontier
-from rtguide_jax.types import camera_pose
 
 MODELS = 5  # the paper's ensemble size
 ITERATIONS = 5  # optimiser steps per model and scoring (the explorer maps each frame with 10)
@@ -85,10 +84,7 @@ class Ensemble(Frontier):
         top = clusters[:CANDIDATES]
         if len(world.mapper.keyframes) < 2:  # nothing to leave out yet
             return np.asarray([float(c["size"]) for c in top])
-        states = np.array([[c["centroid"][0], c["centroid"][1],
-                            math.atan2(c["centroid"][1] - world.state[1], c["centroid"][0] - world.state[0])]
-                           for c in top])
-        poses = camera_pose(states[:, 0], states[:, 1], states[:, 2], self.cfg.camera.height_m)
+        poses = candidate_poses(world, top, self.cfg.camera.height_m)
         variance = ensemble_scores(world.mapper, self.models(world), poses)
         return np.asarray([float(v) / math.exp(c["distance"] / self.cfg.guidance.distance_scale)
                            for v, c in zip(variance, top)])

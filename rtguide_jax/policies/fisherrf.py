@@ -34,6 +34,15 @@ def train_views(n: int, most: int = TRAIN_VIEWS) -> list[int]:
     return sorted({int(round(k)) for k in np.linspace(0, n - 1, most)})
 
 
+def candidate_poses(world, clusters, height: float):
+    """The batched camera poses of the candidate views: at each cluster's centroid, facing it from
+    the robot (FisherRF's and the Ensemble's candidates)."""
+    states = np.array([[c["centroid"][0], c["centroid"][1],
+                        math.atan2(c["centroid"][1] - world.state[1], c["centroid"][0] - world.state[0])]
+                       for c in clusters])
+    return camera_pose(states[:, 0], states[:, 1], states[:, 2], height)
+
+
 class FisherRF(Frontier):
     name = "fisherrf"
 
@@ -54,10 +63,7 @@ class FisherRF(Frontier):
         h_train = self.h_train(world)
         if h_train is None:
             return np.asarray([float(c["size"]) for c in top])
-        states = np.array([[c["centroid"][0], c["centroid"][1],
-                            math.atan2(c["centroid"][1] - world.state[1], c["centroid"][0] - world.state[0])]
-                           for c in top])
-        poses = camera_pose(states[:, 0], states[:, 1], states[:, 2], self.cfg.camera.height_m)
+        poses = candidate_poses(world, top, self.cfg.camera.height_m)
         g = world.mapper.gaussians
         mesh = world.device_mesh if world.device_mesh is not None else parallel.make_mesh(devices=jax.devices()[:1])
         fisher = np.asarray(parallel.information_scores(g, h_train, self.info_intr, poses, mesh=mesh, metric="fisher",
