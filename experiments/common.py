@@ -6,11 +6,13 @@ script's own folder on ``sys.path``.
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import os
 import platform
 import shutil
+import subprocess
 import time
 
 import jax
@@ -39,6 +41,27 @@ def machine_info() -> dict:
     """What the figures of a result file were measured on."""
     return {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
             "backend": jax.default_backend()}
+
+
+def provenance(note: str, script: str) -> dict:
+    """:func:`machine_info` with the devices, the date, the commit (with a '+dirty' mark where
+    the package or ``script`` differ from it), the load average and ``note``."""
+    def git(*a):
+        try:
+            return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10,
+                                  cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "rtguide_jax",
+                os.path.relpath(os.path.abspath(script), os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    out = dict(machine_info(), devices=[str(d) for d in jax.devices()],
+               date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+               commit=commit + ("+dirty" if dirty else ""), load_average=list(os.getloadavg()))
+    if note:
+        out["note"] = note
+    return out
 
 
 def pool_rows(rows: list[dict], out: str, prefix: str, tags, settings: dict, keep, *,

@@ -25,10 +25,8 @@ Usage:  python experiments/planner_scaling.py [--quick] [--mixes ...] [--sizes .
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import subprocess
 import time
 
 import jax
@@ -180,25 +178,6 @@ def summarise(rows):
     return out
 
 
-def provenance(note):
-    """Machine, date, commit (with a '+dirty' mark where tracked files differ from it), load."""
-    def git(*a):
-        try:
-            return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10,
-                                  cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
-    commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "rtguide_jax", "experiments/planner_scaling.py")
-    info = dict(common.machine_info(), devices=[str(d) for d in jax.devices()],
-                date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                commit=commit + ("+dirty" if dirty else ""), load_average=list(os.getloadavg()))
-    if note:
-        info["note"] = note
-    return info
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="sizes up to 1e5")
@@ -210,7 +189,7 @@ def main():
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes] if args.sizes else [s for s in SIZES if not args.quick or s <= 100_000]
     os.makedirs(args.out, exist_ok=True)
-    machine = provenance(args.note)
+    machine = common.provenance(args.note, __file__)
     lines = [f"# {machine['date']}, commit {machine['commit']}, {machine['backend']} ({', '.join(machine['devices'])}),"
              f" {machine['cpu_count']} cores, load {machine['load_average'][0]:.1f}" + (f"; {args.note}" if args.note else "")]
     print(lines[0], flush=True)

@@ -51,7 +51,7 @@ import numpy as np
 
 from rtguide_jax.render.binning import bin_gaussians
 from rtguide_jax.render.compositing import composite, contribution_counts, jacobian_moments, tile_pixels
-from rtguide_jax.render.projection import project
+from rtguide_jax.render.projection import ALPHA_MIN, project
 from rtguide_jax.render.renderer import check_inputs, default_max_pairs
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
 
@@ -154,6 +154,54 @@ def classify(u, mask) -> jax.Array:
 
 # ---------------------------------------------------------------- utility
 
+def view_terms(g: Gaussians):
+    """The pose-independent part of :func:`visible`, as ``render.projection.project`` computes it:
+    (means (N, 3), margin (N,), ok (N,)): the sanitised means; footprint * radius in metres, how
+    far beyond an image edge a Gaussian still reaches there (its footprint where alpha >= 1/255
+    is ``margin * f / depth`` pixels); whether it can be seen at all (``valid_mask``, alpha >
+    1/255 and a radius > 0)."""
+    valid = g.valid_mask()
+    means = jnp.where(valid[:, None], g.means, 0.0)
+    radius = jnp.exp(jnp.where(valid, g.log_radii, 0.0))
+    alpha = jax.nn.sigmoid(jnp.where(valid, g.logit_opacities, -30.0))
+    log_ratio = jnp.log(jnp.maximum(alpha, 1e-30)) - jnp.log(ALPHA_MIN)
+    margin = jnp.sqrt(2.0 * jnp.maximum(log_ratio, 0.0)) * radius
+    return means, margin, valid & (log_ratio > 0.0) & (radius > 0.0)
+
+
+def image_planes(intr: Intrinsics, pose: Pose, max_range: float, near: float = 0.01):
+    """The frustum of :func:`visible` as six planes in the world: (normals (6, 3), offsets (6,),
+    margin factors (6,)), a Gaussian being visible when ``normals @ mean + offsets + factors *
+    margin`` is >= 0 on every plane (> 0 on the first): in front of ``near``, within
+    ``max_range`` of depth, and its footprint past none of the four image edges (each edge's test
+    on the projection, u + f margin / z >= 0.5 and so on, times the depth z > 0)."""
+    ax, ay, az = pose.R[:, 0], pose.R[:, 1], pose.R[:, 2]  # the camera's axes in the world
+    normals = jnp.stack([az, -az,
+                         intr.fx * ax + (intr.cx - 0.5) * az, -intr.fx * ax + (intr.width - 0.5 - intr.cx) * az,
+                         intr.fy * ay + (intr.cy - 0.5) * az, -intr.fy * ay + (intr.height - 0.5 - intr.cy) * az])
+    offsets = -(normals[:, 0] * pose.t[0] + normals[:, 1] * pose.t[1] + normals[:, 2] * pose.t[2])
+    offsets = offsets + jnp.array([-near, max_range, 0.0, 0.0, 0.0, 0.0], jnp.float32)
+    return normals, offsets, jnp.array([0.0, 0.0, intr.fx, intr.fx, intr.fy, intr.fy], jnp.float32)
+
+
+def in_image(means, margin, ok, intr: Intrinsics, pose: Pose, *, max_range: float = 5.0, near: float = 0.01):
+    """(N,) bool from :func:`view_terms`: in front (depth > near), within ``max_range`` and the
+    footprint touching the image, on the camera-frame coordinates (the planes of
+    :func:`image_planes`; multiplied out by the depth, no division)."""
+    # ``pose.to_camera`` written per coordinate: the (N, 3) layout costs 4x in this loop.
+    dx, dy, dz = means[..., 0] - pose.t[0], means[..., 1] - pose.t[1], means[..., 2] - pose.t[2]
+    R = pose.R
+    x = dx * R[0, 0] + dy * R[1, 0] + dz * R[2, 0]
+    y = dx * R[0, 1] + dy * R[1, 1] + dz * R[2, 1]
+    z = dx * R[0, 2] + dy * R[1, 2] + dz * R[2, 2]
+    mx, my = intr.fx * margin, intr.fy * margin
+    return (ok & (z > near) & (z <= max_range)
+            & (intr.fx * x + (intr.cx - 0.5) * z + mx >= 0.0)
+            & (-intr.fx * x + (intr.width - 0.5 - intr.cx) * z + mx >= 0.0)
+            & (intr.fy * y + (intr.cy - 0.5) * z + my >= 0.0)
+            & (-intr.fy * y + (intr.height - 0.5 - intr.cy) * z + my >= 0.0))
+
+
 def visible(g: Gaussians, intr: Intrinsics, pose: Pose, *, max_range: float = 5.0, near: float = 0.01,
             depth_image=None, depth_tolerance: float = 0.1):
     """(N,) bool v(x, g) for one pose: in front, within range, its projection inside the image.
@@ -167,14 +215,10 @@ def visible(g: Gaussians, intr: Intrinsics, pose: Pose, *, max_range: float = 5.
     A Gaussian with a non-finite parameter is visible from no pose, and a pose with a non-finite
     entry sees no Gaussian (the renderer's projection culls both).
     """
-    proj = project(g, intr, pose, near=near)
-    u, v = proj.means2d[:, 0], proj.means2d[:, 1]
-    ex = proj.footprint * proj.radii2d[:, 0]
-    ey = proj.footprint * proj.radii2d[:, 1]
-    d = proj.depths
-    vis = proj.visible & (d <= max_range)
-    vis = vis & (u + ex >= 0.5) & (u - ex <= intr.width - 0.5) & (v + ey >= 0.5) & (v - ey <= intr.height - 0.5)
+    vis = in_image(*view_terms(g), intr, pose, max_range=max_range, near=near)
     if depth_image is not None:
+        proj = project(g, intr, pose, near=near)
+        u, v, d = proj.means2d[:, 0], proj.means2d[:, 1], proj.depths
         on = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
         j = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, intr.width - 1)
         i = jnp.clip(jnp.floor(v).astype(jnp.int32), 0, intr.height - 1)
@@ -266,7 +310,7 @@ def _view_utility(g, uncertainty, intr, poses, lambda_xi, mode, max_range, groun
 
 def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, lambda_xi: float = 1.0,
                  mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1,
-                 occlusion: Occlusion | None = None) -> jax.Array:
+                 occlusion: Occlusion | None = None, culled: bool = True) -> jax.Array:
     """(P,) heuristic utility xi of P candidate poses (paper eq. 10), one vmapped call.
 
     Args:
@@ -275,15 +319,233 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, la
       mode: "count" (eq. 10) or "sum" (RT-GuIDE-sum: sum of u over visible Gaussians).
       occlusion: None (v(x, g) as the paper: in front, in range, in the image) or an
         :class:`Occlusion` (also not hidden behind nearer Gaussians).
+      culled: without occlusion, test blocks of nearby Gaussians against each pose's frustum
+        first and only the Gaussians of the blocks it cuts one by one
+        (:func:`culled_view_utility`); False: every Gaussian for every pose (the reference).
 
     Non-finite inputs are left out: a Gaussian with a NaN or inf parameter, or with a NaN or inf
     u, counts for no pose (and is not in the classes' mean and std); a pose with a NaN or inf
     entry sees nothing and gets 0.
     """
     uncertainty, poses = utility_inputs(g, uncertainty, poses, mode)
+    if occlusion is None and culled:
+        return culled_view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range),
+                                   float(ground_band))
     return _view_utility(g, uncertainty, intr, poses, jnp.float32(lambda_xi), mode, float(max_range),
                          float(ground_band), occlusion)
 
+
+# ---------------------------------------------------- the culled utility (no occlusion)
+#
+# Without occlusion, v(x, g) is a point-in-polytope test: with z the depth, a Gaussian is visible
+# when near < z <= max_range and its footprint (``footprint * fx r / z`` pixels) touches the
+# image; times z > 0 each image-bound test is linear in the mean, with the margin
+# m = footprint * r on its side.  So the map is cut into blocks of BLOCK Gaussians that are near
+# each other (sorted by the Morton code of their means), and each pose tests each block's box
+# against its six planes: a block wholly inside adds its precomputed H and L counts, a block
+# wholly outside nothing, and only the Gaussians of the blocks the planes cut are tested one by
+# one, by the same :func:`visible` as the dense path.  The answers are the dense path's: the box
+# tests have a slack (:data:`BOX_SLACK`) far above float32 rounding, so no Gaussian within
+# rounding of a plane is decided at the block level.
+
+BLOCK = 16  # Gaussians per block (16 and 32 were fastest for 1024 poses x 1e5 on 2 CPU cores)
+BOX_SLACK = 1e-4  # metres (plus 1e-5 of the box centre's norm) added to every block's box
+
+
+class UtilityBlocks(NamedTuple):
+    """The Gaussians that count, sorted into blocks of nearby ones (:func:`utility_blocks`).
+
+    ``slots`` (nb, 5, B), one row per block so that a block is one contiguous gather: the
+    means' x, y, z and the margin (:func:`view_terms`), and the weight: the class (mode
+    "count": EXCLUDED in padding slots) or u ("sum": 0 there).  Per block (nb,):
+    ``lo`` / ``hi`` the box of its Gaussians' means, ``margin`` their largest footprint *
+    radius (metres), ``high`` / ``low`` how many are in H / L, ``usum`` the sum of their u,
+    ``live`` whether it holds any.  The last block is always dead (the fill of the per-pose
+    gathers).  A Gaussian counts when it can be seen and weighs in the mode: in H or L
+    ("count"), in any class ("sum").
+    """
+
+    slots: jax.Array
+    lo: jax.Array
+    hi: jax.Array
+    margin: jax.Array
+    high: jax.Array
+    low: jax.Array
+    usum: jax.Array
+    live: jax.Array
+
+
+def _spread_bits(v):
+    """10-bit integers -> their bits at every third position (one axis of a Morton code)."""
+    v = v & 0x3FF
+    v = (v | (v << 16)) & 0x030000FF
+    v = (v | (v << 8)) & 0x0300F00F
+    v = (v | (v << 4)) & 0x030C30C3
+    return (v | (v << 2)) & 0x09249249
+
+
+def _counted(g: Gaussians, cls, mode):
+    terms = view_terms(g)
+    weighs = ((cls == HIGH) | (cls == LOW)) if mode == "count" else (cls != EXCLUDED)
+    return terms, terms[2] & weighs
+
+
+def morton_codes(means, counted):
+    """(N,) uint32 Morton codes of the counted Gaussians' means (10 bits per axis over their box);
+    the others get the largest code (they sort last)."""
+    lo = jnp.min(jnp.where(counted[:, None], means, jnp.inf), axis=0)
+    hi = jnp.max(jnp.where(counted[:, None], means, -jnp.inf), axis=0)
+    q = jnp.floor((means - lo) * (1023.0 / jnp.maximum(hi - lo, 1e-6)))
+    q = jnp.clip(jnp.where(counted[:, None], q, 0.0), 0, 1023).astype(jnp.uint32)
+    code = _spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << 1) | (_spread_bits(q[:, 2]) << 2)
+    return jnp.where(counted, code, jnp.uint32(0xFFFFFFFF))
+
+
+def morton_order(codes, host: bool | None = None):
+    """(N,) int32 slot order by :func:`morton_codes` (stable).  ``host``: NumPy's sort (the
+    default on the CPU, where it is several times faster than XLA's), else XLA's."""
+    if jax.default_backend() == "cpu" if host is None else host:
+        return jnp.asarray(np.argsort(np.asarray(codes), kind="stable").astype(np.int32))
+    return _xla_argsort(codes)
+
+
+@jax.jit
+def _xla_argsort(codes):
+    return jnp.argsort(codes, stable=True).astype(jnp.int32)
+
+
+def utility_blocks(g: Gaussians, cls, u, mode: str, n_blocks: int, block: int = BLOCK, order=None) -> UtilityBlocks:
+    """The first ``n_blocks`` blocks of ``block`` Gaussians in ``order`` (by default
+    :func:`morton_order`; enough blocks to hold every counted Gaussian and a dead block: see
+    :func:`culled_view_utility`)."""
+    (means, margin, _), counted = _counted(g, cls, mode)
+    n = g.capacity
+    if order is None:
+        order = _xla_argsort(morton_codes(means, counted))
+    order = jnp.concatenate([order, jnp.full((max(n_blocks * block - n, 0),), n, order.dtype)])[: n_blocks * block]
+    order = order.reshape(n_blocks, block)
+    take = lambda x, fill: jnp.concatenate([x, jnp.full((1,) + x.shape[1:], fill, x.dtype)])[order]  # noqa: E731
+    on = take(counted, False)
+    m = take(means, 0.0)
+    mg = take(margin, 0.0)
+    c = jnp.where(on, take(cls, EXCLUDED), EXCLUDED)
+    w = jnp.where(on, take(u, 0.0), 0.0)
+    weight = c.astype(jnp.float32) if mode == "count" else w
+    return UtilityBlocks(
+        slots=jnp.stack([m[..., 0], m[..., 1], m[..., 2], mg, weight], axis=1),
+        lo=jnp.min(jnp.where(on[..., None], m, jnp.inf), axis=1),
+        hi=jnp.max(jnp.where(on[..., None], m, -jnp.inf), axis=1),
+        margin=jnp.max(jnp.where(on, mg, 0.0), axis=1),
+        high=jnp.sum(c == HIGH, axis=1).astype(jnp.int32),
+        low=jnp.sum(c == LOW, axis=1).astype(jnp.int32),
+        usum=jnp.sum(w, axis=1),
+        live=jnp.any(on, axis=1))
+
+
+def _block_status(blocks: UtilityBlocks, intr: Intrinsics, pose: Pose, max_range: float, near: float = 0.01):
+    """(inside (nb,), cut (nb,)) for one pose: every Gaussian of the block is visible / the
+    frustum's planes cut the block (it is neither wholly inside nor wholly outside)."""
+    normals, offsets, k = image_planes(intr, pose, max_range, near)
+    centre = 0.5 * (blocks.lo + blocks.hi)
+    slack = BOX_SLACK * (1.0 + 0.1 * jnp.sqrt(jnp.sum(centre * centre, axis=1)))
+    ext = 0.5 * (blocks.hi - blocks.lo) + slack[:, None]
+    inside = outside = None
+    for j in range(6):  # plane by plane on (nb,) vectors: one elementwise loop, no reduction over 6
+        n = normals[j]
+        mid = centre[:, 0] * n[0] + centre[:, 1] * n[1] + centre[:, 2] * n[2] + offsets[j]
+        spread = ext[:, 0] * jnp.abs(n[0]) + ext[:, 1] * jnp.abs(n[1]) + ext[:, 2] * jnp.abs(n[2])
+        i, o = mid - spread > 0.0, mid + spread + k[j] * blocks.margin < 0.0
+        inside, outside = (i, o) if j == 0 else (inside & i, outside | o)
+    live = blocks.live & jnp.all(jnp.isfinite(pose.R)) & jnp.all(jnp.isfinite(pose.t))  # a non-finite pose sees nothing
+    return inside & live, live & ~inside & ~outside
+
+
+def _block_counts(slots, intr, pose, mode, max_range):
+    """(H, L) counts ("count") or (sum of u, 0) ("sum") over one block's Gaussians (``slots``
+    (5, B), :class:`UtilityBlocks`) visible from ``pose``."""
+    vis = in_image(slots[:3].T, slots[3], slots[4] != EXCLUDED if mode == "count" else True, intr, pose,
+                   max_range=max_range)
+    if mode == "sum":
+        return jnp.sum(jnp.where(vis, slots[4], 0.0)), jnp.float32(0.0)
+    return (jnp.sum(vis & (slots[4] == HIGH)).astype(jnp.float32),
+            jnp.sum(vis & (slots[4] == LOW)).astype(jnp.float32))
+
+
+@functools.partial(jax.jit, static_argnames=("mode", "ground_band"))
+def _classes(g, uncertainty, mode, ground_band):
+    """(classes, how many Gaussians count, their Morton codes)."""
+    cls = classify(uncertainty, planning_mask(g, ground_band=ground_band))
+    (means, _, _), counted = _counted(g, cls, mode)
+    return cls, jnp.sum(counted), morton_codes(means, counted)
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range", "n_blocks", "block"))
+def _block_pass(g, cls, uncertainty, order, intr, R, t, mode, max_range, n_blocks, block):
+    blocks = utility_blocks(g, cls, uncertainty, mode, n_blocks, block, order)
+    inside, cut = jax.vmap(lambda R, t: _block_status(blocks, intr, Pose(R, t), max_range))(R, t)  # (P, nb)
+    # The wholly seen blocks' sums as products (a masked sum over nb per pose costs 3x more here);
+    # counts stay exact in float32 below 2^24.
+    inside = inside.astype(jnp.float32)
+    if mode == "sum":
+        high, low = inside @ blocks.usum, jnp.zeros(R.shape[0], jnp.float32)
+    else:
+        high, low = inside @ blocks.high.astype(jnp.float32), inside @ blocks.low.astype(jnp.float32)
+    return blocks, cut, high, low, jnp.sum(cut)
+
+
+@functools.partial(jax.jit, static_argnames=("pairs", "n_blocks"))
+def _cut_pairs(cut, pairs, n_blocks):
+    return jnp.nonzero(cut, size=pairs, fill_value=(0, n_blocks - 1))
+
+
+def cut_pairs(cut, n_cut: int, pairs: int, host: bool | None = None):
+    """The (pose, block) pairs of the (P, nb) ``cut`` matrix, row by row, padded to ``pairs`` with
+    (pose 0, the dead last block).  ``host``: NumPy's nonzero (the default on the CPU, where
+    XLA's, a cumulative sum and a scatter over all P x nb entries, costs ten times more), else
+    XLA's (the default on other backends)."""
+    if not (jax.default_backend() == "cpu" if host is None else host):
+        return _cut_pairs(cut, pairs, cut.shape[1])
+    pose_id, block_id = np.nonzero(np.asarray(cut))
+    fill = pairs - n_cut
+    return (jnp.asarray(np.concatenate([pose_id, np.zeros(fill, pose_id.dtype)]).astype(np.int32)),
+            jnp.asarray(np.concatenate([block_id, np.full(fill, cut.shape[1] - 1, block_id.dtype)]).astype(np.int32)))
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range"))
+def _pair_pass(blocks, pose_id, block_id, high, low, intr, R, t, lambda_xi, mode, max_range):
+    ph, pl = jax.vmap(lambda p, b: _block_counts(blocks.slots[b], intr, Pose(R[p], t[p]), mode, max_range))(
+        pose_id, block_id)
+    high = high + jax.ops.segment_sum(ph, pose_id, R.shape[0])
+    low = low + jax.ops.segment_sum(pl, pose_id, R.shape[0])
+    return high if mode == "sum" else high - lambda_xi * low
+
+
+def _bucket(n: int, least: int) -> int:
+    """The least of 2^k and 3 * 2^(k - 1) (k >= 1) that is >= n, and >= ``least``: few compiled
+    shapes, at most 1.5x the room needed."""
+    p = 1 << max(n - 1, 0).bit_length()
+    return max(least, 3 * p // 4 if p >= 4 and n <= 3 * p // 4 else p)
+
+
+def culled_view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, lambda_xi, mode: str,
+                        max_range: float, ground_band: float, block: int = BLOCK,
+                        host: bool | None = None) -> jax.Array:
+    """:func:`view_utility` without occlusion, through :class:`UtilityBlocks`: the same answers.
+
+    Three compiled passes, each sized on the host by the one before (:func:`_bucket`: few
+    compiled shapes): the classes (how many Gaussians count) and their Morton codes; the blocks
+    and each pose's box tests against them (how many (pose, block) pairs the frusta cut); those
+    pairs, Gaussian by Gaussian.  ``host``: the sort and the pair list in NumPy (the default on
+    the CPU) or in XLA.  The work follows the counted Gaussians and the blocks the frusta cut, not the
+    map's capacity.
+    """
+    cls, counted, codes = _classes(g, uncertainty, mode, ground_band)
+    n_blocks = _bucket(-(-int(counted) // block) + 1, 2)  # one more: the dead block
+    blocks, cut, high, low, n_cut = _block_pass(g, cls, uncertainty, morton_order(codes, host), intr, poses.R,
+                                                poses.t, mode, max_range, n_blocks, block)
+    n_cut = int(n_cut)
+    pose_id, block_id = cut_pairs(cut, n_cut, _bucket(n_cut, 64), host)
+    return _pair_pass(blocks, pose_id, block_id, high, low, intr, poses.R, poses.t, lambda_xi, mode, max_range)
 
 # ---------------------------------------------------------- exact metrics
 
