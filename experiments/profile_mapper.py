@@ -228,6 +228,9 @@ def iteration_parts(m, intr, last):
                                                               chunk=cfg.chunk, devices=cfg.devices).color),
         "loss_forward": jax.jit(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp)),
         "loss_value_and_grad": jax.jit(jax.value_and_grad(lambda g, fr: mapping.mapping_loss(g, intr, fr, cfg, mp))),
+        # A forward and backward render of the same view and map, nothing else: the target's
+        # yardstick (an iteration <= 1.2x this).  The scalar is a fixed weighting of colour and depth.
+        "render_value_and_grad": jax.jit(jax.value_and_grad(lambda g, fr: _render_scalar(g, intr, fr, cfg, mp))),
         "train_step": lambda g, fr: m._step(g, m.opt_state, fr, None, max_pairs=mp),
     }
     out = {}
@@ -245,8 +248,17 @@ def iteration_parts(m, intr, last):
     t0 = time.perf_counter()
     jax.block_until_ready(adam(g, m.opt_state, grads))
     out["adam_update"] = round(1e3 * (time.perf_counter() - t0), 2)
-    out.update(max_pairs=mp, window_views=len(window))
+    out.update(max_pairs=mp, window_views=len(window),
+               train_step_over_render_value_and_grad=round(out["train_step"] / out["render_value_and_grad"], 3))
     return out
+
+
+def _render_scalar(g, intr, fr, cfg, mp):
+    from rtguide_jax import render
+
+    out = render.render(g, intr, fr.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity, max_pairs=mp,
+                        chunk=cfg.chunk, t_stop=cfg.t_stop, devices=cfg.devices)
+    return jnp.sum(out.color * jnp.nan_to_num(fr.rgb)) + jnp.sum(out.depth * jnp.nan_to_num(fr.depth))
 
 
 if __name__ == "__main__":

@@ -182,6 +182,14 @@ def _start_sinks(args):
 
 
 def cmd_explore(args) -> int:
+    clock = CompileClock()
+    try:
+        return _explore(args, clock)
+    finally:
+        clock.close()
+
+
+def _explore(args, clock) -> int:
     if args.budget is not None and not (math.isfinite(args.budget) and args.budget > 0):
         return _fail("--budget must be a finite, positive number of simulated seconds")
     if args.devices < 1:
@@ -238,7 +246,8 @@ def cmd_explore(args) -> int:
     t0 = time.perf_counter()
     _run_with_progress(explorer, budget, sinks, ckpt_dir, {"budget": budget, "scene": scene_name},
                        quiet=args.quiet)
-    result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0)
+    result = report.write_run(out, explorer, wall_time_s=time.perf_counter() - t0,
+                              extra={"compile": clock.summary()})
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items()}))
     print(_summary(result, out), file=sys.stderr)
     return 0
@@ -471,6 +480,50 @@ def use_compile_cache(directory: str | None = None) -> None:
     jax.config.update("jax_compilation_cache_dir", directory or compile_cache_dir())
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+class CompileClock:
+    """Seconds this process spent in JAX's tracing, lowering and backend compilation (the last
+    includes reading kernels from the persistent cache), and the cache's hits and misses, from
+    ``jax.monitoring``'s events; ``rtguide explore`` writes them to metrics.json as ``compile``."""
+
+    EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+              "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+              "/jax/core/compile/backend_compile_duration": "backend_s"}
+    COUNTS = {"/jax/compilation_cache/cache_hits": "cache_hits",
+              "/jax/compilation_cache/cache_misses": "cache_misses"}
+
+    def __init__(self):
+        import jax
+
+        self.totals = {**dict.fromkeys(self.EVENTS.values(), 0.0), **dict.fromkeys(self.COUNTS.values(), 0)}
+        self.by_function: dict[str, tuple[int, float]] = {}  # backend compilations (or cache reads): count, s
+        jax.monitoring.register_event_duration_secs_listener(self._duration)
+        jax.monitoring.register_event_listener(self._event)
+
+    def _duration(self, event, duration, **kwargs):
+        if event in self.EVENTS:
+            self.totals[self.EVENTS[event]] += float(duration)
+            if event.endswith("backend_compile_duration"):
+                n, t = self.by_function.get(kwargs.get("fun_name", "?"), (0, 0.0))
+                self.by_function[kwargs.get("fun_name", "?")] = (n + 1, t + float(duration))
+
+    def _event(self, event, **kwargs):
+        if event in self.COUNTS:
+            self.totals[self.COUNTS[event]] += 1
+
+    def close(self) -> None:
+        import jax
+
+        jax.monitoring.unregister_event_duration_listener(self._duration)
+        jax.monitoring.unregister_event_listener(self._event)
+
+    def summary(self) -> dict:
+        out = {k: round(v, 3) if isinstance(v, float) else v for k, v in self.totals.items()}
+        out["total_s"] = round(self.totals["trace_s"] + self.totals["lower_s"] + self.totals["backend_s"], 3)
+        top = sorted(self.by_function.items(), key=lambda kv: -kv[1][1])[:12]
+        out["backend_by_function"] = {name: {"kernels": n, "s": round(t, 3)} for name, (n, t) in top}
+        return out
 
 
 def main(argv=None) -> int:

@@ -11,8 +11,10 @@ import numpy as np
 from rtguide_jax import io as rio
 
 
-def write_run(out: str, explorer, *, wall_time_s: float) -> dict:
+def write_run(out: str, explorer, *, wall_time_s: float, extra: dict | None = None) -> dict:
+    """Evaluates the run and writes its outputs; ``extra`` goes into metrics.json as it is."""
     result, shots = explorer.evaluate()
+    result.update(extra or {})
     result.update(wall_time_s=float(wall_time_s), scene=getattr(explorer.scene, "name", None),
                   scene_file=scene_file(explorer.scene), seed=explorer.seed, policy=explorer.cfg.policy,
                   compute_per_step_s=float(np.median([h["wall_s"] for h in explorer.history])) if explorer.history else None)

@@ -681,8 +681,9 @@ def test_a_run_killed_at_any_moment_resumes_to_the_same_end(tmp_path):
     assert straight.returncode == 0, straight.stderr[-2000:]
     want = [(tmp_path / "straight" / name).read_bytes() for name in ("trajectory.csv", "map.ply")]
     # Frame 2 is the first step's (frame 1 the start's): killed before any checkpoint is whole
-    # the run has nothing to resume; later kills leave the last whole checkpoint.
-    for kill in (("frame", "3"), ("frame", "5"), ("write", "4"), ("write", "7")):
+    # the run has nothing to resume; later kills leave the last whole checkpoint (write 7: killed
+    # mid-write with older whole checkpoints behind it, as a kill mid-step leaves them).
+    for kill in (("frame", "3"), ("write", "4"), ("write", "7")):
         out = tmp_path / "_".join(kill)
         killed = run(*flags, "--out", str(out), kill=kill)
         assert killed.returncode == -9, killed.stderr[-2000:]

@@ -25,6 +25,12 @@ from rtguide_jax.plan import primitives, search
 from rtguide_jax.types import Intrinsics, camera_pose
 
 UNCERTAINTY_RULES = ("displacement", "per_step")
+# Wall seconds of a step's parts besides mapping (``map_s``), in its history row: the simulator's
+# render of the frame; the uncertainty update and the policy's bookkeeping of the frame; building
+# the planning map (collision index, utility inputs); the policy's decision (RT-GuIDE: regions,
+# viewpoints, the guidance tree); the primitive A* with the utility of its candidates.  The rest
+# of ``wall_s`` is ``bookkeeping_s``.
+STEP_PARTS = ("sim_s", "uncertainty_s", "planning_map_s", "guidance_s", "search_s")
 
 
 class Explorer:
@@ -60,6 +66,7 @@ class Explorer:
         self.evaluator = evaluation.Evaluator(scene, cfg.evaluation, self.intr, seed=seed)
         self.device_mesh = parallel.make_mesh() if cfg.shard else None
         self._map_s, self._frames = 0.0, 0  # mapping time and frames of the step in flight
+        self._clock = dict.fromkeys(STEP_PARTS, 0.0)  # the step's other parts (STEP_PARTS)
 
     @property
     def last_regions(self):
@@ -74,10 +81,13 @@ class Explorer:
     def observe(self, event: str = "observe"):
         """Renders the RGB-D frame at the robot's pose, maps it, updates the uncertainty."""
         pose = self.pose()
+        t_sim = time.perf_counter()
         rgb, depth = self.scene.render(self.intr, pose, key=jax.random.PRNGKey(self.seed * 100003 + len(self.log)))
         t_map = time.perf_counter()
+        self._clock["sim_s"] += t_map - t_sim
         upd = self.mapper.add_frame(rgb, depth, pose)
-        self._map_s += time.perf_counter() - t_map
+        t_unc = time.perf_counter()
+        self._map_s += t_unc - t_map
         self._frames += 1
         rule = self.cfg.uncertainty.rule
         self.uncertainty = info.update_uncertainty(self.uncertainty, upd.means_before, upd.means_after, upd.active,
@@ -85,6 +95,7 @@ class Explorer:
                                                    touched=None if rule == "displacement" else upd.touched,
                                                    per_step=rule == "per_step")
         self.policy.observe(self, depth, pose)
+        self._clock["uncertainty_s"] += time.perf_counter() - t_unc
         self.log.append({"t": self.sim_time, "x": float(self.state[0]), "y": float(self.state[1]),
                          "theta": float(self.state[2]), "step": self.step_count, "event": event})
         return upd
@@ -96,10 +107,15 @@ class Explorer:
 
     def plan(self):
         """The policy's decision and the A*'s plan towards its goal (None without a goal)."""
+        t0 = time.perf_counter()
         pmap = self.planning_map()
         self.last_index = pmap.index
+        t1 = time.perf_counter()
         decision = self.policy.decide(self, pmap)
         self.last_decision = decision
+        t2 = time.perf_counter()
+        self._clock["planning_map_s"] += t1 - t0
+        self._clock["guidance_s"] += t2 - t1
         if decision.goal is None:
             self.last_plan = None
             return None, decision
@@ -112,6 +128,7 @@ class Explorer:
             res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner)
             self.last_index = tight.index  # the index this plan was checked against (contacts)
         self.last_plan = res
+        self._clock["search_s"] += time.perf_counter() - t2
         return res, decision
 
     def bumps(self) -> np.ndarray:
@@ -166,6 +183,7 @@ class Explorer:
         """One receding-horizon iteration; returns its history row."""
         t0 = time.perf_counter()
         self._map_s, self._frames = 0.0, 0
+        self._clock = dict.fromkeys(STEP_PARTS, 0.0)
         if self.step_count == 0 and not self.log:
             self.observe("start")
         t_plan = time.perf_counter()
@@ -197,6 +215,8 @@ class Explorer:
                "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "branch": branch,
                "segments": int(branch == "plan"), "status": None if res is None else res.status,
                "expansions": None if res is None else int(res.expansions), "collisions": self.collisions}
+        row.update(self._clock)
+        row["bookkeeping_s"] = row["wall_s"] - row["map_s"] - sum(self._clock.values())
         self.history.append(row)
         return row
 
