@@ -477,23 +477,42 @@ def query(points, origin, cell, dims, order, start, centres, reach_sq, planar=Fa
     stop = jnp.where(inside, last + 1, 0).reshape(-1)
     per_point = inside.shape[1] * inside.shape[2]
     cnt = start[stop] - start[cid]  # (M * L * k,) candidates of each (point, run) pair
-    ends = jnp.cumsum(cnt)
-    first = ends - cnt
-    total = ends[-1] if m else jnp.int32(0)
+    total = jnp.sum(cnt)
+    return jnp.where(finite, _walk_pairs(cnt, start[cid], per_point, points, order, centres, reach_sq, column,
+                                         m, chunk), jnp.int32(n)), total
 
-    # (point, cell) pairs expand into (point, Gaussian) candidates, numbered 0 .. total - 1 in
-    # pair order; candidate q belongs to the first pair whose end is past q.  A while loop takes
-    # them ``chunk`` at a time, so the work follows the candidates and no buffer is sized.
+
+# Candidates of one (point, run) pair a work unit of the walk tests: a unit's candidates are
+# consecutive in ``order``, so only the unit, not each candidate, looks up its pair.
+WALK_DEPTH = 16
+
+
+def _walk_pairs(cnt, first, per_point, points, order, centres, reach_sq, column, m, chunk):
+    """(M,) hits: for each (point, run) pair q, its ``cnt[q]`` candidates ``order[first[q] + j]``
+    tested against its point.  Each pair's candidates are cut into units of WALK_DEPTH (the last
+    one padded), numbered over all pairs; a while loop takes ``chunk / WALK_DEPTH`` units at a
+    time, so the work follows the candidates (plus at most WALK_DEPTH - 1 padding per pair) and
+    one search finds the pair of WALK_DEPTH candidates."""
+    n, q = centres.shape[0], cnt.shape[0]
+    width = max(chunk // WALK_DEPTH, 1)
+    units = (cnt + WALK_DEPTH - 1) // WALK_DEPTH
+    ends = jnp.cumsum(units)
+    starts = ends - units
+    total = ends[-1] if q else jnp.int32(0)
+    depth = jnp.arange(WALK_DEPTH, dtype=jnp.int32)
+
     def body(state):
         i, hits = state
-        slot = i * chunk + jnp.arange(chunk, dtype=jnp.int32)
-        pair = jnp.clip(jnp.searchsorted(ends, slot, side="right"), 0, cnt.shape[0] - 1)
-        gauss = order[jnp.clip(start[cid[pair]] + slot - first[pair], 0, max(n - 1, 0))]
+        u = i * width + jnp.arange(width, dtype=jnp.int32)
+        pair = jnp.clip(jnp.searchsorted(ends, u, side="right"), 0, max(q - 1, 0))
+        jj = (u - starts[pair])[:, None] * WALK_DEPTH + depth[None, :]  # (width, D) candidates of the unit
+        ok = (u < total)[:, None] & (jj < cnt[pair][:, None])
+        gauss = order[jnp.clip(first[pair][:, None] + jj, 0, max(n - 1, 0))]
         owner = pair // per_point
-        d2 = _dist_sq(centres[gauss], points[owner], column)
-        hit = (slot < total) & (d2 < reach_sq[gauss])
-        return i + 1, hits + jax.ops.segment_sum(hit.astype(jnp.int32), owner, m)
+        d2 = _dist_sq(centres[gauss], points[owner][:, None, :], column)
+        hit = jnp.sum(ok & (d2 < reach_sq[gauss]), axis=1, dtype=jnp.int32)
+        return i + 1, hits + jax.ops.segment_sum(hit, owner, m)
 
-    rounds = (total + chunk - 1) // chunk
-    _, counts = jax.lax.while_loop(lambda s: s[0] < rounds, body, (jnp.int32(0), jnp.zeros((m,), jnp.int32)))
-    return jnp.where(finite, counts, jnp.int32(n)), total
+    rounds = (total + width - 1) // width
+    return jax.lax.while_loop(lambda s: s[0] < rounds, body, (jnp.int32(0), jnp.zeros((m,), jnp.int32)))[1]
+
