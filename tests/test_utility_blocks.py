@@ -132,11 +132,11 @@ def test_a_growing_map_compiles_once_per_bucket():
     """A map growing from 300 to 336 Gaussians: the block pass compiles once per bucket of blocks
     (a few), not once per map."""
     rng = np.random.default_rng(11)
-    before = info._block_pass._cache_size()
+    info._block_pass.clear_cache()  # other tests may have compiled some of these shapes
     buckets = set()
     for n in range(300, 340, 4):
         g, u, poses = random_map(rng, n, box=3.0, bad=0.0)
         info.culled_view_utility(g, u, INTR, poses, jnp.float32(1.0), "count", 5.0, 0.1, block=16)
         counted = int(info._classes(g, u, "count", 0.1)[1])
         buckets.add(info._bucket(-(-counted // 16) + 1, 2))
-    assert info._block_pass._cache_size() - before == len(buckets) < 10
+    assert info._block_pass._cache_size() == len(buckets) < 10
