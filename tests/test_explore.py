@@ -693,3 +693,41 @@ def test_a_run_killed_at_any_moment_resumes_to_the_same_end(tmp_path):
         assert resumed.returncode == 0, (kill, resumed.stderr[-2000:])
         got = [(out / name).read_bytes() for name in ("trajectory.csv", "map.ply")]
         assert got == want, kill
+
+
+def test_gt_survey_gives_up_a_stop_it_gets_no_nearer_to_though_plans_succeed_in_turn():
+    """A plan that moves one segment and then fails, over and over, resets the failures in a row
+    every other step; the stop is dropped once PATIENCE steps have not brought the robot PROGRESS
+    nearer (in travel distance), and kept while they do; the count survives a checkpoint."""
+    from rtguide_jax.policies import gt_survey
+
+    scene = sim.make_scene("box_room")  # free along y = 1.5 from x = 0.5 to 3.5
+    ex = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
+    gt = ex.policy
+    gt.decide(ex, None)
+    far, other = (0.6, 1.5), (3.4, 2.4)
+    ex.state[:] = (3.4, 1.5, 0.0)
+    gt.stops = [(far[0], far[1], [0.0]), (other[0], other[1], [0.0])]
+    gt.nearest, gt.idle = float("inf"), 0
+    for k in range(gt_survey.PATIENCE + 1):  # no nearer: the robot stays; plans fail every other step
+        ex.stuck = k % 2
+        d = gt.decide(ex, None)
+        assert np.allclose(gt.stops[0][:2], far) and d.goal is not None, k
+    arrays, meta = ex.state_dict()
+    again = explore.Explorer(scene, config.replace(SMALL, "policy", "gt"), seed=0)
+    again.load_state_dict(arrays, meta)
+    assert again.policy.idle == gt.idle == gt_survey.PATIENCE and again.policy.nearest == gt.nearest
+    gt.decide(ex, None)  # one step more without progress: given up
+    assert np.allclose(gt.stops[0][:2], other) and gt.idle in (0, 1)
+    # Steady progress keeps a stop however many steps the way takes.
+    gt.stops = [(far[0], far[1], [0.0]), (other[0], other[1], [0.0])]
+    gt.nearest, gt.idle = float("inf"), 0
+    ex.state[:] = (3.4, 1.5, 0.0)
+    steps = 0
+    while ex.state[0] > far[0] + 1.0:
+        ex.stuck = steps % 2
+        if steps % 3 == 0:  # 0.4 m nearer every third step
+            ex.state[0] -= 0.4
+        gt.decide(ex, None)
+        steps += 1
+    assert steps > gt_survey.PATIENCE and np.allclose(gt.stops[0][:2], far)

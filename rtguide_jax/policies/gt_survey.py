@@ -11,8 +11,11 @@ observable; the view that sees the most of those still unseen is taken until eve
 is seen.  The chosen views' positions are visited in a short order (nearest neighbour by travel
 distance from the start, then 2-opt on the travel distances), each reached along the grid path with
 the same primitive planner as every method; at a position the robot turns in place (towards the
-nearest) until it has faced each of the position's chosen yaws.  A position is dropped when its yaws are done or after
-``FAILED_PLANS`` failed plans in a row towards it.  When none is left, ``survey_done_at`` records
+nearest) until it has faced each of the position's chosen yaws.  A position is dropped when its yaws are done, after
+``FAILED_PLANS`` failed plans in a row towards it, or when ``PATIENCE`` steps towards it have not
+brought the robot ``PROGRESS`` metres nearer (in travel distance over the true floor) than it has been (a plan that moves one segment and
+then fails, over and over, resets the failures every other step; the commitment rule of
+``policies.commitment`` gives up a target the same way).  When none is left, ``survey_done_at`` records
 the simulated time and the survey starts again in the reverse order (from where the robot is), so
 the reference spends the same budget as every method: the paper's GT map is built from its
 survey's data offline, trained for as long as it needs, and a second pass is the closed-loop
@@ -37,6 +40,8 @@ FAILED_PLANS = 3  # failed plans in a row after which a position is dropped
 REACHED = 0.5  # metres: a position this near is reached
 FACED = math.radians(30.0)  # a chosen yaw this near the heading is faced
 TURN_STEPS = 10  # steps of turning at a stop after which its yaws left are given up (more than a full turn)
+PATIENCE = 10  # steps towards a stop without PROGRESS after which it is dropped (CommitmentConfig's values)
+PROGRESS = 0.3  # metres nearer than the nearest the robot has been to the stop
 
 _VISIBILITY: dict = {}  # (scene name, settings) -> (candidate views, visibility matrix): one per process
 
@@ -95,6 +100,8 @@ class GTSurvey(PolicyBase):
         self.passes = 0  # passes of the survey begun
         self.arrived = False  # at the current stop, turning to its yaws
         self.turns = 0  # steps turned at the current stop
+        self.nearest = math.inf  # the nearest the robot has been to the current stop (metres)
+        self.idle = 0  # steps towards the current stop since it last came PROGRESS nearer
         self.survey_done_at: float | None = None
         self._grid = None
 
@@ -187,15 +194,27 @@ class GTSurvey(PolicyBase):
                     nearest = min(yaws, key=lambda w: abs(float(wrap(w - world.state[2]))))
                     return Decision(None, [], look_around=True, turn=1 if wrap(nearest - world.state[2]) >= 0 else -1)
             if self.arrived or world.stuck >= FAILED_PLANS:
-                self.stops.pop(0)
-                self.arrived, self.turns = False, 0
-                world.stuck = 0
+                self._next(world)
                 continue
             grid = self.grid()
             dist = grid.distances(world.state[:2])
+            gap = float(dist[tuple(grid.cell((x, y)))])  # progress in travel distance over the true floor
+            if gap < self.nearest - PROGRESS:
+                self.nearest, self.idle = gap, 0
+            else:
+                self.idle += 1
+            if self.idle > PATIENCE:
+                self._next(world)
+                continue
             goal = along(grid.path(dist, (x, y)), (x, y), self.cfg.guidance.frontier_horizon)
             return Decision(goal, [tuple(world.state[:2]), (x, y)])
         return None
+
+    def _next(self, world) -> None:
+        """The current stop is done or given up: on to the next, with a clean count."""
+        self.stops.pop(0)
+        self.arrived, self.turns, self.nearest, self.idle = False, 0, math.inf, 0
+        world.stuck = 0
 
     def grid(self) -> FrontierMap:
         """The true free floor on a 5 cm grid (cells where the robot's disc plus 5 cm fits)."""
@@ -213,7 +232,8 @@ class GTSurvey(PolicyBase):
 
     def state_dict(self):
         return {}, {"survey_stops": self.stops, "survey_plan": self.plan, "survey_passes": self.passes,
-                    "survey_arrived": self.arrived, "survey_turns": self.turns, "survey_done_at": self.survey_done_at}
+                    "survey_arrived": self.arrived, "survey_turns": self.turns, "survey_done_at": self.survey_done_at,
+                    "survey_nearest": None if math.isinf(self.nearest) else self.nearest, "survey_idle": self.idle}
 
     def load_state_dict(self, arrays, meta):
         stops = meta.get("survey_stops")
@@ -223,3 +243,6 @@ class GTSurvey(PolicyBase):
         self.arrived = bool(meta.get("survey_arrived", False))
         self.turns = int(meta.get("survey_turns", 0))
         self.survey_done_at = meta.get("survey_done_at")
+        nearest = meta.get("survey_nearest")
+        self.nearest = math.inf if nearest is None else float(nearest)
+        self.idle = int(meta.get("survey_idle", 0))
