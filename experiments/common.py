@@ -106,6 +106,21 @@ TIMING_FIELDS = ("wall_time_s", "compute_per_step_s", "plan_per_step_s", "map_pe
                  "resumed")
 
 
+def parse_settings(items) -> dict:
+    """``--set PATH=VALUE ...`` as {path: value} in path order, each value read as JSON (else as
+    text); raises ValueError for an item without a path or a value."""
+    out = {}
+    for item in items:
+        path, eq, text = item.partition("=")
+        if not eq or not path or not text:
+            raise ValueError(f"{item!r} is not PATH=VALUE")
+        try:
+            out[path] = json.loads(text)
+        except json.JSONDecodeError:
+            out[path] = text
+    return dict(sorted(out.items()))
+
+
 def method_config(method: str, devices: int = 1, settings: dict | None = None):
     """The ExploreConfig of ``method`` (METHODS), with the mapper on ``devices`` devices and the
     dotted ``settings`` (e.g. {"camera.width": 80}) over it.  The A* is bounded by expansions only

@@ -35,15 +35,10 @@ def main():
     ap.add_argument("--note", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
-    settings = {}
-    for item in args.set:
-        path, _, value = item.partition("=")
-        if not value:
-            ap.error(f"--set wants PATH=VALUE, got {item!r}")
-        try:
-            settings[path] = json.loads(value)
-        except ValueError:
-            settings[path] = value
+    try:
+        settings = common.parse_settings(args.set)
+    except ValueError as e:
+        ap.error(f"--set: {e}")
     machine = common.provenance(args.note, __file__)
     cfg = common.method_config("rtguide", settings=settings)
     row, ex = common.run_one(sim.make_scene(args.scene), args.scene, "rtguide", budget=args.budget, seed=args.seed,

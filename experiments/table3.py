@@ -41,7 +41,7 @@ import multiprocessing
 
 import numpy as np
 
-from common import METHODS, TIMING_FIELDS, machine_info  # beside this script
+from common import METHODS, TIMING_FIELDS, machine_info, parse_settings  # beside this script
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -167,20 +167,6 @@ def run_cells(todo: list[dict], args, commit: str, settings: dict) -> None:
             f.result()
             c = futures[f]
             print(f"done: {cell_name(c['scene'], c['method'], c['seed'])}", flush=True)
-
-
-def grid_settings(args) -> dict:
-    """--set PATH=VALUE ... as {path: value}, each value read as JSON (else as text)."""
-    out = {}
-    for item in args.settings:
-        path, eq, text = item.partition("=")
-        if not eq or not path:
-            raise ValueError(f"{item!r} is not PATH=VALUE")
-        try:
-            out[path] = json.loads(text)
-        except json.JSONDecodeError:
-            out[path] = text
-    return dict(sorted(out.items()))
 
 
 def mean_se(values) -> tuple[float, float, int]:
@@ -399,7 +385,7 @@ def main(argv=None):
         grid["seeds"] = sorted(set(args.seeds))
     grid["scenes"] = [(sc, float(b)) for sc, b in grid["scenes"]]
     try:
-        grid["settings"] = grid_settings(args)
+        grid["settings"] = parse_settings(args.settings)
         from common import method_config
 
         method_config(grid["methods"][0], settings=grid["settings"])  # an unknown setting is an error here

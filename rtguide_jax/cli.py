@@ -502,11 +502,14 @@ class CompileClock:
         jax.monitoring.register_event_listener(self._event)
 
     def _duration(self, event, duration, **kwargs):
-        if event in self.EVENTS:
-            self.totals[self.EVENTS[event]] += float(duration)
-            if event.endswith("backend_compile_duration"):
-                n, t = self.by_function.get(kwargs.get("fun_name", "?"), (0, 0.0))
-                self.by_function[kwargs.get("fun_name", "?")] = (n + 1, t + float(duration))
+        key = self.EVENTS.get(event)
+        if key is None:
+            return
+        self.totals[key] += float(duration)
+        if key == "backend_s":
+            name = kwargs.get("fun_name", "?")
+            n, t = self.by_function.get(name, (0, 0.0))
+            self.by_function[name] = (n + 1, t + float(duration))
 
     def _event(self, event, **kwargs):
         if event in self.COUNTS:

@@ -401,10 +401,15 @@ def morton_codes(means, counted):
     return jnp.where(counted, code, jnp.uint32(0xFFFFFFFF))
 
 
+def _on_host(host: bool | None) -> bool:
+    """Whether the culled utility's sort and pair list run in NumPy: ``host``, by default on the
+    CPU backend (where XLA's sort and nonzero cost 5-10x more), XLA's elsewhere."""
+    return jax.default_backend() == "cpu" if host is None else host
+
+
 def morton_order(codes, host: bool | None = None):
-    """(N,) int32 slot order by :func:`morton_codes` (stable).  ``host``: NumPy's sort (the
-    default on the CPU, where it is several times faster than XLA's), else XLA's."""
-    if jax.default_backend() == "cpu" if host is None else host:
+    """(N,) int32 slot order by :func:`morton_codes` (stable), in NumPy or XLA (:func:`_on_host`)."""
+    if _on_host(host):
         return jnp.asarray(np.argsort(np.asarray(codes), kind="stable").astype(np.int32))
     return _xla_argsort(codes)
 
@@ -500,10 +505,9 @@ def _cut_pairs(cut, pairs, n_blocks):
 
 def cut_pairs(cut, n_cut: int, pairs: int, host: bool | None = None):
     """The (pose, block) pairs of the (P, nb) ``cut`` matrix, row by row, padded to ``pairs`` with
-    (pose 0, the dead last block).  ``host``: NumPy's nonzero (the default on the CPU, where
-    XLA's, a cumulative sum and a scatter over all P x nb entries, costs ten times more), else
-    XLA's (the default on other backends)."""
-    if not (jax.default_backend() == "cpu" if host is None else host):
+    (pose 0, the dead last block), by NumPy's nonzero or XLA's (:func:`_on_host`; XLA's is a
+    cumulative sum and a scatter over all P x nb entries)."""
+    if not _on_host(host):
         return _cut_pairs(cut, pairs, cut.shape[1])
     pose_id, block_id = np.nonzero(np.asarray(cut))
     fill = pairs - n_cut
