@@ -146,15 +146,15 @@ def _nested(flat: dict) -> dict:
 
 
 def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, folder: str, checkpoint_every: int = 0,
-            devices: int = 1, cfg=None, progress: bool = True):
+            devices: int = 1, cfg=None, progress: bool = True, commit: str | None = None):
     """One run of ``method`` on ``scene`` to ``budget`` simulated seconds; returns its row and the
     explorer.
 
     With ``checkpoint_every`` > 0 the run is checkpointed every that many steps (the CLI's format:
     arrays and JSON, written atomically) under FOLDER/checkpoint, and a run interrupted there (a
     kill, a lost machine) goes on from its last checkpoint the next time it is asked for, if that
-    was made with the same scene, method, configuration, budget and seed (else it starts afresh, and
-    says so).  The checkpoint goes once the row is made.  A resumed row's seconds per step are those
+    was made with the same scene, method, configuration, budget and seed, and by the same ``commit``
+    of the code where one is named (else it starts afresh, and says so).  The checkpoint goes once the row is made.  A resumed row's seconds per step are those
     of the machines it ran on (each step's wall time is kept in the history); its wall_time_s adds
     up the processes' times.
     """
@@ -165,7 +165,8 @@ def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, fo
 
     cfg = cfg or method_config(method, devices)
     ckpt = os.path.join(folder, "checkpoint")
-    key = {"scene": scene_name, "method": method, "budget": budget, "seed": seed, "config": config.run_key(cfg)}
+    key = {"scene": scene_name, "method": method, "budget": budget, "seed": seed, "config": config.run_key(cfg),
+           **({"commit": commit} if commit else {})}
     t0 = time.perf_counter()
     ex = explore.Explorer(scene, cfg, seed=seed)
     spent = 0.0
@@ -177,8 +178,8 @@ def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, fo
             print(f"{scene_name} {method} seed {seed}: resumed at step {ex.step_count} ({ex.sim_time:.0f} sim s) "
                   f"from {ckpt}", flush=True)
         else:
-            print(f"{scene_name} {method} seed {seed}: the checkpoint in {ckpt} was made with other settings; "
-                  "starting afresh", flush=True)
+            print(f"{scene_name} {method} seed {seed}: the checkpoint in {ckpt} was made with other settings "
+                  "or code; starting afresh", flush=True)
 
     def save(ex):
         if checkpoint_every > 0 and ex.step_count % checkpoint_every == 0 and ex.sim_time < budget:

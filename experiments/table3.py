@@ -112,7 +112,7 @@ def run_cell(cell: dict, out: str, commit: str, checkpoint_every: int, cache_dir
     scene = sim.make_scene(cell["scene"])
     row, ex = run_one(scene, cell["scene"], cell["method"], budget=cell["budget"], seed=cell["seed"], folder=folder,
                       checkpoint_every=checkpoint_every, progress=sys.stderr.isatty(),
-                      cfg=method_config(cell["method"], settings=settings))
+                      cfg=method_config(cell["method"], settings=settings), commit=commit)
     row = json.loads(json.dumps(row, default=float))  # plain JSON types
     row.update(budget=cell["budget"], commit=commit, settings=settings or {})
     save_run(folder, ex, row)
@@ -251,7 +251,9 @@ def write_markdown(path, rows, grid, stats, missing, commits) -> None:
              "mean ± standard error over the seeds (n: cells). Every method at the explorer's defaults"
              + (f" but {settings}" if settings else " (160 x 120 images)")
              + "; the A* is bounded by expansions only. recovery: the fraction of steps turning in place for "
-             "want of a plan; finished at: when a method said it had nothing left to do, per seed.\n"]
+             "want of a plan (over the exploring steps); finished at: when a method said it had nothing left to "
+             "do, per seed (from then on it stands and its mapper refines the map over its keyframes until the "
+             "budget, `after_finish` = refine, unless the settings say stop).\n"]
     if len(commits) > 1:
         lines.append(f"**The rows come from {len(commits)} commits: not one table.**\n")
     head = "| scene | method | n | " + " | ".join(lab for _, lab, *_ in METRICS) + " | finished at [s] |"

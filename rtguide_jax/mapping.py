@@ -371,30 +371,20 @@ class OnlineMapper:
         added = self._densify(frame)
         window = self._window(frame)
         before = np.asarray(self.gaussians.means)
-        losses = []
         slots = [self._view_slots(f.pose) for f in window]
         budgets = self._pair_budgets(window)
         self.last_pairs = max(budgets)
         if self.cfg.reset_optimizer:
             self.opt_state = self.optimizer.init(self.gaussians)
-        unexamined = []
-        touched = jnp.zeros((self.gaussians.capacity,), jnp.int32)
-        self.gaussians, self.opt_state = self._spread((self.gaussians, self.opt_state))
-        for _ in range(self.cfg.iterations):
-            k = self.rng.integers(len(window))
-            self.gaussians, self.opt_state, loss, missing, hit = self._step(
-                self.gaussians, self.opt_state, window[k], slots[k], max_pairs=budgets[k])
-            losses.append(loss)
-            unexamined.append(missing)
-            touched = touched + hit
-        self.gaussians, self.opt_state, touched = self._home((self.gaussians, self.opt_state, touched))
+        self.gaussians, self.opt_state, losses, unexamined, touched = self._rounds(
+            self.gaussians, self.opt_state, window, slots, budgets, self.cfg.iterations, self.rng)
         pruned = self._prune()
         if self.frames_seen % self.cfg.keyframe_every == 0:
             self.keyframes.append(frame)
         self.frames_seen += 1
-        losses = [float(x) for x in losses] or [float("nan")]
+        losses = losses or [float("nan")]
         return MapUpdate(before, np.asarray(self.gaussians.means), np.asarray(self.gaussians.active) > 0.5,
-                         added, pruned, losses[0], losses[-1], int(sum(int(m) for m in unexamined)),
+                         added, pruned, losses[0], losses[-1], unexamined,
                          np.asarray(touched) if self.cfg.iterations else None)
 
     def fine_tuned(self, frames: list[Frame], iterations: int, *, seed: int) -> Gaussians:
@@ -404,15 +394,45 @@ class OnlineMapper:
         At most ``cfg.keyframe_window`` frames (the compiled round's window)."""
         if not 0 < len(frames) <= self.cfg.keyframe_window:
             raise ValueError(f"fine_tuned takes 1 to {self.cfg.keyframe_window} frames, not {len(frames)}")
-        rng = np.random.default_rng(seed)
         slots = [self._view_slots(f.pose) for f in frames]
         budgets = self._pair_budgets(frames)
         g = self.gaussians
-        g, opt_state = self._spread((g, self.optimizer.init(g)))
+        g, *_ = self._rounds(g, self.optimizer.init(g), frames, slots, budgets, iterations,
+                             np.random.default_rng(seed))
+        return g
+
+    def refine(self) -> int:
+        """One round of ``cfg.iterations`` optimiser steps over up to ``cfg.keyframe_window``
+        keyframes drawn at random, then the prune: no new frame, no densification.  What the
+        mapper does with time left once the robot has nothing more to look at (3DGS and SplaTAM
+        go on training over the views they have).  Returns the Gaussians pruned (0 without
+        keyframes)."""
+        if not self.keyframes:
+            return 0
+        pick = self.rng.choice(len(self.keyframes), min(len(self.keyframes), self.cfg.keyframe_window), replace=False)
+        window = [self.keyframes[i] for i in sorted(pick)]
+        slots = [self._view_slots(f.pose) for f in window]
+        budgets = self._pair_budgets(window)
+        self.last_pairs = max(budgets)
+        self.gaussians, self.opt_state, *_ = self._rounds(self.gaussians, self.opt_state, window, slots, budgets,
+                                                          self.cfg.iterations, self.rng)
+        return self._prune()
+
+    def _rounds(self, g, opt_state, window, slots, budgets, iterations: int, rng):
+        """``iterations`` optimiser steps, each on one view of ``window`` drawn with ``rng``:
+        (map, optimiser state, losses as floats, candidate pairs left unexamined, (capacity,) how
+        many steps rendered each Gaussian)."""
+        losses, unexamined = [], []
+        touched = jnp.zeros((g.capacity,), jnp.int32)
+        g, opt_state = self._spread((g, opt_state))
         for _ in range(iterations):
-            k = int(rng.integers(len(frames)))
-            g, opt_state, *_ = self._step(g, opt_state, frames[k], slots[k], max_pairs=budgets[k])
-        return self._home(g)
+            k = int(rng.integers(len(window)))
+            g, opt_state, loss, missing, hit = self._step(g, opt_state, window[k], slots[k], max_pairs=budgets[k])
+            losses.append(loss)
+            unexamined.append(missing)
+            touched = touched + hit
+        g, opt_state, touched = self._home((g, opt_state, touched))
+        return g, opt_state, [float(x) for x in losses], int(sum(int(m) for m in unexamined)), touched
 
     def render_gaussians(self, g: Gaussians, pose: Pose):
         """Renders ``g`` (a map of this mapper's capacity, e.g. :meth:`fine_tuned`'s) at ``pose``

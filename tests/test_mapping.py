@@ -476,3 +476,30 @@ def test_iterations_over_two_devices_equal_one_device():
                                    atol=1e-5, err_msg=name)
     for x in jax.tree_util.tree_leaves((two.gaussians, two.opt_state, two.render(pose))):
         assert not x._committed and x.sharding.device_set == {jax.devices()[0]}
+
+
+def test_refine_optimises_over_the_keyframes_without_a_new_frame():
+    """``refine``: a round over up to keyframe_window distinct keyframes (no densification, no new
+    keyframe), which lowers the mapping loss summed over the keyframes it can draw."""
+    intr = rg.Intrinsics.from_fov(48, 36, 90.0)
+    cfg = mapping.MapperConfig(iterations=5, keyframe_window=2)
+    m = mapping.OnlineMapper(intr, cfg, capacity=4096)
+    assert m.refine() == 0 and m.frames_seen == 0  # nothing to refine yet
+    for rgb, depth, pose in box_room_views(intr, (0.0, 1.2, 2.4)):
+        m.add_frame(rgb, depth, pose)
+
+    def loss():
+        return sum(float(mapping.mapping_loss(m.gaussians, intr, kf, cfg)) for kf in m.keyframes)
+
+    before, means, n = loss(), np.asarray(m.gaussians.means), int(np.asarray(m.gaussians.num_active()))
+    draws = []
+    real = m._rounds
+    m._rounds = lambda g, o, window, *a: draws.append([id(f) for f in window]) or real(g, o, window, *a)
+    for _ in range(6):
+        m.refine()
+    assert m.frames_seen == 3 and len(m.keyframes) == 3
+    assert int(np.asarray(m.gaussians.num_active())) <= n  # pruned at most, never densified
+    assert not np.array_equal(np.asarray(m.gaussians.means), means)
+    assert all(len(w) == 2 and len(set(w)) == 2 for w in draws)
+    assert {i for w in draws for i in w} <= {id(f) for f in m.keyframes}
+    assert loss() < before

@@ -1,8 +1,10 @@
 """The exploration methods as policies: Frontier's blacklist and its end, the loop's record of it."""
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from rtguide_jax import explore, sim
 from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN
@@ -11,7 +13,8 @@ from rtguide_jax.policies import Frontier, frontier
 from configs import SMALL
 from reference import brute_sq_norms
 
-FRONTIER = config.replace(SMALL, "policy", "frontier")
+# The run ends where Frontier finishes (the test of that end); the default refines on.
+FRONTIER = config.replace(config.replace(SMALL, "policy", "frontier"), "after_finish", "stop")
 
 
 def _inner_wall(scene):
@@ -38,6 +41,49 @@ def test_frontier_reaches_the_second_room_and_ends_when_no_frontier_is_left():
         assert ex.finished == "no reachable frontier left" and result["finished_at_s"] == ex.sim_time < 150.0
         assert ex.history[-1]["branch"] == "finished"
         assert not ex.policy.clusters(ex)[0]
+
+
+def test_a_finished_method_refines_its_map_for_the_rest_of_the_budget():
+    """With ``after_finish`` "refine" (the default) a finished run stands and maps on over its
+    keyframes until the budget: one refine step per planner.dt, no new frame, no motion, the
+    recovery fraction over the exploring steps only; a checkpoint taken while refining resumes to
+    the same map.  With "stop" the run ends at the finish."""
+    from rtguide_jax.policies.base import Decision
+
+    def explorer(after):
+        ex = explore.Explorer(sim.make_scene("box_room"), config.replace(SMALL, "after_finish", after), seed=0)
+        ex.run(2.0)
+        ex.policy.decide = lambda world, pmap: Decision(None, [], finished="told to")
+        return ex
+
+    stop = explorer("stop")
+    t_fin, steps = stop.sim_time, stop.step_count
+    stop.run(6.0)
+    assert stop.finished == "told to" and stop.sim_time == t_fin and stop.step_count == steps + 1
+
+    ex = explorer("refine")
+    frames, log, state = ex.mapper.frames_seen, len(ex.log), ex.state.copy()
+    ex.step()  # the finish
+    ex.step()  # one refine step
+    arrays, meta = ex.state_dict()
+    arrays, meta = {k: np.array(v) for k, v in arrays.items()}, json.loads(json.dumps(meta))  # as saved
+    means = np.asarray(ex.mapper.gaussians.means)
+    ex.run(6.0)
+    branches = [h["branch"] for h in ex.history]
+    assert branches[steps] == "finished" and set(branches[steps + 1:]) == {"refine"}
+    assert len(branches) - steps - 1 == round((6.0 - t_fin) / SMALL.planner.dt) and ex.sim_time >= 6.0
+    assert ex.mapper.frames_seen == frames and len(ex.log) == log and np.array_equal(ex.state, state)
+    assert not np.array_equal(np.asarray(ex.mapper.gaussians.means), means)  # the map goes on changing
+    result, _ = ex.evaluate()
+    recover = [b.startswith("recover") for b in branches if b != "refine"]
+    assert result["recovery_fraction"] == pytest.approx(np.mean(recover))
+    assert result["finished"] == "told to" and result["finished_at_s"] == t_fin
+
+    again = explore.Explorer(sim.make_scene("box_room"), config.replace(SMALL, "after_finish", "refine"), seed=0)
+    again.load_state_dict(arrays, meta)
+    again.run(6.0)
+    assert [h["branch"] for h in again.history] == branches
+    np.testing.assert_array_equal(np.asarray(again.mapper.gaussians.means), np.asarray(ex.mapper.gaussians.means))
 
 
 def _corridor_world():

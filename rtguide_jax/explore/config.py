@@ -113,6 +113,12 @@ class ExploreConfig:
     ground_band: float = 0.1  # metres: Gaussians below are floor (no obstacle, no utility)
     # Spread collision checks and view utilities over every local device (same answers).
     shard: bool = False
+    # What the rest of the budget is for once the policy has finished (e.g. no reachable frontier
+    # left): "refine", the robot stands and the mapper goes on optimising over its keyframes, one
+    # round of mapper.iterations per planner.dt simulated seconds (as 3DGS and SplaTAM keep
+    # training on the views they have), so every method spends its whole budget on the map;
+    # "stop", the run ends there.
+    after_finish: str = "refine"
 
 
 def replace(cfg, path: str, value):
@@ -217,6 +223,9 @@ FLAGS = (
          "seconds of wall time each A* search may take; 'inf' leaves only --max-expansions, so that a "
          "run's path does not depend on the machine's speed or load"),
     Flag("--max-expansions", "planner.max_expansions", int, _at_least_one, "nodes each A* search may expand"),
+    Flag("--after-finish", "after_finish", str, None,
+         "once the method has finished: refine the map over its keyframes for the rest of the budget, or stop",
+         ("refine", "stop")),
     Flag("--iterations", "mapper.iterations", int, _at_least_one, "mapping iterations per frame"),
     Flag("--width", "camera.width", int, _at_least_one, "image width in pixels"),
     Flag("--height", "camera.height", int, _at_least_one, "image height in pixels"),

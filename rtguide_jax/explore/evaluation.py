@@ -54,8 +54,10 @@ class Evaluator:
 
 
 def recovery_fraction(history: list[dict]) -> float | None:
-    """The fraction of steps that turned in place for want of a plan."""
-    if not history:
+    """The fraction of the exploring steps (not those refining the map after the method finished)
+    that turned in place for want of a plan."""
+    steps = [h for h in history if h.get("branch") != "refine"]
+    if not steps:
         return None
     return float(np.mean([h["branch"].startswith("recover") if "branch" in h else h.get("segments", 1) == 0
-                          for h in history]))
+                          for h in steps]))

@@ -25,6 +25,7 @@ from rtguide_jax.plan import primitives, search
 from rtguide_jax.types import Intrinsics, camera_pose
 
 UNCERTAINTY_RULES = ("displacement", "per_step")
+AFTER_FINISH = ("refine", "stop")
 # Wall seconds of a step's parts besides mapping (``map_s``), in its history row: the simulator's
 # render of the frame; the uncertainty update and the policy's bookkeeping of the frame; building
 # the planning map (collision index, utility inputs); the policy's decision (RT-GuIDE: regions,
@@ -45,6 +46,8 @@ class Explorer:
     def __init__(self, scene, cfg: ExploreConfig = ExploreConfig(), *, seed: int = 0, start=None):
         if cfg.uncertainty.rule not in UNCERTAINTY_RULES:
             raise ValueError(f"unknown uncertainty rule {cfg.uncertainty.rule!r}; use {' or '.join(UNCERTAINTY_RULES)}")
+        if cfg.after_finish not in AFTER_FINISH:
+            raise ValueError(f"unknown after_finish {cfg.after_finish!r}; use {' or '.join(AFTER_FINISH)}")
         self.scene, self.cfg, self.seed = scene, cfg, seed
         self.intr = Intrinsics.from_fov(cfg.camera.width, cfg.camera.height, cfg.camera.hfov)
         self.mapper = mapping.OnlineMapper(self.intr, cfg.mapper, seed=seed, capacity=cfg.capacity)
@@ -184,6 +187,8 @@ class Explorer:
         t0 = time.perf_counter()
         self._map_s, self._frames = 0.0, 0
         self._clock = dict.fromkeys(STEP_PARTS, 0.0)
+        if self.finished is not None:
+            return self._refine_step(t0)
         if self.step_count == 0 and not self.log:
             self.observe("start")
         t_plan = time.perf_counter()
@@ -220,10 +225,31 @@ class Explorer:
         self.history.append(row)
         return row
 
+    def _refine_step(self, t0: float) -> dict:
+        """A step after the policy has finished (``after_finish`` "refine"): the robot stands, the
+        mapper optimises over its keyframes (:meth:`OnlineMapper.refine`), ``planner.dt`` passes."""
+        t_map = time.perf_counter()
+        self.mapper.refine()
+        self._map_s = time.perf_counter() - t_map
+        self.sim_time += self.cfg.planner.dt
+        self.step_count += 1
+        row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
+               "plan_s": 0.0, "map_s": self._map_s, "frames": 0, "max_pairs": self.mapper.last_pairs,
+               "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "branch": "refine",
+               "segments": 0, "status": None, "expansions": None, "collisions": self.collisions}
+        row.update(self._clock)
+        row["bookkeeping_s"] = row["wall_s"] - row["map_s"]
+        self.history.append(row)
+        return row
+
+    def running(self, budget: float) -> bool:
+        """Whether another step is due: budget left, and the policy not finished (or finished with
+        ``after_finish`` "refine")."""
+        return self.sim_time < budget and (self.finished is None or self.cfg.after_finish == "refine")
+
     def run(self, budget: float, callback: Callable | None = None, checkpoint: Callable | None = None):
-        """Steps until ``sim_time`` reaches ``budget`` or the policy has finished; ``callback(row)``
-        and ``checkpoint(self)`` after each step."""
-        while self.sim_time < budget and self.finished is None:
+        """Steps while :meth:`running`; ``callback(row)`` and ``checkpoint(self)`` after each step."""
+        while self.running(budget):
             row = self.step()
             if callback:
                 callback(row)
