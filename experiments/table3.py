@@ -252,8 +252,8 @@ def write_markdown(path, rows, grid, stats, missing, commits) -> None:
              + (f" but {settings}" if settings else " (160 x 120 images)")
              + "; the A* is bounded by expansions only. recovery: the fraction of steps turning in place for "
              "want of a plan (over the exploring steps); finished at: when a method said it had nothing left to "
-             "do, per seed (from then on it stands and its mapper refines the map over its keyframes until the "
-             "budget, `after_finish` = refine, unless the settings say stop).\n"]
+             "do, per seed (its run ends there, its map as it was then, unless the settings say after_finish = "
+             "refine).\n"]
     if len(commits) > 1:
         lines.append(f"**The rows come from {len(commits)} commits: not one table.**\n")
     head = "| scene | method | n | " + " | ".join(lab for _, lab, *_ in METRICS) + " | finished at [s] |"

@@ -108,6 +108,12 @@ class MapperConfig:
     # parallel.split_cpu).  1: one device; 2 on a 2-core CPU makes a train step 1.11x faster but a
     # forward render 0.80x as fast.
     devices: int = 1
+    # The binning's two sorts of every render (train steps, densification, evaluation) done on the
+    # host between compiled stages (``render.renderer.sorted_pairs``) rather than inside the
+    # render's program: the programs then hold no host callback, and JAX's persistent cache keeps
+    # them, so a second run does not compile them again.  None: on a CPU backend with one device
+    # (elsewhere XLA sorts in the program, which the cache keeps anyway).  Same images and gradients.
+    staged_sorts: bool | None = None
 
 
 class Frame(NamedTuple):
@@ -206,9 +212,10 @@ def mapping_loss(g: Gaussians, intr: Intrinsics, frame: Frame, cfg: MapperConfig
     return _loss_and_render(g, intr, frame, cfg, max_pairs)[0]
 
 
-def _loss_and_render(g, intr, frame, cfg, max_pairs):
+def _loss_and_render(g, intr, frame, cfg, max_pairs, sorted_pairs=None):
     out = rendering.render(g, intr, frame.pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
-                           max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop, devices=cfg.devices)
+                           max_pairs=max_pairs, chunk=cfg.chunk, t_stop=cfg.t_stop, devices=cfg.devices,
+                           sorted_pairs=sorted_pairs)
     depth = sanitize_depth(frame.depth)  # (a no-op on add_frame's frames) NaN never reaches a gradient
     valid = depth > 0
     n_valid = jnp.maximum(jnp.sum(valid), 1)
@@ -349,7 +356,9 @@ class OnlineMapper:
         self.gaussians = Gaussians.empty(capacity)
         # Compiled pieces are shared by every mapper of the same camera and settings (a new
         # mapper per run of an experiment, or two in a test, compile once).
-        self.optimizer, self._step, self._count, self._render_jit = _kernels(intr, _step_config(cfg))
+        self.optimizer, self._step_jit, self._count, self._render_jit = _kernels(intr, _step_config(cfg))
+        staged = cfg.staged_sorts
+        self.staged = (jax.default_backend() == "cpu" and cfg.devices == 1) if staged is None else bool(staged)
         self.opt_state = self.optimizer.init(self.gaussians)
         self.keyframes: list[Frame] = []
         self.rng = np.random.default_rng(seed)
@@ -441,12 +450,25 @@ class OnlineMapper:
             # Start small (most of a growing map is out of view) and grow on demand.
             budget = max(self.max_pairs, 64 * self._num_tiles())
             self.max_pairs = budget
-            out = self._render_jit(self._spread(g), pose, max_pairs=budget)
+            out = self._render_jit(self._spread(g), pose, max_pairs=budget, sorted_pairs=self._sorted_pairs(g, pose, budget))
             missing = int(out.candidates_unexamined)
             if missing == 0:
                 return self._home(out)
             # Powers of two: the kernels compile a handful of times per exploration.
             self.max_pairs = 1 << (budget + missing - 1).bit_length()
+
+    def _sorted_pairs(self, g: Gaussians, pose: Pose, max_pairs: int):
+        """The binning's sorts of ``g`` at ``pose`` made on the host (``cfg.staged_sorts``), or None."""
+        if not self.staged:
+            return None
+        return rendering.renderer.sorted_pairs(g, self.intr, pose, max_pairs=max_pairs, tile_size=self.cfg.tile_size)
+
+    def _step(self, g, opt_state, frame: Frame, idx, *, max_pairs: int):
+        """One optimiser step on ``frame`` (the slots ``idx``, None: all): the compiled train step,
+        after the binning's sorts on the host when the mapper stages them."""
+        view = g if idx is None or not self.staged else _take_jit(g, idx)
+        return self._step_jit(g, opt_state, frame, idx, self._sorted_pairs(view, frame.pose, max_pairs),
+                              max_pairs=max_pairs)
 
     def _spread(self, tree):
         """``tree`` copied onto each of the ``cfg.devices`` devices the renders run over (a program
@@ -594,6 +616,9 @@ def _take(g: Gaussians, idx) -> Gaussians:
     return jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=0, mode="fill", fill_value=0), g)
 
 
+_take_jit = jax.jit(_take)
+
+
 @functools.partial(jax.jit, static_argnames=("intr", "margin"))
 def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0):
     """(N,) bool: active Gaussians whose footprint, grown by ``margin`` pixels, touches the image
@@ -611,7 +636,8 @@ def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0
 # them share compiled kernels.  A field missing here costs a compile, never a wrong kernel.
 _SHELL_FIELDS = ("iterations", "silhouette_threshold", "depth_error_factor", "new_opacity", "prune_opacity",
                  "max_radius", "keyframe_window", "densify_stride", "keyframe_every", "cull", "cull_margin",
-                 "reset_optimizer", "pair_headroom", "per_view_pairs", "min_spacing", "spacing_factor")
+                 "reset_optimizer", "pair_headroom", "per_view_pairs", "min_spacing", "spacing_factor",
+                 "staged_sorts")
 
 
 def _step_config(cfg: MapperConfig) -> MapperConfig:
@@ -626,8 +652,9 @@ def _kernels(intr: Intrinsics, cfg: MapperConfig):
     step = jax.jit(functools.partial(_train_step, intr=intr, cfg=cfg, optimizer=optimizer), static_argnames="max_pairs")
     count = jax.jit(jax.vmap(functools.partial(_candidates, intr=intr, tile_size=cfg.tile_size), in_axes=(None, 0, 0)))
     render = jax.jit(
-        lambda g, pose, max_pairs: rendering.render(g, intr, pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity,
-                                                    max_pairs=max_pairs, devices=cfg.devices),
+        lambda g, pose, max_pairs, sorted_pairs=None: rendering.render(
+            g, intr, pose, tile_size=cfg.tile_size, tile_capacity=cfg.tile_capacity, max_pairs=max_pairs,
+            devices=cfg.devices, sorted_pairs=sorted_pairs),
         static_argnames="max_pairs")
     return optimizer, step, count, render
 
@@ -639,11 +666,11 @@ def _candidates(g, R, t, *, intr, tile_size: int = 8):
     return candidate_pairs(project(g, intr, Pose(R, t)), intr.width, intr.height, tile_size)
 
 
-def _train_step(g, opt_state, frame, idx, *, intr, cfg, optimizer, max_pairs):
+def _train_step(g, opt_state, frame, idx, sorted_pairs=None, *, intr, cfg, optimizer, max_pairs):
     view = (lambda g: g) if idx is None else (lambda g: _take(g, idx))  # noqa: E731
 
     def loss_fn(g):
-        loss, out = _loss_and_render(view(g), intr, frame, cfg, max_pairs)
+        loss, out = _loss_and_render(view(g), intr, frame, cfg, max_pairs, sorted_pairs)
         return loss, out.candidates_unexamined
 
     (loss, missing), grads = jax.value_and_grad(loss_fn, has_aux=True)(g)

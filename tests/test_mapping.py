@@ -457,7 +457,7 @@ def test_mappers_share_kernels_only_when_the_step_is_the_same():
     b = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=10, per_view_pairs=True))
     c = mapping.OnlineMapper(intr, mapping.MapperConfig(lr_means=1e-3))
     d = mapping.OnlineMapper(rg.Intrinsics.from_fov(48, 36, 90.0), mapping.MapperConfig())
-    assert a._step is b._step and a._step is not c._step and a._step is not d._step
+    assert a._step_jit is b._step_jit and a._step_jit is not c._step_jit and a._step_jit is not d._step_jit
 
 
 def test_iterations_over_two_devices_equal_one_device():
@@ -503,3 +503,23 @@ def test_refine_optimises_over_the_keyframes_without_a_new_frame():
     assert all(len(w) == 2 and len(set(w)) == 2 for w in draws)
     assert {i for w in draws for i in w} <= {id(f) for f in m.keyframes}
     assert loss() < before
+
+
+@pytest.mark.parametrize("cull", [False, True])
+def test_sorts_staged_on_the_host_map_as_the_sorts_in_the_program(cull):
+    """``staged_sorts``: the mapper whose renders get their sorts from outside the program
+    (``render.renderer.sorted_pairs``) makes the same map, frame by frame, as the one sorting in
+    the program; the default stages them on a CPU."""
+    intr = rg.Intrinsics.from_fov(48, 36, 90.0)
+    maps = []
+    for staged in (False, True):
+        m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=4, cull=cull, staged_sorts=staged), capacity=2048)
+        assert m.staged is staged
+        ups = [m.add_frame(rgb, depth, pose) for rgb, depth, pose in box_room_views(intr, (0.0, 0.9, 1.8))]
+        maps.append((m, ups))
+    (a, ua), (b, ub) = maps
+    for x, y in zip(jax.tree_util.tree_leaves((a.gaussians, a.opt_state)), jax.tree_util.tree_leaves((b.gaussians, b.opt_state))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert [(u.added, u.loss_last, u.pairs_unexamined) for u in ua] == [(u.added, u.loss_last, u.pairs_unexamined) for u in ub]
+    np.testing.assert_array_equal(ua[-1].touched, ub[-1].touched)
+    assert mapping.OnlineMapper(intr).staged == (jax.default_backend() == "cpu")

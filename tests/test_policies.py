@@ -13,8 +13,7 @@ from rtguide_jax.policies import Frontier, frontier
 from configs import SMALL
 from reference import brute_sq_norms
 
-# The run ends where Frontier finishes (the test of that end); the default refines on.
-FRONTIER = config.replace(config.replace(SMALL, "policy", "frontier"), "after_finish", "stop")
+FRONTIER = config.replace(SMALL, "policy", "frontier")
 
 
 def _inner_wall(scene):
@@ -44,10 +43,10 @@ def test_frontier_reaches_the_second_room_and_ends_when_no_frontier_is_left():
 
 
 def test_a_finished_method_refines_its_map_for_the_rest_of_the_budget():
-    """With ``after_finish`` "refine" (the default) a finished run stands and maps on over its
+    """With ``after_finish`` "refine" a finished run stands and maps on over its
     keyframes until the budget: one refine step per planner.dt, no new frame, no motion, the
     recovery fraction over the exploring steps only; a checkpoint taken while refining resumes to
-    the same map.  With "stop" the run ends at the finish."""
+    the same map.  With "stop" (the default) the run ends at the finish."""
     from rtguide_jax.policies.base import Decision
 
     def explorer(after):

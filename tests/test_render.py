@@ -409,3 +409,33 @@ def test_tiles_split_over_devices_equal_one_device(devices):
         rg.render.render(g, intr, pose, devices=0)
     with pytest.raises(ValueError, match="local devices"):
         rg.render.render(g, intr, pose, devices=jax.local_device_count() + 1)
+
+
+@pytest.mark.parametrize("max_pairs", [16, 1 << 12])
+def test_sorts_made_outside_the_program_give_the_same_render_and_gradients(max_pairs):
+    """``render(..., sorted_pairs=sorted_pairs(...))``: the image, counts and gradients of the
+    render that sorts in its program, bit for bit (a buffer too small for the map included),
+    with a NaN Gaussian and a ring of equal depths (ties); the program holds no host callback."""
+    from rtguide_jax.render.renderer import sorted_pairs
+
+    g = random_scene(4, 80)
+    ring = np.stack([np.cos(np.linspace(0, 6, 12)), np.sin(np.linspace(0, 6, 12)), np.full(12, 3.0)], 1)
+    g = dataclasses.replace(g, means=g.means.at[:12].set(jnp.asarray(ring, jnp.float32)).at[20, 0].set(jnp.nan))
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    pose = IDENTITY
+    sp = sorted_pairs(g, intr, pose, max_pairs=max_pairs)
+    fused = rg.render.render(g, intr, pose, max_pairs=max_pairs)
+    staged = rg.render.render(g, intr, pose, sorted_pairs=sp)
+    for a, b in zip(fused, staged):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert (int(staged.candidates_unexamined) > 0) == (max_pairs == 16)
+    w = jnp.asarray(np.random.default_rng(2).normal(size=(30, 40)), jnp.float32)
+
+    def scalar(g, sp):
+        out = rg.render.render(g, intr, pose, max_pairs=max_pairs, sorted_pairs=sp)
+        return jnp.sum(out.color.sum(-1) * w) + jnp.sum(out.depth * w)
+
+    for a, b in zip(jax.tree_util.tree_leaves(jax.grad(scalar)(g, None)), jax.tree_util.tree_leaves(jax.grad(scalar)(g, sp))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    text = jax.jit(scalar).lower(g, sp).as_text()
+    assert "callback" not in text and "callback" in jax.jit(scalar).lower(g, None).as_text()

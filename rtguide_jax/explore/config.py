@@ -113,12 +113,13 @@ class ExploreConfig:
     ground_band: float = 0.1  # metres: Gaussians below are floor (no obstacle, no utility)
     # Spread collision checks and view utilities over every local device (same answers).
     shard: bool = False
-    # What the rest of the budget is for once the policy has finished (e.g. no reachable frontier
-    # left): "refine", the robot stands and the mapper goes on optimising over its keyframes, one
-    # round of mapper.iterations per planner.dt simulated seconds (as 3DGS and SplaTAM keep
-    # training on the views they have), so every method spends its whole budget on the map;
-    # "stop", the run ends there.
-    after_finish: str = "refine"
+    # What happens once the policy has finished (e.g. no reachable frontier left): "stop", the run
+    # ends there (its metrics are those of the map at that time); "refine", the robot stands and
+    # the mapper goes on optimising over its keyframes, one round of mapper.iterations per
+    # planner.dt simulated seconds, until the budget.  Refining sharpens the images but lets the
+    # means drift off the surface (room0, Frontier, 300 s: PSNR 22.6 -> 24.2 dB, coverage at 5 cm
+    # 0.62 -> 0.35, accuracy 1.2 -> 3.8 cm; docs/findings.md), so it is not the default.
+    after_finish: str = "stop"
 
 
 def replace(cfg, path: str, value):
@@ -224,8 +225,8 @@ FLAGS = (
          "run's path does not depend on the machine's speed or load"),
     Flag("--max-expansions", "planner.max_expansions", int, _at_least_one, "nodes each A* search may expand"),
     Flag("--after-finish", "after_finish", str, None,
-         "once the method has finished: refine the map over its keyframes for the rest of the budget, or stop",
-         ("refine", "stop")),
+         "once the method has finished: stop (the default), or refine the map over its keyframes for the rest "
+         "of the budget", ("stop", "refine")),
     Flag("--iterations", "mapper.iterations", int, _at_least_one, "mapping iterations per frame"),
     Flag("--width", "camera.width", int, _at_least_one, "image width in pixels"),
     Flag("--height", "camera.height", int, _at_least_one, "image height in pixels"),

@@ -33,17 +33,20 @@ _NEAR_BITS = 0x3C23D70A  # float32 bits of 0.01, below which nothing is live
 _FAR = 1e6
 
 
-def depth_argsort(depths, live, host_sort: bool = True):
-    """Exact argsort of ``depths`` over ``live`` slots, ties by index, culled last.
-
-    The float32 bit pattern of a positive depth is monotone in the depth, so sorting bits
-    (offset by the near plane's) is sorting depths, with no rounding.
-    """
+def depth_keys(depths, live) -> tuple[jax.Array, int]:
+    """(N,) int32 keys whose stable sort is the depth order of the ``live`` slots (ties by index,
+    culled last), and their bit width.  The float32 bit pattern of a positive depth is monotone
+    in the depth, so sorting bits (offset by the near plane's) is sorting depths, with no rounding."""
     d = jnp.clip(depths, 0.01, _FAR)
     bits = jax.lax.bitcast_convert_type(d.astype(jnp.float32), jnp.int32) - _NEAR_BITS
     far_key = int(np.asarray(np.float32(_FAR)).view(np.int32)) - _NEAR_BITS + 1
-    key = jnp.where(live, jnp.maximum(bits, 0), far_key)
-    return stable_argsort(key, int(far_key).bit_length(), host=host_sort)
+    return jnp.where(live, jnp.maximum(bits, 0), far_key), int(far_key).bit_length()
+
+
+def depth_argsort(depths, live, host_sort: bool = True):
+    """Exact argsort of ``depths`` over ``live`` slots, ties by index, culled last (:func:`depth_keys`)."""
+    key, bits = depth_keys(depths, live)
+    return stable_argsort(key, bits, host=host_sort)
 
 
 def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:
@@ -83,18 +86,26 @@ def candidate_pairs(proj: Projected, width: int, height: int, tile_size: int) ->
     return jnp.sum(jnp.where(live, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0))
 
 
-def bin_gaussians(
-    proj: Projected,
-    width: int,
-    height: int,
-    *,
-    tile_size: int,
-    tile_capacity: int,
-    max_pairs: int,
-    host_sort: bool = True,
-) -> TileLists:
-    """The tile lists of ``proj``; ``host_sort`` False keeps the sorts in XLA on a CPU too
-    (``sort.stable_argsort``)."""
+class PairKeys(NamedTuple):
+    """The (tile, Gaussian) candidate pairs of a view in global depth order (:func:`pair_keys`)."""
+
+    key: jax.Array  # (M,) int32 tile of each pair; num_tiles where the slot holds no pair
+    gid: jax.Array  # (M,) int32 Gaussian of each slot
+    total: jax.Array  # () int32 bounding-box candidates (pairs past M are not examined)
+
+
+class SortedPairs(NamedTuple):
+    """A view's candidate pairs and the stable permutation sorting them by tile: what the binning's
+    two sorts give (:func:`renderer.sorted_pairs` makes it outside the render's program)."""
+
+    pairs: PairKeys
+    perm: jax.Array  # (M,) int32 stable argsort of pairs.key
+
+
+def pair_keys(proj: Projected, order, width: int, height: int, *, tile_size: int, max_pairs: int) -> PairKeys:
+    """The candidate pairs of ``proj`` generated Gaussian by Gaussian in ``order`` (the depth
+    order, :func:`depth_argsort`) into ``max_pairs`` slots, each kept where the footprint ellipse
+    meets its tile's rectangle of pixel centres."""
     n = proj.depths.shape[0]
     ntx, nty = tile_grid(width, height, tile_size)
     num_tiles = ntx * nty
@@ -102,15 +113,12 @@ def bin_gaussians(
 
     means2d = jax.lax.stop_gradient(proj.means2d)
     radii2d = jax.lax.stop_gradient(proj.radii2d)
-    depths = jax.lax.stop_gradient(proj.depths)
     u, v = means2d[:, 0], means2d[:, 1]
     tx0, tx1, ty0, ty1, live = tile_boxes(proj, width, height, tile_size)
     wx = jnp.where(live, tx1 - tx0 + 1, 0)
     wy = jnp.where(live, ty1 - ty0 + 1, 0)
     n_boxes = wx * wy  # (N,)
 
-    # Global depth order (ties by slot index); culled Gaussians go last with no tiles.
-    order = depth_argsort(depths, live, host_sort)
     n_sorted = n_boxes[order]
     ends = jnp.cumsum(n_sorted)
     starts = ends - n_sorted
@@ -138,15 +146,26 @@ def bin_gaussians(
     hit = (dx * dx + dy * dy) <= fp * fp * (1.0 + 1e-5) + 1e-6
     ok = (slot < total) & hit
     key = jnp.where(ok, ty * ntx + tx, num_tiles).astype(jnp.int32)
+    return PairKeys(key, gid.astype(jnp.int32), jnp.asarray(total, jnp.int32))
 
-    # Stable sort by tile: slots are already in depth order.  One packed int32 key
-    # (tile * max_pairs + slot, all distinct) when it fits: a single-operand integer sort is
-    # several times faster than a multi-operand one (and goes to NumPy on CPU, ``render.sort``).
-    if (num_tiles + 1) * max_pairs < 2**31:
-        packed = sort_unique(key * max_pairs + slot, host=host_sort)
-        gid_sorted = gid[packed % max_pairs]
-    else:
-        _, gid_sorted = jax.lax.sort((key, gid), num_keys=1, is_stable=True)
+
+def tile_order(key, num_tiles: int, host_sort: bool = True):
+    """(M,) int32 stable argsort of the pairs' tile ``key`` (slots are already in depth order, so
+    the result is the (tile, depth) order of 3DGS / gsplat).  One packed int32 key (tile x M +
+    slot, all distinct) when it fits: a single-operand integer sort is several times faster than
+    a multi-operand one (and goes to NumPy on CPU, ``render.sort``)."""
+    m = key.shape[0]
+    slot = jnp.arange(m, dtype=jnp.int32)
+    if (num_tiles + 1) * m < 2**31:
+        return sort_unique(key * m + slot, host=host_sort) % m
+    return jax.lax.sort((key, slot), num_keys=1, is_stable=True)[1]
+
+
+def tile_lists(sp: SortedPairs, n: int, num_tiles: int, *, tile_capacity: int) -> TileLists:
+    """Each tile's ``tile_capacity`` nearest Gaussians from the sorted pairs of a map of ``n`` slots."""
+    key, gid, total = sp.pairs
+    max_pairs = key.shape[0]
+    gid_sorted = gid[sp.perm]
     counts = jnp.zeros((num_tiles + 1,), jnp.int32).at[key].add(1)[:num_tiles]
     tile_start = jnp.cumsum(counts) - counts
     k = jnp.arange(tile_capacity, dtype=jnp.int32)
@@ -162,3 +181,29 @@ def bin_gaussians(
         pairs_dropped=jnp.sum(jnp.maximum(counts - tile_capacity, 0)),
         candidates_unexamined=jnp.maximum(total - max_pairs, 0).astype(jnp.int32),
     )
+
+
+def bin_gaussians(
+    proj: Projected,
+    width: int,
+    height: int,
+    *,
+    tile_size: int,
+    tile_capacity: int,
+    max_pairs: int,
+    host_sort: bool = True,
+    sorted_pairs: SortedPairs | None = None,
+) -> TileLists:
+    """The tile lists of ``proj``: the depth sort, the candidate pairs (:func:`pair_keys`), their
+    sort by tile (:func:`tile_order`), each tile's nearest (:func:`tile_lists`).  ``host_sort``
+    False keeps the sorts in XLA on a CPU too (``sort.stable_argsort``); ``sorted_pairs`` (the
+    same view's, made outside the program) sorts nothing here."""
+    n = proj.depths.shape[0]
+    ntx, nty = tile_grid(width, height, tile_size)
+    if sorted_pairs is None:
+        live = tile_boxes(proj, width, height, tile_size)[4]
+        # Global depth order (ties by slot index); culled Gaussians go last with no tiles.
+        order = depth_argsort(jax.lax.stop_gradient(proj.depths), live, host_sort)
+        pk = pair_keys(proj, order, width, height, tile_size=tile_size, max_pairs=max_pairs)
+        sorted_pairs = SortedPairs(pk, tile_order(pk.key, ntx * nty, host_sort))
+    return tile_lists(sorted_pairs, n, ntx * nty, tile_capacity=tile_capacity)

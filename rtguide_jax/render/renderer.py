@@ -15,7 +15,10 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from rtguide_jax.render.binning import bin_gaussians
+import numpy as np
+
+from rtguide_jax.render import sort
+from rtguide_jax.render.binning import SortedPairs, bin_gaussians, depth_keys, pair_keys, tile_boxes
 from rtguide_jax.render.compositing import composite, deal_tiles, tile_pixels, untile
 from rtguide_jax.render.projection import project
 from rtguide_jax.types import Gaussians, Intrinsics, Pose
@@ -64,13 +67,14 @@ def check_inputs(g: Gaussians, intr: Intrinsics, pose: Pose):
     chex.assert_shape(pose.t, (3,))
 
 
-def _project_bin_composite(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop, part=None):
+def _project_bin_composite(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop, part=None,
+                           sorted_pairs=None):
     """Colour, depth, silhouette (T, P, ...) of all tiles, and the tile lists.  With ``part`` =
     (devices, device index) only that device's share of the tiles (``deal_tiles``), and which."""
     proj = project(g, intr, pose, near=near)
     tiles = bin_gaussians(
         proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity, max_pairs=max_pairs,
-        host_sort=part is None,
+        host_sort=part is None, sorted_pairs=sorted_pairs,
     )
     longest = jnp.minimum(jnp.max(tiles.counts), tile_capacity)
     n_steps = (longest + chunk - 1) // chunk
@@ -134,13 +138,13 @@ def _on_devices(g, intr, pose, *, devices, **static):
 @functools.partial(
     jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "t_stop", "devices")
 )
-def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop, devices):
+def _render(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, t_stop, devices, sorted_pairs=None):
     static = dict(tile_size=tile_size, tile_capacity=tile_capacity, max_pairs=max_pairs, chunk=chunk, near=near,
                   t_stop=t_stop)
     if devices > 1:
         col, dep, sil, tiles = _on_devices(g, intr, pose, devices=devices, **static)
     else:
-        col, dep, sil, tiles, _ = _project_bin_composite(g, intr, pose, **static)
+        col, dep, sil, tiles, _ = _project_bin_composite(g, intr, pose, sorted_pairs=sorted_pairs, **static)
     return RenderOutput(
         color=untile(col, intr.width, intr.height, tile_size),
         depth=untile(dep, intr.width, intr.height, tile_size),
@@ -164,6 +168,7 @@ def render(
     near: float = 0.01,
     t_stop: float = 0.0,
     devices: int = 1,
+    sorted_pairs: SortedPairs | None = None,
 ) -> RenderOutput:
     """Renders colour, depth and silhouette of ``g`` seen from ``pose``.
 
@@ -195,6 +200,9 @@ def render(
       devices: composite the tiles split over this many local devices (the first ones); the
         same image up to float rounding (``_on_devices``).  On a CPU, split it first
         (``parallel.split_cpu(N)`` before the first array).
+      sorted_pairs: the binning's sorts done already, by :func:`sorted_pairs` for the same map,
+        pose and settings (``max_pairs`` then comes from it): the program sorts nothing, so on a
+        CPU it holds no host callback and JAX's persistent compilation cache keeps it.  One device only.
 
     Returns:
       RenderOutput with color (H, W, 3), depth (H, W), silhouette (H, W) and overflow counts.
@@ -210,6 +218,10 @@ def render(
         raise ValueError(f"devices must be >= 1, got {devices}")
     if not 0.0 <= static["t_stop"] < 1.0:
         raise ValueError(f"t_stop must lie in [0, 1), got {t_stop}")
+    if sorted_pairs is not None:
+        if static["devices"] != 1:
+            raise ValueError("sorted_pairs renders on one device")
+        return _render(g, intr, pose, max_pairs=int(sorted_pairs.perm.shape[0]), sorted_pairs=sorted_pairs, **static)
     if max_pairs is not None:
         return _render(g, intr, pose, max_pairs=int(max_pairs), **static)
     # Automatic candidate buffer: start from the default, and when a concrete (not traced)
@@ -229,6 +241,34 @@ def render(
 
 
 _PAIR_BUDGET: dict = {}
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "near"))
+def _depth_stage(g, pose, *, intr, tile_size, near):
+    proj = jax.lax.stop_gradient(project(g, intr, pose, near=near))
+    live = tile_boxes(proj, intr.width, intr.height, tile_size)[4]
+    return proj, depth_keys(proj.depths, live)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "max_pairs"))
+def _pair_stage(proj, order, *, intr, tile_size, max_pairs):
+    return pair_keys(proj, order, intr.width, intr.height, tile_size=tile_size, max_pairs=max_pairs)
+
+
+def sorted_pairs(g: Gaussians, intr: Intrinsics, pose: Pose, *, max_pairs: int, tile_size: int = 8,
+                 near: float = 0.01) -> SortedPairs:
+    """The binning's two sorts for ``render(g, intr, pose, sorted_pairs=...)``, made outside the
+    render's program: two compiled stages (the projection and depth keys; the candidate pairs in
+    depth order) with NumPy's stable argsort after each, on the host.  The render given them is a
+    program without host callbacks, which JAX's persistent cache keeps (it does not keep programs
+    that call back into Python, as the CPU renderer's in-program sorts do, ``render.sort``); the
+    same tile lists, so the same image and gradients.  ``max_pairs`` as in :func:`render`."""
+    if g.capacity == 0:
+        g = g.with_capacity(1)
+    proj, keys = _depth_stage(g, pose, intr=intr, tile_size=int(tile_size), near=float(near))
+    order = jnp.asarray(sort.host_argsort(np.asarray(keys)))
+    pk = _pair_stage(proj, order, intr=intr, tile_size=int(tile_size), max_pairs=int(max_pairs))
+    return SortedPairs(pk, jnp.asarray(sort.host_argsort(np.asarray(pk.key))))
 
 
 def render_batch(g: Gaussians, intr: Intrinsics, poses: Pose, **kwargs) -> RenderOutput:

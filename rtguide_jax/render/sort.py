@@ -24,8 +24,9 @@ def _host_sort(x):
     return np.sort(np.asarray(x), axis=-1, kind="quicksort")
 
 
-def _host_argsort(keys):
-    """Stable argsort along the last axis: sorts int64 (key << 32 | position), unique keys."""
+def host_argsort(keys) -> np.ndarray:
+    """NumPy's stable argsort along the last axis of non-negative int32 ``keys``, as int32: sorts
+    int64 (key << 32 | position), unique keys."""
     keys = np.asarray(keys).astype(np.int64)
     position = np.arange(keys.shape[-1], dtype=np.int64)
     packed = np.sort((keys << 32) | position, axis=-1, kind="quicksort")
@@ -70,7 +71,7 @@ def stable_argsort(keys, key_bits: int, host: bool = True):
     if not host:
         return xla_radix_argsort(keys, key_bits)
     return jax.lax.platform_dependent(
-        keys, cpu=lambda k: _callback(_host_argsort, k), default=lambda k: xla_radix_argsort(k, key_bits))
+        keys, cpu=lambda k: _callback(host_argsort, k), default=lambda k: xla_radix_argsort(k, key_bits))
 
 
 def sort_unique(x, host: bool = True):
