@@ -485,7 +485,9 @@ def use_compile_cache(directory: str | None = None) -> None:
 class CompileClock:
     """Seconds this process spent in JAX's tracing, lowering and backend compilation (the last
     includes reading kernels from the persistent cache), and the cache's hits and misses, from
-    ``jax.monitoring``'s events; ``rtguide explore`` writes them to metrics.json as ``compile``."""
+    ``jax.monitoring``'s events, in total and for the 12 functions that took longest
+    (``by_function``: kernels compiled or read, seconds per phase); ``rtguide explore`` writes
+    them to metrics.json as ``compile``."""
 
     EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
               "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
@@ -497,7 +499,8 @@ class CompileClock:
         import jax
 
         self.totals = {**dict.fromkeys(self.EVENTS.values(), 0.0), **dict.fromkeys(self.COUNTS.values(), 0)}
-        self.by_function: dict[str, tuple[int, float]] = {}  # backend compilations (or cache reads): count, s
+        # Per function: backend compilations (or cache reads) and the seconds of each phase.
+        self.by_function: dict[str, dict] = {}
         jax.monitoring.register_event_duration_secs_listener(self._duration)
         jax.monitoring.register_event_listener(self._event)
 
@@ -506,10 +509,12 @@ class CompileClock:
         if key is None:
             return
         self.totals[key] += float(duration)
-        if key == "backend_s":
-            name = kwargs.get("fun_name", "?")
-            n, t = self.by_function.get(name, (0, 0.0))
-            self.by_function[name] = (n + 1, t + float(duration))
+        name = kwargs.get("fun_name", "?")
+        if name.startswith("jit(") and name.endswith(")"):  # lowering and compiling say jit(f), tracing f
+            name = name[4:-1]
+        entry = self.by_function.setdefault(name, {"kernels": 0, **dict.fromkeys(self.EVENTS.values(), 0.0)})
+        entry[key] += float(duration)
+        entry["kernels"] += key == "backend_s"
 
     def _event(self, event, **kwargs):
         if event in self.COUNTS:
@@ -524,8 +529,12 @@ class CompileClock:
     def summary(self) -> dict:
         out = {k: round(v, 3) if isinstance(v, float) else v for k, v in self.totals.items()}
         out["total_s"] = round(self.totals["trace_s"] + self.totals["lower_s"] + self.totals["backend_s"], 3)
-        top = sorted(self.by_function.items(), key=lambda kv: -kv[1][1])[:12]
-        out["backend_by_function"] = {name: {"kernels": n, "s": round(t, 3)} for name, (n, t) in top}
+        def total(e):
+            return sum(e[k] for k in self.EVENTS.values())
+
+        top = sorted(self.by_function.items(), key=lambda kv: -total(kv[1]))[:12]
+        out["by_function"] = {name: {k: round(v, 3) if isinstance(v, float) else v for k, v in e.items()}
+                              for name, e in top}
         return out
 
 
