@@ -31,7 +31,8 @@ def run(cache: str, out: str, extra: list[str]) -> dict:
     with open(os.path.join(out, "metrics.json")) as f:
         metrics = json.load(f)
     return {"process_wall_s": round(wall, 2), "run_wall_s": round(metrics["wall_time_s"], 2),
-            "steps": metrics["steps"], "compute_per_step_s": metrics["compute_per_step_s"], "compile": metrics["compile"]}
+            "steps": metrics["steps"], "compute_per_step_s": metrics["compute_per_step_s"], "compile": metrics["compile"],
+            **{k: metrics.get(k) for k in ("psnr", "coverage", "collisions")}}
 
 
 def main():
