@@ -24,7 +24,6 @@ Timed in the same run, as medians after a warm-up:
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import time
@@ -75,25 +74,19 @@ def plain_count(g, u, R, t):
 
 
 def split_times(g, u, poses, reps):
-    """Seconds of the culled path's passes (``info.culled_view_utility``'s steps, each blocked on)."""
-    cls, counted, codes = info._classes(g, u, "count", 0.1)
-    n_blocks = info._bucket(-(-int(counted) // info.BLOCK) + 1, 2)
-    order = info.morton_order(codes)
-    block_pass = functools.partial(info._block_pass, g, cls, u, order, INTR, poses.R, poses.t, "count", MAX_RANGE,
-                                   n_blocks, info.BLOCK)
-    blocks, cut, high, low, n_cut = block_pass()
-    n_cut = int(n_cut)
-    pairs = info._bucket(n_cut, 64)
-    pose_id, block_id = info.cut_pairs(cut, n_cut, pairs)
-    return {"classes_s": common.median_time(lambda: info._classes(g, u, "count", 0.1)[0], reps),
-            "sort_s": common.median_time(lambda: info.morton_order(codes), reps),
-            "blocks_and_box_tests_s": common.median_time(lambda: block_pass()[1], reps),
-            "pair_list_s": common.median_time(lambda: info.cut_pairs(cut, n_cut, pairs)[0], reps),
-            "pairs_s": common.median_time(lambda: info._pair_pass(blocks, pose_id, block_id, high, low, INTR,
-                                                                  poses.R, poses.t, jnp.float32(1.0), "count",
-                                                                  MAX_RANGE), reps),
-            "counted": int(counted), "blocks": n_blocks, "cut_pairs": n_cut,
-            "tested_per_pose": n_cut * info.BLOCK / POSES}
+    """Median seconds of each step of the culled path (``info.culled_view_utility``'s ``clock``),
+    over ``reps`` calls after one warm-up, and the sizes of its passes."""
+    call = lambda clock: info.culled_view_utility(g, u, INTR, poses, jnp.float32(1.0), "count", MAX_RANGE, 0.1,  # noqa: E731
+                                                  clock=clock)
+    call({})
+    clocks = [{} for _ in range(reps)]
+    for c in clocks:
+        call(c)
+    steps = ("classes_s", "sort_s", "blocks_and_box_tests_s", "pair_list_s", "pairs_s")
+    out = {k: float(np.median([c[k] for c in clocks])) for k in steps}
+    out.update({k: clocks[0][k] for k in ("counted", "blocks", "cut_pairs")})
+    out["tested_per_pose"] = out["cut_pairs"] * info.BLOCK / POSES
+    return out
 
 
 def measure(scene_name, n, reps):

@@ -131,18 +131,7 @@ def method_config(method: str, devices: int = 1, settings: dict | None = None):
     cfg = config.replace(explore.ExploreConfig(), "planner.time_limit", math.inf)
     for path, value in {**METHODS[method], "mapper.devices": devices}.items():
         cfg = config.replace(cfg, path, value)
-    return config.from_dict(_nested(settings or {}), base=cfg)
-
-
-def _nested(flat: dict) -> dict:
-    out: dict = {}
-    for path, value in flat.items():
-        *head, last = path.split(".")
-        d = out
-        for h in head:
-            d = d.setdefault(h, {})
-        d[last] = value
-    return out
+    return config.from_dict(settings or {}, base=cfg)  # dotted paths flatten to themselves
 
 
 def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, folder: str, checkpoint_every: int = 0,

@@ -42,6 +42,7 @@ before these rules):
 from __future__ import annotations
 
 import functools
+import time
 from typing import NamedTuple
 
 import chex
@@ -533,7 +534,7 @@ def _bucket(n: int, least: int) -> int:
 
 def culled_view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, lambda_xi, mode: str,
                         max_range: float, ground_band: float, block: int = BLOCK,
-                        host: bool | None = None) -> jax.Array:
+                        host: bool | None = None, clock: dict | None = None) -> jax.Array:
     """:func:`view_utility` without occlusion, through :class:`UtilityBlocks`: the same answers.
 
     Three compiled passes, each sized on the host by the one before (:func:`_bucket`: few
@@ -541,15 +542,30 @@ def culled_view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose
     and each pose's box tests against them (how many (pose, block) pairs the frusta cut); those
     pairs, Gaussian by Gaussian.  ``host``: the sort and the pair list in NumPy (the default on
     the CPU) or in XLA.  The work follows the counted Gaussians and the blocks the frusta cut, not the
-    map's capacity.
+    map's capacity.  ``clock``: a dict that gets each step's wall seconds added (classes_s,
+    sort_s, blocks_and_box_tests_s, pair_list_s, pairs_s; each step blocked on) and the sizes
+    (counted, blocks, cut_pairs), for benchmarks.
     """
-    cls, counted, codes = _classes(g, uncertainty, mode, ground_band)
+    def timed(name, fn, *a):
+        if clock is None:
+            return fn(*a)
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*a))
+        clock[name] = clock.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    cls, counted, codes = timed("classes_s", _classes, g, uncertainty, mode, ground_band)
     n_blocks = _bucket(-(-int(counted) // block) + 1, 2)  # one more: the dead block
-    blocks, cut, high, low, n_cut = _block_pass(g, cls, uncertainty, morton_order(codes, host), intr, poses.R,
-                                                poses.t, mode, max_range, n_blocks, block)
+    order = timed("sort_s", morton_order, codes, host)
+    blocks, cut, high, low, n_cut = timed("blocks_and_box_tests_s", _block_pass, g, cls, uncertainty, order, intr,
+                                          poses.R, poses.t, mode, max_range, n_blocks, block)
     n_cut = int(n_cut)
-    pose_id, block_id = cut_pairs(cut, n_cut, _bucket(n_cut, 64), host)
-    return _pair_pass(blocks, pose_id, block_id, high, low, intr, poses.R, poses.t, lambda_xi, mode, max_range)
+    pose_id, block_id = timed("pair_list_s", cut_pairs, cut, n_cut, _bucket(n_cut, 64), host)
+    xi = timed("pairs_s", _pair_pass, blocks, pose_id, block_id, high, low, intr, poses.R, poses.t, lambda_xi, mode,
+               max_range)
+    if clock is not None:
+        clock.update(counted=int(counted), blocks=n_blocks, cut_pairs=n_cut)
+    return xi
 
 # ---------------------------------------------------------- exact metrics
 
