@@ -523,3 +523,10 @@ def test_sorts_staged_on_the_host_map_as_the_sorts_in_the_program(cull):
     assert [(u.added, u.loss_last, u.pairs_unexamined) for u in ua] == [(u.added, u.loss_last, u.pairs_unexamined) for u in ub]
     np.testing.assert_array_equal(ua[-1].touched, ub[-1].touched)
     assert mapping.OnlineMapper(intr).staged == (jax.default_backend() == "cpu")
+    # The staged mapper's programs call nothing back on the host (so the persistent cache keeps them).
+    frame, mp = b.keyframes[-1], b.max_pairs
+    sp = b._sorted_pairs(b.gaussians, frame.pose, mp)
+    for lowered in (b._step_jit.lower(b.gaussians, b.opt_state, frame, None, sp, max_pairs=mp),
+                    b._render_jit.lower(b.gaussians, frame.pose, max_pairs=mp, sorted_pairs=sp)):
+        assert "callback" not in lowered.as_text()
+    assert "callback" in a._step_jit.lower(a.gaussians, a.opt_state, frame, None, None, max_pairs=mp).as_text()
