@@ -94,6 +94,9 @@ METHODS = {
     "rtguide": {},
     "rtguide_paper": {"uncertainty.rule": "displacement", "commitment.hysteresis": 0.0, "guidance.links": "straight",
                       "guidance.distance_scale": 1.0},
+    # RT-GuIDE with viewpoints also on the known space's boundary (guidance.boundary_viewpoints):
+    # in open space it keeps going outward (the large scenes).
+    "rtguide_boundary": {"guidance.boundary_viewpoints": True},
     "frontier": {"policy": "frontier"},
     "fisherrf": {"policy": "fisherrf"},
     "ensemble": {"policy": "ensemble"},
@@ -135,7 +138,7 @@ def method_config(method: str, devices: int = 1, settings: dict | None = None):
 
 
 def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, folder: str, checkpoint_every: int = 0,
-            devices: int = 1, cfg=None, progress: bool = True, commit: str | None = None):
+            devices: int = 1, cfg=None, progress: bool = True, commit: str | None = None, coverage_every: int = 0):
     """One run of ``method`` on ``scene`` to ``budget`` simulated seconds; returns its row and the
     explorer.
 
@@ -146,6 +149,10 @@ def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, fo
     of the code where one is named (else it starts afresh, and says so).  The checkpoint goes once the row is made.  A resumed row's seconds per step are those
     of the machines it ran on (each step's wall time is kept in the history); its wall_time_s adds
     up the processes' times.
+
+    ``coverage_every`` > 0: every that many steps the coverage of 2000 observable surface samples
+    (``Explorer.coverage(2000)``) is recorded with the simulated time, kept in the checkpoints,
+    and returned as the row's ``coverage_over_time`` [(t, coverage)].
     """
     from tqdm import tqdm
 
@@ -155,7 +162,8 @@ def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, fo
     cfg = cfg or method_config(method, devices)
     ckpt = os.path.join(folder, "checkpoint")
     key = {"scene": scene_name, "method": method, "budget": budget, "seed": seed, "config": config.run_key(cfg),
-           **({"commit": commit} if commit else {})}
+           **({"commit": commit} if commit else {}), **({"coverage_every": coverage_every} if coverage_every else {})}
+    over_time: list = []
     t0 = time.perf_counter()
     ex = explore.Explorer(scene, cfg, seed=seed)
     spent = 0.0
@@ -164,6 +172,7 @@ def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, fo
         if meta.get("closed_loop") == key:
             ex.load_state_dict(arrays, meta)
             spent = float(meta["closed_loop_wall_s"])
+            over_time = list(meta.get("coverage_over_time", []))
             print(f"{scene_name} {method} seed {seed}: resumed at step {ex.step_count} ({ex.sim_time:.0f} sim s) "
                   f"from {ckpt}", flush=True)
         else:
@@ -173,13 +182,16 @@ def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, fo
     def save(ex):
         if checkpoint_every > 0 and ex.step_count % checkpoint_every == 0 and ex.sim_time < budget:
             arrays, meta = ex.state_dict()
-            meta.update(closed_loop=key, closed_loop_wall_s=spent + time.perf_counter() - t0)
+            meta.update(closed_loop=key, closed_loop_wall_s=spent + time.perf_counter() - t0,
+                        coverage_over_time=over_time)
             rio.save_checkpoint(ckpt, arrays, meta)
 
     with tqdm(total=budget, initial=min(ex.sim_time, budget), desc=f"{scene_name} {method} s{seed}", unit="sim s",
               disable=not progress,
               bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]{postfix}") as bar:
         def step_done(row, bar=bar):
+            if coverage_every > 0 and row["step"] % coverage_every == 0:
+                over_time.append([row["sim_time_s"], float(ex.coverage(2000)["coverage"])])
             bar.update(min(row["sim_time_s"], budget) - bar.n)
             bar.set_postfix(step=row["step"], gaussians=row["n_gaussians"], s_per_step=f"{row['wall_s']:.1f}")
         ex.run(budget, callback=step_done, checkpoint=save)
@@ -196,6 +208,8 @@ def run_one(scene, scene_name: str, method: str, *, budget: float, seed: int, fo
                # wall time of the whole loop per simulated second (1 or less: real time)
                compute_per_sim_s=float(np.sum([h["wall_s"] for h in hist]) / max(ex.sim_time, 1e-9)),
                contacts=ex.contacts, devices=cfg.mapper.devices)
+    if coverage_every > 0:
+        res["coverage_over_time"] = over_time
     if spent:
         res["resumed"] = True
     shutil.rmtree(ckpt, ignore_errors=True)

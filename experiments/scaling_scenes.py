@@ -9,10 +9,12 @@ process, so the ratios hold on a shared machine.
     python experiments/scaling_scenes.py [--boxes 10 40 100] [--repeats 7]
     python experiments/scaling_scenes.py --closed-loop [--scenes plaza0 warehouse0] [--budget 900]
 
---closed-loop runs RT-GuIDE (boundary viewpoints on) on each scene, checkpointed every 10 steps
-under results/scaling_scenes_runs/<scene>/ and resumed from there; it records the distance from
-the start, the farthest distance so far and the coverage (2000 samples, every 10 steps) over
-simulated time, and plots them.  Writes results/scaling_scenes.json / .png (the measurement) and
+--closed-loop runs the cells of experiments/table3.py's grid "large" (RT-GuIDE with boundary
+viewpoints and Frontier on each scene, 80 x 60, the A* bounded by expansions; checkpointed under
+results/table3_runs/CELL/ and resumed from there; the table in
+results/table3_closed_loop_large_scenes.md), then takes each cell's distance from the start, the
+farthest distance so far and the coverage (2000 samples, every 10 steps) over simulated time,
+and plots them.  Writes results/scaling_scenes.json / .png (the measurement) and
 results/scaling_scenes_closed_loop.json / .png.
 """
 
@@ -29,7 +31,7 @@ import time
 
 import numpy as np
 
-from rtguide_jax import explore, io as rio, sim
+from rtguide_jax import explore, sim
 from rtguide_jax.explore import config
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -107,71 +109,53 @@ def scaling(args):
 
 
 def closed_loop(args):
-    cfg = small_config()
+    """The large scenes' cells through experiments/table3.py's grid "large" (checkpointed, resumed,
+    the A* bounded by expansions, the commit checked), then distance from the start, the farthest
+    distance so far and coverage over simulated time for each cell."""
+    import table3  # beside this script
+
+    tag = "_large_scenes"
+    argv = ["--grid", "large", "--scenes", *[f"{sc}:{args.budget:g}" for sc in args.scenes], "--seeds", str(args.seed),
+            "--set", "camera.width=80", "camera.height=60", "--tag", tag, "--out", args.out, "--workers", str(args.workers)]
+    if args.methods:
+        argv += ["--methods", *args.methods]
+    table3.main(argv)
+    with open(os.path.join(args.out, f"table3_closed_loop{tag}.json")) as f:
+        table = json.load(f)
     results = {}
-    for name in args.scenes:
-        run_dir = os.path.join(RESULTS, "scaling_scenes_runs", name)
-        os.makedirs(run_dir, exist_ok=True)
-        scene = sim.make_scene(name)
-        ex = explore.Explorer(scene, cfg, seed=args.seed)
-        record_path = os.path.join(run_dir, "record.json")
-        record = {"start": [float(v) for v in ex.state[:2]], "rows": []}
-        if os.path.exists(os.path.join(run_dir, "ck", "state.json")) or os.path.exists(os.path.join(run_dir, "ck")):
-            try:
-                arrays, meta = rio.load_checkpoint(os.path.join(run_dir, "ck"))
-                ex.load_state_dict(arrays, meta)
-                with open(record_path) as f:
-                    record = json.load(f)
-            except (OSError, ValueError, KeyError):
-                pass
-        start = np.asarray(record["start"])
-
-        def save(e):
-            if e.step_count % 10 == 0:
-                record["rows"][-1]["coverage"] = float(e.coverage(2000)["coverage"])
-                a, m = e.state_dict()
-                rio.save_checkpoint(os.path.join(run_dir, "ck"), a, m)
-                with open(record_path, "w") as f:
-                    json.dump(record, f)
-
-        def row(r):
-            d = float(np.hypot(*(ex.state[:2] - start)))
-            far = max(d, record["rows"][-1]["farthest_m"] if record["rows"] else 0.0)
-            record["rows"].append({"t": r["sim_time_s"], "dist_m": d, "farthest_m": far, "plan_s": r["plan_s"],
-                                   "wall_s": r["wall_s"], "collisions": r["collisions"]})
-
-        ex.run(args.budget, callback=row, checkpoint=save)
-        rows = record["rows"]
-        results[name] = {"budget_s": args.budget, "sim_time_s": ex.sim_time, "steps": ex.step_count,
-                         "collisions": ex.collisions, "farthest_m": rows[-1]["farthest_m"] if rows else 0.0,
-                         "coverage": float(ex.coverage(2000)["coverage"]),
-                         "plan_s_median": float(np.median([r["plan_s"] for r in rows])),
-                         "wall_s_median": float(np.median([r["wall_s"] for r in rows])), "rows": rows}
-        with open(record_path, "w") as f:
-            json.dump(record, f)
-    out = {"command": f"python experiments/scaling_scenes.py --closed-loop --scenes {' '.join(args.scenes)} "
-                      f"--budget {args.budget:g} --seed {args.seed}", **machine(), "runs": results}
-    with open(os.path.join(RESULTS, "scaling_scenes_closed_loop.json"), "w") as f:
+    for r in table["rows"]:
+        folder = os.path.join(args.out, "table3_runs", table3.cell_name(r["scene"], r["method"], r["seed"]))
+        xy = np.genfromtxt(os.path.join(folder, "trajectory.csv"), delimiter=",", names=True, usecols=("t", "x", "y"))
+        xy = np.atleast_1d(xy)
+        dist = np.hypot(xy["x"] - xy["x"][0], xy["y"] - xy["y"][0])
+        results[f"{r['scene']}/{r['method']}"] = {
+            **{k: r.get(k) for k in ("scene", "method", "seed", "budget", "psnr", "coverage", "collisions", "steps",
+                                     "finished_at_s", "recovery_fraction")},
+            "farthest_m": float(dist.max()), "t": xy["t"].tolist(), "dist_m": dist.tolist(),
+            "farthest_so_far_m": np.maximum.accumulate(dist).tolist(),
+            "coverage_over_time": r.get("coverage_over_time", [])}
+    out = {"command": "python experiments/scaling_scenes.py --closed-loop " + " ".join(
+        [f"--scenes {' '.join(args.scenes)}", f"--budget {args.budget:g}", f"--seed {args.seed}"]),
+           "table": f"table3_closed_loop{tag}.md", **machine(), "commits": table["commits"], "runs": results}
+    with open(os.path.join(args.out, "scaling_scenes_closed_loop.json"), "w") as f:
         json.dump(out, f, indent=1)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for name, res in results.items():
-        t = [r["t"] for r in res["rows"]]
-        axes[0].plot(t, [r["dist_m"] for r in res["rows"]], label=f"{name} distance")
-        axes[0].plot(t, [r["farthest_m"] for r in res["rows"]], "--", label=f"{name} farthest")
-        cov = [(r["t"], r["coverage"]) for r in res["rows"] if "coverage" in r]
-        if cov:
-            axes[1].plot(*zip(*cov), "o-", label=name)
-    axes[0].set_xlabel("simulated s"); axes[0].set_ylabel("m from start"); axes[0].legend(fontsize=7)
-    axes[1].set_xlabel("simulated s"); axes[1].set_ylabel("coverage"); axes[1].legend(fontsize=7)
-    fig.suptitle(f"{out['date'][:10]} {out['commit'][:8]} (shared 2-core CPU)", fontsize=8)
-    fig.tight_layout(); fig.savefig(os.path.join(RESULTS, "scaling_scenes_closed_loop.png"), dpi=120)
+        line, = axes[0].plot(res["t"], res["dist_m"], lw=0.8, label=f"{name} distance")
+        axes[0].plot(res["t"], res["farthest_so_far_m"], "--", color=line.get_color(), label=f"{name} farthest")
+        if res["coverage_over_time"]:
+            axes[1].plot(*zip(*res["coverage_over_time"]), "-", color=line.get_color(), label=name)
+    axes[0].set_xlabel("simulated s"); axes[0].set_ylabel("m from the start"); axes[0].legend(fontsize=6)
+    axes[1].set_xlabel("simulated s"); axes[1].set_ylabel("coverage (2000 samples)"); axes[1].legend(fontsize=6)
+    fig.suptitle(f"{out['date'][:10]} {' + '.join(out['commits'])} (2-core CPU)", fontsize=8)
+    fig.tight_layout(); fig.savefig(os.path.join(args.out, "scaling_scenes_closed_loop.png"), dpi=120)
     for name, res in results.items():
-        print(name, {k: v for k, v in res.items() if k != "rows"})
+        print(name, {k: v for k, v in res.items() if k not in ("t", "dist_m", "farthest_so_far_m", "coverage_over_time")})
 
 
 def main():
@@ -182,6 +166,9 @@ def main():
     ap.add_argument("--scenes", nargs="+", default=["plaza0", "warehouse0"])
     ap.add_argument("--budget", type=float, default=900.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--methods", nargs="+", help="closed loop: instead of the grid's (rtguide_boundary frontier)")
+    ap.add_argument("--workers", type=int, default=1, help="closed loop: cells at once")
+    ap.add_argument("--out", default=RESULTS, help="closed loop: the results folder (default experiments/results)")
     args = ap.parse_args()
     os.makedirs(RESULTS, exist_ok=True)
     closed_loop(args) if args.closed_loop else scaling(args)

@@ -56,8 +56,14 @@ GRIDS = {
     "procedural": dict(scenes=[("room0", 300.0), ("room1", 300.0), ("apartment0", 300.0)],
                        methods=["rtguide", "frontier", "fisherrf", "ensemble", "gt"], seeds=[0, 1, 2]),
     "tiny": dict(scenes=[("box_room", 6.0)], methods=["rtguide", "frontier"], seeds=[0]),
+    # The large procedural scenes (issue: the paper's outdoor sizes): a 500 m^2 plaza and a
+    # 1500 m^2 warehouse at 900 s, RT-GuIDE with viewpoints on the known space's boundary against
+    # Frontier; the coverage of 2000 samples every 10 steps, for the coverage-over-time plot of
+    # experiments/scaling_scenes.py --closed-loop.
+    "large": dict(scenes=[("plaza0", 900.0), ("warehouse0", 900.0)], methods=["rtguide_boundary", "frontier"],
+                  seeds=[0], primary="rtguide_boundary", coverage_every=10),
 }
-PRIMARY = "rtguide"  # the method the paired differences are taken from
+PRIMARY = "rtguide"  # the method the paired differences are taken from (a grid may name another)
 # The metrics of the table: (field, label, digits, better: +1 higher, -1 lower).
 METRICS = [("psnr", "PSNR [dB]", 2, 1), ("ssim", "SSIM", 3, 1), ("lpips", "LPIPS", 3, -1),
            ("depth_rmse", "depth RMSE [m]", 3, -1), ("coverage", "coverage", 3, 1),
@@ -97,7 +103,7 @@ def _write_json(path: str, obj) -> None:
 
 
 def run_cell(cell: dict, out: str, commit: str, checkpoint_every: int, cache_dir: str | None,
-             settings: dict | None = None) -> dict:
+             settings: dict | None = None, coverage_every: int = 0) -> dict:
     """One cell, in whatever process it lands in (a local worker, a Ray worker): resumes from its
     checkpoint, writes its row.json, trajectory.csv and top-down plot, and returns the row."""
     if cache_dir:
@@ -112,27 +118,30 @@ def run_cell(cell: dict, out: str, commit: str, checkpoint_every: int, cache_dir
     scene = sim.make_scene(cell["scene"])
     row, ex = run_one(scene, cell["scene"], cell["method"], budget=cell["budget"], seed=cell["seed"], folder=folder,
                       checkpoint_every=checkpoint_every, progress=sys.stderr.isatty(),
-                      cfg=method_config(cell["method"], settings=settings), commit=commit)
+                      cfg=method_config(cell["method"], settings=settings), commit=commit,
+                      coverage_every=coverage_every)
     row = json.loads(json.dumps(row, default=float))  # plain JSON types
-    row.update(budget=cell["budget"], commit=commit, settings=settings or {})
+    row.update(budget=cell["budget"], commit=commit, settings=settings or {}, coverage_every=coverage_every)
     save_run(folder, ex, row)
     _write_json(os.path.join(folder, "row.json"), row)
     return row
 
 
-def finished_row(out: str, cell: dict, commit: str, any_commit: bool, settings: dict) -> dict | None:
+def finished_row(out: str, cell: dict, commit: str, any_commit: bool, settings: dict,
+                 coverage_every: int = 0) -> dict | None:
     path = os.path.join(out, "table3_runs", cell_name(cell["scene"], cell["method"], cell["seed"]), "row.json")
     if not os.path.exists(path):
         return None
     with open(path) as f:
         row = json.load(f)
     if (row.get("budget") != cell["budget"] or row.get("settings", {}) != settings
+            or row.get("coverage_every", 0) != coverage_every
             or (not any_commit and row.get("commit") != commit)):
         return None
     return row
 
 
-def run_cells(todo: list[dict], args, commit: str, settings: dict) -> None:
+def run_cells(todo: list[dict], args, commit: str, settings: dict, coverage_every: int = 0) -> None:
     """The cells not yet finished, on local worker processes (spawned: JAX does not survive a fork)
     or as Ray tasks; each row is on disk as soon as its cell ends."""
     if not todo:
@@ -140,7 +149,7 @@ def run_cells(todo: list[dict], args, commit: str, settings: dict) -> None:
     from rtguide_jax.cli import compile_cache_dir
 
     cache = None if args.no_compile_cache else (args.compile_cache or compile_cache_dir())
-    call = (args.out, commit, args.checkpoint_every, cache, settings)
+    call = (args.out, commit, args.checkpoint_every, cache, settings, coverage_every)
     if args.ray:
         import ray
 
@@ -187,9 +196,10 @@ def summarise(rows: list[dict], grid: dict) -> dict:
             if rs:
                 summary[f"{sc}/{m}"] = {k: dict(zip(("mean", "se", "n"), mean_se([r.get(k) for r in rs])))
                                         for k, *_ in METRICS}
-    primary = {(r["scene"], r["seed"]): r for r in rows if r["method"] == PRIMARY}
+    first = grid.get("primary", PRIMARY)
+    primary = {(r["scene"], r["seed"]): r for r in rows if r["method"] == first}
     for m in grid["methods"]:
-        if m == PRIMARY:
+        if m == first:
             continue
         pairs = [(primary[(r["scene"], r["seed"])], r) for r in rows
                  if r["method"] == m and (r["scene"], r["seed"]) in primary]
@@ -217,13 +227,13 @@ def report(args, grid: dict, commit: str) -> None:
     cells = cells_of(grid)
     rows, missing = [], []
     for c in cells:
-        r = finished_row(args.out, c, commit, args.any_commit, grid["settings"])
+        r = finished_row(args.out, c, commit, args.any_commit, grid["settings"], grid.get("coverage_every", 0))
         (rows.append(r) if r is not None else missing.append(cell_name(c["scene"], c["method"], c["seed"])))
     commits = sorted({r["commit"] for r in rows})
     det = [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in rows]
     stats = summarise(det, grid)
     base = os.path.join(args.out, f"{PREFIX}{args.tag}")
-    _write_json(base + ".json", dict(grid=grid, commits=commits, primary=PRIMARY, rows=det, missing=missing,
+    _write_json(base + ".json", dict(grid=grid, commits=commits, primary=grid.get("primary", PRIMARY), rows=det, missing=missing,
                                      targets=targets(det), **stats))
     _write_json(base + "_timing.json", dict(
         machine=machine_info(), date=datetime.date.today().isoformat(),
@@ -269,7 +279,7 @@ def write_markdown(path, rows, grid, stats, missing, commits) -> None:
             lines.append(f"| {sc} | {m} | {n} | " + " | ".join(_fmt(s[k], d) for k, _, d, _ in METRICS)
                          + f" | {fin_s} |")
     if stats["paired"]:
-        lines += ["", f"## Paired differences: {PRIMARY} minus each baseline (same scene and seed)\n",
+        lines += ["", f"## Paired differences: {grid.get('primary', PRIMARY)} minus each baseline (same scene and seed)\n",
                   "| baseline | scope | n | " + " | ".join(lab for _, lab, *_ in METRICS) + " |",
                   "|" + "---|" * (3 + len(METRICS))]
         for m, entry in stats["paired"].items():
@@ -366,6 +376,9 @@ def main(argv=None):
                     help="settings of every method's ExploreConfig (dotted paths, JSON values), e.g. camera.width=80 "
                          "camera.height=60; recorded in the table")
     ap.add_argument("--checkpoint-every", type=int, default=10, metavar="STEPS")
+    ap.add_argument("--coverage-every", type=int, default=None, metavar="STEPS",
+                    help="record the coverage of 2000 samples every STEPS steps in each row (coverage_over_time); "
+                         "default: the grid's (0: off)")
     ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     ap.add_argument("--report-only", action="store_true", help="run nothing; the table from the finished cells")
@@ -386,6 +399,10 @@ def main(argv=None):
     if args.seeds:
         grid["seeds"] = sorted(set(args.seeds))
     grid["scenes"] = [(sc, float(b)) for sc, b in grid["scenes"]]
+    if args.coverage_every is not None:
+        if args.coverage_every < 0:
+            ap.error("--coverage-every must be >= 0")
+        grid["coverage_every"] = args.coverage_every
     try:
         grid["settings"] = parse_settings(args.settings)
         from common import method_config
@@ -402,9 +419,11 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     commit = code_commit()
     if not args.report_only:
-        todo = [c for c in cells_of(grid) if finished_row(args.out, c, commit, args.any_commit, grid["settings"]) is None]
+        every = grid.get("coverage_every", 0)
+        todo = [c for c in cells_of(grid)
+                if finished_row(args.out, c, commit, args.any_commit, grid["settings"], every) is None]
         print(f"{len(todo)} of {len(cells_of(grid))} cells to run (commit {commit})", flush=True)
-        run_cells(todo, args, commit, grid["settings"])
+        run_cells(todo, args, commit, grid["settings"], every)
     report(args, grid, commit)
 
 

@@ -164,7 +164,7 @@ def test_a_run_resumes_from_its_checkpoint_and_leaves_a_map_that_evaluate_reprod
     said = next((line for line in lines if "box_room frontier seed 1:" in line), "")
     other.kill()
     other.wait()
-    assert "made with other settings; starting afresh" in said
+    assert "made with other settings or code; starting afresh" in said
     assert json.loads(state.read_text())["step"] == step
     # The same command again goes on from the checkpoint and removes it when done.
     done = _closed_loop(tmp_path, *run)
@@ -206,7 +206,7 @@ def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     grid = ["--scenes", "box_room:2", "--methods", "rtguide", "frontier", "--seeds", "0",
             "--compile-cache", str(tmp_path / "cache"), "--set", "camera.width=48", "camera.height=36",
             "evaluation.test_views=3", "evaluation.coverage_samples=2000", "evaluation.accuracy_samples=50000",
-            "planner.max_expansions=300"]
+            "planner.max_expansions=300", "--coverage-every", "1"]
     _table3(tmp_path / "local", *grid, "--workers", "1")
     _table3(tmp_path / "ray", *grid, "--ray", "local", "--workers", "1")
     local = (tmp_path / "local" / "table3_closed_loop.json").read_text()
@@ -217,6 +217,10 @@ def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     table = json.loads(local)
     assert not table["missing"] and len(table["rows"]) == 2 and "wall_time_s" not in table["rows"][0]
     rows = {(r["method"], r["seed"]): r for r in table["rows"]}
+    for r in table["rows"]:  # the coverage after every step, with its simulated time
+        over = np.asarray(r["coverage_over_time"])
+        assert over.shape == (r["steps"], 2) and np.all(np.diff(over[:, 0]) >= 0) and over[-1, 0] == r["sim_time_s"]
+        assert np.all((over[:, 1] >= 0) & (over[:, 1] <= 1))
     pair = table["paired"]["frontier"]["all"]["psnr"]
     assert pair["n"] == 1 and pair["mean"] == pytest.approx(rows[("rtguide", 0)]["psnr"] - rows[("frontier", 0)]["psnr"])
     assert np.isnan(pair["se"])  # one pair: no standard error
