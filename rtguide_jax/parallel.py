@@ -196,10 +196,25 @@ def _sharded_utility(g, uncertainty, intr, R, t, lambda_xi, *, mode, max_range, 
 
 def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, mesh: Mesh, lambda_xi: float = 1.0,
                  mode: str = "count", max_range: float = 5.0, ground_band: float = 0.1,
-                 occlusion: info.Occlusion | None = None) -> jax.Array:
-    """(P,) xi of P candidate poses: :func:`rtguide_jax.info.view_utility` spread over ``mesh``."""
+                 occlusion: info.Occlusion | None = None, culled: bool = True) -> jax.Array:
+    """(P,) xi of P candidate poses: :func:`rtguide_jax.info.view_utility` spread over ``mesh``.
+
+    Without occlusion (and ``culled``): the culled path (``info.culled_view_utility``) with the
+    poses split over every device of the mesh and the map on each, its programs partitioned by
+    XLA from those placements, with XLA's sort and nonzero (a program over several devices
+    cannot call back into Python).  Otherwise the dense count, Gaussians and poses both split."""
     uncertainty, poses = info.utility_inputs(g, uncertainty, poses, mode)
     p = poses.R.shape[0]
+    if occlusion is None and culled:
+        from jax.sharding import NamedSharding
+
+        R, t = _pad_poses(poses, mesh.devices.size)
+        split, rep = NamedSharding(mesh, P(ALL)), NamedSharding(mesh, P())
+        xi = info.culled_view_utility(
+            jax.device_put(g, rep), jax.device_put(uncertainty, rep), intr,
+            Pose(jax.device_put(R, split), jax.device_put(t, split)), jnp.float32(lambda_xi), mode,
+            float(max_range), float(ground_band), host=False)
+        return xi[:p]
     ng, nc = _size(mesh, GAUSS), _size(mesh, CAND)
     gp = _pad_gaussians(g, ng)
     up = _pad(uncertainty, ng)
