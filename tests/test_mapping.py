@@ -505,11 +505,12 @@ def test_refine_optimises_over_the_keyframes_without_a_new_frame():
     assert loss() < before
 
 
-@pytest.mark.parametrize("cull", [False, True])
-def test_sorts_staged_on_the_host_map_as_the_sorts_in_the_program(cull):
+def test_sorts_staged_on_the_host_map_as_the_sorts_in_the_program():
     """``staged_sorts``: the mapper whose renders get their sorts from outside the program
     (``render.renderer.sorted_pairs``) makes the same map, frame by frame, as the one sorting in
-    the program; the default stages them on a CPU."""
+    the program; the default stages them on a CPU (so test_culled_iterations_equal_full_ones
+    covers the staged path with culled slots)."""
+    cull = False
     intr = rg.Intrinsics.from_fov(48, 36, 90.0)
     maps = []
     for staged in (False, True):
