@@ -25,6 +25,7 @@ def _args():
     ap.add_argument("--devices", type=int, default=4, help="fake CPU devices when no accelerator is present")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--note", default="", help="recorded in the JSON (e.g. what else ran on the machine)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     return ap.parse_args()
 
@@ -35,7 +36,6 @@ if ARGS is not None and "xla_force_host_platform_device_count" not in os.environ
                                f" --xla_force_host_platform_device_count={ARGS.devices}").strip()
 
 import json  # noqa: E402
-import platform  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -106,9 +106,8 @@ def main():
     for r in rows:
         r["ratio_single_over_sharded"] = r["single_s"] / r["sharded_s"]
     os.makedirs(args.out, exist_ok=True)
-    out = dict(machine=dict(platform=platform.platform(), cpu_count=os.cpu_count(), jax=jax.__version__,
-                            devices=[str(d) for d in jax.devices()]),
-               note="fake CPU devices share the cores: the ratio measures sharding overhead, not speed-up",
+    note = "fake CPU devices share the cores: the ratio measures sharding overhead, not speed-up"
+    out = dict(machine=common.provenance(note + (f"; {args.note}" if args.note else ""), __file__), note=note,
                rows=rows)
     with open(os.path.join(args.out, "bench_sharding.json"), "w") as f:
         json.dump(out, f, indent=2)
