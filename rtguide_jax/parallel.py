@@ -201,8 +201,9 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, me
 
     Without occlusion (and ``culled``): the culled path (``info.culled_view_utility``) with the
     poses split over every device of the mesh and the map on each, its programs partitioned by
-    XLA from those placements, with XLA's sort and nonzero (a program over several devices
-    cannot call back into Python).  Otherwise the dense count, Gaussians and poses both split."""
+    XLA from those placements; its sort and pair list run between the programs, in NumPy on a
+    CPU as on one device (XLA's nonzero over the split (pose, block) matrix took 3.3 s of 3.4 at
+    1e5 Gaussians on 4 fake CPU devices).  Otherwise the dense count, Gaussians and poses both split."""
     uncertainty, poses = info.utility_inputs(g, uncertainty, poses, mode)
     p = poses.R.shape[0]
     if occlusion is None and culled:
@@ -213,7 +214,7 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, me
         xi = info.culled_view_utility(
             jax.device_put(g, rep), jax.device_put(uncertainty, rep), intr,
             Pose(jax.device_put(R, split), jax.device_put(t, split)), jnp.float32(lambda_xi), mode,
-            float(max_range), float(ground_band), host=False)
+            float(max_range), float(ground_band))
         return xi[:p]
     ng, nc = _size(mesh, GAUSS), _size(mesh, CAND)
     gp = _pad_gaussians(g, ng)
