@@ -579,23 +579,29 @@ def _project_one(theta, intr, pose, near):
                       intr.fx * r / d, intr.fy * r / d, jax.nn.sigmoid(logit), p[2]])
 
 
-def _binned(g, intr, pose, tile_size, tile_capacity, max_pairs, chunk, near):
+def _binned(g, intr, pose, tile_size, tile_capacity, max_pairs, chunk, near, host_sort=True):
     """The renderer's projection and tile binning at one pose, as the replay kernels take them:
-    (projection, tiles, loop steps, tile pixels, the projected parameters)."""
+    (projection, tiles, loop steps, tile pixels, the projected parameters).  ``host_sort`` False:
+    XLA's sorts on a CPU too (inside a program over several devices, where a host callback
+    deadlocks)."""
     proj = project(g, intr, pose, near=near)
     tiles = bin_gaussians(proj, intr.width, intr.height, tile_size=tile_size, tile_capacity=tile_capacity,
-                          max_pairs=max_pairs)
+                          max_pairs=max_pairs, host_sort=host_sort)
     n_steps = (jnp.minimum(jnp.max(tiles.counts), tile_capacity) + chunk - 1) // chunk
     pixels = tile_pixels(intr.width, intr.height, tile_size)
     return proj, tiles, n_steps, pixels, (proj.means2d, proj.radii2d, proj.alphas, proj.colors, proj.depths)
 
 
-@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "rgb_only"))
-def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, rgb_only=False):
+@functools.partial(jax.jit, static_argnames=("intr", "tile_size", "tile_capacity", "max_pairs", "chunk", "near", "rgb_only",
+                                             "host_sort"))
+def jacobian_sq_norms_kernel(g, intr, pose, *, tile_size, tile_capacity, max_pairs, chunk, near, rgb_only=False,
+                             host_sort=True):
     """The jitted kernel of :func:`jacobian_sq_norms` for a fixed candidate-pair buffer
     ``max_pairs``: returns (diag(J^T J) as a Gaussians-shaped pytree, () candidate pairs left
-    unexamined, 0 when the buffer sufficed).  Runs under ``vmap`` / ``shard_map`` (``parallel``)."""
-    proj, tiles, n_steps, pixels, params = _binned(g, intr, pose, tile_size, tile_capacity, max_pairs, chunk, near)
+    unexamined, 0 when the buffer sufficed).  Runs under ``vmap`` / ``shard_map`` (``parallel``,
+    with ``host_sort`` False: see :func:`_binned`)."""
+    proj, tiles, n_steps, pixels, params = _binned(g, intr, pose, tile_size, tile_capacity, max_pairs, chunk, near,
+                                                   host_sort)
     col, dep, _ = composite(*params, tiles.ids, n_steps, chunk, pixels)
     M, b, c = jacobian_moments(params, tiles.ids, n_steps, pixels, chunk, (col, dep), intr.width, intr.height,
                                rgb_only=rgb_only)

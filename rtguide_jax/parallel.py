@@ -253,7 +253,7 @@ def _sharded_scores(g, weights, intr, R, t, lam, *, metric, tile_size, tile_capa
         def one(pose):
             h, missing = info.jacobian_sq_norms_kernel(g_l, intr, Pose(*pose), tile_size=tile_size,
                                                        tile_capacity=tile_capacity, max_pairs=max_pairs,
-                                                       chunk=chunk, near=near, rgb_only=rgb_only)
+                                                       chunk=chunk, near=near, rgb_only=rgb_only, host_sort=False)
             if metric == "trace":
                 return info.tree_dot(w_l, h), missing
             return info.fisher_sum(g_l, h, w_l, lam), missing
