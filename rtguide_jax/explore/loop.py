@@ -214,16 +214,7 @@ class Explorer:
             self.execute(res.chosen.controls[0])
             self.observe("segment")
         self.policy.after_step(self)
-        self.step_count += 1
-        row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
-               "plan_s": plan_s, "map_s": self._map_s, "frames": self._frames, "max_pairs": self.mapper.last_pairs,
-               "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "branch": branch,
-               "segments": int(branch == "plan"), "status": None if res is None else res.status,
-               "expansions": None if res is None else int(res.expansions), "collisions": self.collisions}
-        row.update(self._clock)
-        row["bookkeeping_s"] = row["wall_s"] - row["map_s"] - sum(self._clock.values())
-        self.history.append(row)
-        return row
+        return self._end_step(t0, plan_s, branch, res)
 
     def _refine_step(self, t0: float) -> dict:
         """A step after the policy has finished (``after_finish`` "refine"): the robot stands, the
@@ -232,13 +223,18 @@ class Explorer:
         self.mapper.refine()
         self._map_s = time.perf_counter() - t_map
         self.sim_time += self.cfg.planner.dt
+        return self._end_step(t0, 0.0, "refine", None)
+
+    def _end_step(self, t0: float, plan_s: float, branch: str, res) -> dict:
+        """Counts the step and appends its history row (``res``: the A*'s result, None without one)."""
         self.step_count += 1
         row = {"step": self.step_count, "sim_time_s": self.sim_time, "wall_s": time.perf_counter() - t0,
-               "plan_s": 0.0, "map_s": self._map_s, "frames": 0, "max_pairs": self.mapper.last_pairs,
-               "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "branch": "refine",
-               "segments": 0, "status": None, "expansions": None, "collisions": self.collisions}
+               "plan_s": plan_s, "map_s": self._map_s, "frames": self._frames, "max_pairs": self.mapper.last_pairs,
+               "n_gaussians": int(np.asarray(self.mapper.gaussians.num_active())), "branch": branch,
+               "segments": int(branch == "plan"), "status": None if res is None else res.status,
+               "expansions": None if res is None else int(res.expansions), "collisions": self.collisions}
         row.update(self._clock)
-        row["bookkeeping_s"] = row["wall_s"] - row["map_s"]
+        row["bookkeeping_s"] = row["wall_s"] - row["map_s"] - sum(self._clock.values())
         self.history.append(row)
         return row
 
