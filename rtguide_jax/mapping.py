@@ -380,13 +380,10 @@ class OnlineMapper:
         added = self._densify(frame)
         window = self._window(frame)
         before = np.asarray(self.gaussians.means)
-        slots = [self._view_slots(f.pose) for f in window]
-        budgets = self._pair_budgets(window)
-        self.last_pairs = max(budgets)
         if self.cfg.reset_optimizer:
             self.opt_state = self.optimizer.init(self.gaussians)
-        self.gaussians, self.opt_state, losses, unexamined, touched = self._rounds(
-            self.gaussians, self.opt_state, window, slots, budgets, self.cfg.iterations, self.rng)
+        self.gaussians, self.opt_state, losses, unexamined, touched, self.last_pairs = self._rounds(
+            self.gaussians, self.opt_state, window, self.cfg.iterations, self.rng)
         pruned = self._prune()
         if self.frames_seen % self.cfg.keyframe_every == 0:
             self.keyframes.append(frame)
@@ -403,11 +400,8 @@ class OnlineMapper:
         At most ``cfg.keyframe_window`` frames (the compiled round's window)."""
         if not 0 < len(frames) <= self.cfg.keyframe_window:
             raise ValueError(f"fine_tuned takes 1 to {self.cfg.keyframe_window} frames, not {len(frames)}")
-        slots = [self._view_slots(f.pose) for f in frames]
-        budgets = self._pair_budgets(frames)
         g = self.gaussians
-        g, *_ = self._rounds(g, self.optimizer.init(g), frames, slots, budgets, iterations,
-                             np.random.default_rng(seed))
+        g, *_ = self._rounds(g, self.optimizer.init(g), frames, iterations, np.random.default_rng(seed))
         return g
 
     def refine(self) -> int:
@@ -420,17 +414,16 @@ class OnlineMapper:
             return 0
         pick = self.rng.choice(len(self.keyframes), min(len(self.keyframes), self.cfg.keyframe_window), replace=False)
         window = [self.keyframes[i] for i in sorted(pick)]
-        slots = [self._view_slots(f.pose) for f in window]
-        budgets = self._pair_budgets(window)
-        self.last_pairs = max(budgets)
-        self.gaussians, self.opt_state, *_ = self._rounds(self.gaussians, self.opt_state, window, slots, budgets,
-                                                          self.cfg.iterations, self.rng)
+        self.gaussians, self.opt_state, *_, self.last_pairs = self._rounds(
+            self.gaussians, self.opt_state, window, self.cfg.iterations, self.rng)
         return self._prune()
 
-    def _rounds(self, g, opt_state, window, slots, budgets, iterations: int, rng):
+    def _rounds(self, g, opt_state, window, iterations: int, rng):
         """``iterations`` optimiser steps, each on one view of ``window`` drawn with ``rng``:
         (map, optimiser state, losses as floats, candidate pairs left unexamined, (capacity,) how
-        many steps rendered each Gaussian)."""
+        many steps rendered each Gaussian, the largest pair buffer of the window's views)."""
+        slots = [self._view_slots(f.pose) for f in window]
+        budgets = self._pair_budgets(window)
         losses, unexamined = [], []
         touched = jnp.zeros((g.capacity,), jnp.int32)
         g, opt_state = self._spread((g, opt_state))
@@ -441,7 +434,7 @@ class OnlineMapper:
             unexamined.append(missing)
             touched = touched + hit
         g, opt_state, touched = self._home((g, opt_state, touched))
-        return g, opt_state, [float(x) for x in losses], int(sum(int(m) for m in unexamined)), touched
+        return g, opt_state, [float(x) for x in losses], int(sum(int(m) for m in unexamined)), touched, max(budgets)
 
     def render_gaussians(self, g: Gaussians, pose: Pose):
         """Renders ``g`` (a map of this mapper's capacity, e.g. :meth:`fine_tuned`'s) at ``pose``
