@@ -125,13 +125,12 @@ def closed_loop(args):
     results = {}
     for r in table["rows"]:
         folder = os.path.join(args.out, "table3_runs", table3.cell_name(r["scene"], r["method"], r["seed"]))
-        xy = np.genfromtxt(os.path.join(folder, "trajectory.csv"), delimiter=",", names=True, usecols=("t", "x", "y"))
-        xy = np.atleast_1d(xy)
-        dist = np.hypot(xy["x"] - xy["x"][0], xy["y"] - xy["y"][0])
+        txy = table3.trajectory(folder, ("t", "x", "y"))
+        dist = np.hypot(txy[:, 1] - txy[0, 1], txy[:, 2] - txy[0, 2])
         results[f"{r['scene']}/{r['method']}"] = {
             **{k: r.get(k) for k in ("scene", "method", "seed", "budget", "psnr", "coverage", "collisions", "steps",
                                      "finished_at_s", "recovery_fraction")},
-            "farthest_m": float(dist.max()), "t": xy["t"].tolist(), "dist_m": dist.tolist(),
+            "farthest_m": float(dist.max()), "t": txy[:, 0].tolist(), "dist_m": dist.tolist(),
             "farthest_so_far_m": np.maximum.accumulate(dist).tolist(),
             "coverage_over_time": r.get("coverage_over_time", [])}
     out = {"command": "python experiments/scaling_scenes.py --closed-loop " + " ".join(

@@ -297,12 +297,13 @@ def write_markdown(path, rows, grid, stats, missing, commits) -> None:
         f.write("\n".join(lines) + "\n")
 
 
-def _trajectory(folder: str) -> np.ndarray:
+def trajectory(folder: str, columns=("x", "y")) -> np.ndarray:
+    """(T, len(columns)) of a cell's trajectory.csv (no rows without the file)."""
     path = os.path.join(folder, "trajectory.csv")
     if not os.path.exists(path):
-        return np.zeros((0, 2))
-    xy = np.genfromtxt(path, delimiter=",", names=True, usecols=("x", "y"))
-    return np.stack([xy["x"], xy["y"]], axis=1).reshape(-1, 2)
+        return np.zeros((0, len(columns)))
+    rows = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True, usecols=columns))
+    return np.stack([rows[c] for c in columns], axis=1).reshape(-1, len(columns))
 
 
 def plot(path, rows, grid, stats, out) -> None:
@@ -335,7 +336,7 @@ def plot(path, rows, grid, stats, out) -> None:
     for ax, m in zip(tax, methods):
         ax.imshow(walk.T, origin="lower", cmap="Greys", alpha=0.35,
                   extent=(lo[0], lo[0] + res * walk.shape[0], lo[1], lo[1] + res * walk.shape[1]))
-        xy = _trajectory(os.path.join(out, "table3_runs", cell_name(scene_name, m, seed)))
+        xy = trajectory(os.path.join(out, "table3_runs", cell_name(scene_name, m, seed)))
         if len(xy):
             ax.plot(xy[:, 0], xy[:, 1], "r-", lw=0.8)
             ax.plot(*xy[0], "go", ms=4)
