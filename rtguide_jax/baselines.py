@@ -117,6 +117,28 @@ class FrontierMap:
         occ = stop[hit]
         self.grid[occ[:, 0], occ[:, 1]] = OCCUPIED
 
+    def known_free(self, xy) -> np.ndarray:
+        """(M, 2) floor positions -> (M,) bool: on the grid and in a cell marked free."""
+        xy = np.atleast_2d(np.asarray(xy, np.float64))
+        inside = self.contains(xy)
+        out = np.zeros(len(xy), bool)
+        if inside.any():
+            ij = self.cell(xy[inside])
+            out[inside] = self.grid[ij[:, 0], ij[:, 1]] == FREE
+        return out
+
+    def mark_disc(self, xy, radius: float) -> None:
+        """Marks the cells whose centres lie within ``radius`` of ``xy`` free (where the robot's body
+        has been), except cells a return marked occupied."""
+        xy = np.asarray(xy, np.float64)[:2]
+        self.ensure(xy - radius - self.margin, xy + radius + self.margin)
+        lo, hi = self.cell(xy - radius), self.cell(xy + radius)
+        ii, jj = np.mgrid[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
+        centres = self.origin + (np.stack([ii, jj], -1) + 0.5) * self.res
+        inside = np.sum((centres - xy) ** 2, -1) <= radius * radius
+        inside &= self.grid[ii, jj] != OCCUPIED
+        self.grid[ii[inside], jj[inside]] = FREE
+
     def known_box(self):
         """(lo (2,), hi (2,)) of the cells the rays have marked free or occupied; None if none."""
         known = self.grid != UNKNOWN

@@ -375,7 +375,7 @@ def cmd_plan(args) -> int:
     # A column is checked on a slab index at the check heights (plan.collision); a ball on the 3-D grid.
     idx = collision.CollisionIndex.build(g, cfg.robot_radius, cfg.radius_scale, ground_band=args.ground_band,
                                          heights=cfg.check_heights if cfg.check_column else None,
-                                         column=cfg.check_column)
+                                         column=cfg.check_column, footprint=cfg.footprint_reach)
     build_s = time.perf_counter() - t0
     res = search.plan(np.asarray(start), np.asarray(goal), idx.check, None, cfg)
     reached = res.chosen is not None and float(np.linalg.norm(res.chosen.states[-1][:2] - goal)) <= cfg.goal_radius

@@ -119,13 +119,13 @@ def _sharded_dense(points, centres, reach_sq, valid, *, mesh, chunk):
 
 
 def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, mesh: Mesh,
-               ground_band: float = 0.1, chunk: int = 65536) -> jax.Array:
+               ground_band: float = 0.1, chunk: int = 65536, footprint: bool = False) -> jax.Array:
     """(M,) hits per point, as :func:`rtguide_jax.plan.collision.hit_counts`, spread over ``mesh``."""
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 2)
     chex.assert_axis_dimension(points, 1, 3)
     m = points.shape[0]
-    centres, reach_sq, valid = collision.obstacles(g, robot_radius, radius_scale, ground_band)
+    centres, reach_sq, valid = collision.obstacles(g, robot_radius, radius_scale, ground_band, footprint)
     ng = _size(mesh, GAUSS)
     centres, reach_sq, valid = _pad(centres, ng), _pad(reach_sq, ng), _pad(valid, ng, False)
     counts = _sharded_dense(_pad(points, _size(mesh, CAND)), centres, reach_sq, valid, mesh=mesh,
@@ -134,9 +134,10 @@ def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 
 
 
 def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, mesh: Mesh,
-          ground_band: float = 0.1, tolerance: int = 0) -> jax.Array:
+          ground_band: float = 0.1, tolerance: int = 0, footprint: bool = False) -> jax.Array:
     """(M,) bool, True = collides: :func:`rtguide_jax.plan.collision.check` spread over ``mesh``."""
-    return hit_counts(points, g, robot_radius, radius_scale, mesh=mesh, ground_band=ground_band) > tolerance
+    return hit_counts(points, g, robot_radius, radius_scale, mesh=mesh, ground_band=ground_band,
+                      footprint=footprint) > tolerance
 
 
 # ------------------------------------------------------------------ collision (culled index)

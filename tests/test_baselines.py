@@ -93,3 +93,23 @@ def test_integrate_marks_free_space_and_the_wall():
     assert fm.grid[fm.cell((0.5, 1.9))[0], fm.cell((0.5, 1.9))[1]] == UNKNOWN
     # The fan of free rays is connected through the camera's cell: most of it is reachable.
     assert np.isfinite(fm.distances((0.0, 0.5))[fm.grid == FREE]).mean() > 0.5
+
+
+@pytest.mark.parametrize("growing", [False, True])
+def test_known_free_and_marked_discs_equal_their_definitions(growing):
+    rng = np.random.default_rng(3)
+    fm = FrontierMap(None if growing else (np.array([-2.0, -2.0, 0]), np.array([3.0, 3.0, 2.0])))
+    if growing:
+        fm.ensure(np.array([-2.0, -2.0]), np.array([3.0, 3.0]))
+    fm.grid[:] = rng.choice([UNKNOWN, FREE, OCCUPIED], size=fm.grid.shape, p=[0.5, 0.3, 0.2])
+    before = fm.grid.copy()
+    xy = rng.uniform(-3.0, 4.0, (400, 2))
+    expect = [(np.all((p - fm.origin) // fm.res >= 0) and np.all((p - fm.origin) // fm.res < fm.shape)
+               and before[int((p[0] - fm.origin[0]) // fm.res), int((p[1] - fm.origin[1]) // fm.res)] == FREE)
+              for p in xy]
+    np.testing.assert_array_equal(fm.known_free(xy), expect)
+    centre, radius = np.array([0.37, 1.12]), 0.3
+    fm.mark_disc(centre, radius)
+    ii, jj = np.indices(before.shape)
+    inside = np.hypot(fm.origin[0] + (ii + 0.5) * fm.res - centre[0], fm.origin[1] + (jj + 0.5) * fm.res - centre[1]) <= radius
+    np.testing.assert_array_equal(fm.grid, np.where(inside & (before != OCCUPIED), FREE, before))

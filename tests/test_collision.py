@@ -150,3 +150,35 @@ def test_the_xla_sort_builds_the_same_index():
     assert len(np.unique(np.asarray(host.cell_start))) > 50  # many cells, in a non-trivial order
     for a, b in zip(host.query_arrays(), xla.query_arrays()):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("heights,column", [(None, 0.0), ((0.3,), 0.7)])
+def test_footprint_reach_equals_brute_force_and_spares_only_faint_gaussians(heights, column):
+    """With ``footprint`` a Gaussian reaches robot + min(3, sqrt(2 ln(255 alpha))) r (none below
+    alpha 1/255): dense check, grid and slab index equal a float64 brute force over opacities
+    from 1e-3 to 1; opaque Gaussians (alpha >= 0.36) hit exactly what they hit without it."""
+    rng = np.random.default_rng(7)
+    n = 480
+    means = rng.uniform([0, 0, 0], (3.0, 3.0, 1.5), (n, 3))
+    alpha = np.exp(rng.uniform(np.log(1e-3), 0.0, n))
+    g = rg.Gaussians.create(means, radii_of("lognormal", n, rng), np.zeros((n, 3)), alpha, capacity=512)
+    pts = rng.uniform([-1, -1, 0.3], [4, 4, 0.3 if heights else 1.5], (256, 3)).astype(np.float32)
+    a = np.asarray(g.opacities, np.float64)  # as stored (through the logit)
+    scale = np.where(a > 1 / 255, np.minimum(3.0, np.sqrt(2 * np.log(np.maximum(a * 255, 1.0)))), 0.0)
+    m = np.asarray(g.means, np.float64)
+    reach = ROBOT + scale * np.asarray(g.radii, np.float64)
+    keep = (np.asarray(g.active) > 0.5) & (m[:, 2] > BAND) & (a > 1 / 255)
+    dxy = np.sum((pts[:, None, :2] - m[None, :, :2]) ** 2, -1)
+    z = m[None, :, 2] - pts[:, None, 2].astype(np.float64)
+    dz = np.maximum(0.0, np.maximum(-z, z - column))
+    expected = np.sum((dxy + dz * dz < reach**2) & keep, axis=1)
+    assert expected.min() == 0 and expected.max() > 3
+    plain = brute_counts(pts, g, column=column)
+    assert np.all(expected <= plain) and np.any(expected < plain)  # faint Gaussians hit less
+    idx = collision.CollisionIndex.build(g, ROBOT, heights=heights, column=column, footprint=True)
+    np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)
+    dense = collision.hit_counts(pts, g, ROBOT, column=column, footprint=True)
+    np.testing.assert_array_equal(np.asarray(dense), expected)
+    opaque = rg.Gaussians.create(means, np.asarray(g.radii)[:n], np.zeros((n, 3)), np.maximum(alpha, 0.36), capacity=512)
+    np.testing.assert_array_equal(np.asarray(collision.hit_counts(pts, opaque, ROBOT, column=column, footprint=True)),
+                                  brute_counts(pts, opaque, column=column))

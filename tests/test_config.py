@@ -64,8 +64,10 @@ def test_a_version_1_checkpoint_resumes_where_its_code_went(policy):
     grid has other ranges since, and which no longer keeps a Hessian) gets its grid back and runs on."""
     arrays, meta = rio.load_checkpoint(os.path.join(DATA, policy, "checkpoint"))
     assert "version" not in meta and "target" in meta  # the old layout
+    # That code checked the executed segment against the map only: the migrated config says so.
+    assert config.flatten(checkpoint.migrate(arrays, meta)[1]["config"])["first_segment"] == "map"
     cfg = config.replace(config.replace(SMALL, "policy", policy), "capacity", 4096)
-    ex = explore.Explorer(sim.make_scene("apartment3"), cfg, seed=5)
+    ex = explore.Explorer(sim.make_scene("apartment3"), config.replace(cfg, "first_segment", "map"), seed=5)
     ex.load_state_dict(arrays, meta)
     assert ex.step_count == meta["step"]
     if policy == "fisherrf":

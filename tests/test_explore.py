@@ -15,6 +15,7 @@ import pytest
 import rtguide_jax as rg
 from rtguide_jax import cli, explore, io as rio, sim
 from rtguide_jax.explore import config
+from rtguide_jax.plan import search
 from rtguide_jax.policies import Commitment, RTGuide
 from configs import SMALL
 from reference import brute_dijkstra
@@ -731,3 +732,35 @@ def test_gt_survey_gives_up_a_stop_it_gets_no_nearer_to_though_plans_succeed_in_
         gt.decide(ex, None)
         steps += 1
     assert steps > gt_survey.PATIENCE and np.allclose(gt.stops[0][:2], far)
+
+
+def test_the_executed_segment_lies_in_space_the_robot_has_seen():
+    """With ``first_segment`` "seen" a primitive from the start passes only if the body at each of
+    its samples lies in floor cells the depth images showed free or the body has covered: after
+    one frame looking along +x, ahead passes and behind does not, and every primitive that
+    passes keeps its rim inside the camera's 90-degree cone (to its depth return) or the body's
+    own disc.  Turning in place always passes."""
+    scene = sim.make_scene("box_room")  # 4 x 3 m
+    ex = explore.Explorer(scene, SMALL, seed=0, start=(1.0, 1.5, 0.0))
+    ex.observe()
+    r = SMALL.robot_radius
+
+    def states(xs, ys, th=0.0):
+        return np.stack([xs, ys, np.full_like(xs, th)], -1)[None]
+
+    ahead, behind = np.linspace(1.0, 1.6, 8), np.linspace(1.0, 0.5, 8)
+    assert ex.seen_segments(states(ahead, np.full(8, 1.5)))[0]
+    assert not ex.seen_segments(states(behind, np.full(8, 1.5)))[0]
+    controls = np.asarray(ex.controls)
+    samples = search._children(ex.state[None].astype(np.float32), controls, ex.cfg.planner)[1][0]
+    ok = ex.seen_segments(samples)
+    assert ok[(controls[:, 0] == 0)].all() and ok.any() and not ok.all()
+    a = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    for k in np.flatnonzero(ok):
+        rim = samples[k][:, None, :2] + r * np.stack([np.cos(a), np.sin(a)], -1)[None]
+        rel = rim.reshape(-1, 2) - np.array([1.0, 1.5])
+        in_cone = (np.abs(rel[:, 1]) <= rel[:, 0] + 0.05) & (rel[:, 0] < 2.95)
+        in_body = np.hypot(rel[:, 0], rel[:, 1]) <= r + explore.loop.SEEN_BODY_MARGIN + 0.05
+        assert np.all(in_cone | in_body)
+    with pytest.raises(ValueError, match="first_segment"):
+        explore.Explorer(scene, config.replace(SMALL, "first_segment", "blind"))

@@ -450,3 +450,29 @@ def test_viewpoints_lie_at_the_viewing_distance_and_face_the_centroid(fraction):
         assert d.min() < 0.6 * far  # the range is used
     look = np.arctan2(c[:, 1] - vps[:, 1], c[:, 0] - vps[:, 0])
     np.testing.assert_allclose(np.cos(vps[:, 2] - look), 1.0, atol=1e-9)
+
+
+def test_the_first_segment_test_binds_only_the_start_and_changes_nothing_when_it_passes():
+    """``first`` is asked of the primitives from the start only: a test that passes everything
+    leaves the plan as it was; one that refuses every moving primitive from the start makes the
+    plan begin by turning in place and still reach the goal."""
+    cfg = search.PlannerConfig(goal_radius=0.4, max_expansions=4000, time_limit=math.inf)
+    free = lambda pts: np.zeros(len(pts), bool)  # noqa: E731 - an empty world
+    start, goal = np.array([0.0, 0.0, 0.0]), np.array([1.2, 1.2])
+    base = search.plan(start, goal, free, None, cfg)
+    same = search.plan(start, goal, free, None, cfg, first=lambda s: np.ones(len(s), bool))
+    assert base.status == same.status == "ok"
+    np.testing.assert_array_equal(base.chosen.controls, same.chosen.controls)
+    assert base.chosen.controls[0][0] > 0  # unconstrained, it sets off at once
+    asked = []
+
+    def turn_only(samples):
+        asked.append(np.asarray(samples)[:, 0].copy())
+        return np.all(np.linalg.norm(np.asarray(samples)[:, :, :2] - start[:2], axis=-1) < 1e-6, axis=1)
+
+    res = search.plan(start, goal, free, None, cfg, first=turn_only)
+    assert res.status == "ok" and res.chosen.controls[0][0] == 0.0 and np.any(res.chosen.controls[:, 0] > 0)
+    assert np.linalg.norm(res.chosen.states[-1][:2] - goal) <= cfg.goal_radius
+    # Asked once, of the start's children: their first samples lie one sample's travel from it.
+    assert len(asked) == 1
+    assert np.linalg.norm(asked[0][:, :2] - start[:2], axis=1).max() <= cfg.v_max * cfg.dt / cfg.samples_per_primitive + 1e-6

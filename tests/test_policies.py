@@ -345,3 +345,43 @@ def test_guidance_in_open_space_goes_to_the_known_space_boundary():
     plain = config.replace(cfg, "guidance.boundary_viewpoints", False)
     policy.cfg = plain
     assert policy.choose(ex, pmap, policy.candidates(ex, pmap)).reason == "no_candidates"
+
+
+def test_a_committed_method_keeps_its_target_until_it_is_gone_or_held_long_enough():
+    """A method that commits (FisherRF, Ensemble) scores its candidates only when it has no target
+    to continue: the cluster whose centroid lies within COMMIT_RADIUS of the last target stands
+    for it (the frontiers shift), the failed-plan count goes on across such shifts, and after
+    COMMIT_STEPS steps on one target it scores again.  Classic Frontier scores every step."""
+    policy, world = _corridor_world()
+    scored = []
+
+    def score(world, clusters):
+        scored.append(len(clusters))
+        return np.asarray([c["centroid"][0] for c in clusters])  # prefers the far end of the corridor
+
+    policy.score = score
+    policy.commits = True
+    policy.decide(world, None)
+    far = policy.target
+    assert len(scored) == 1 and np.linalg.norm(np.asarray(far) - [3.0, 1.65]) < 0.3
+    policy.failed = 1
+    policy.target = (far[0] - 0.5, far[1])  # the frontier shifted since the choice
+    policy.decide(world, None)
+    assert len(scored) == 1 and policy.target == far and policy.failed == 1  # continued, not rescored
+    for _ in range(frontier.COMMIT_STEPS):
+        policy.decide(world, None)
+    assert len(scored) == 2 and policy.held == 0  # held long enough: scored afresh (same winner)
+    policy.done.append(list(far))  # blacklisted: gone from the clusters
+    policy.decide(world, None)
+    assert len(scored) == 3 and np.linalg.norm(np.asarray(policy.target) - np.asarray(far)) > frontier.BLACKLIST_RADIUS
+    plain, world = _corridor_world()
+    calls = []
+    plain.score = lambda w, c: calls.append(1) or -np.asarray([x["distance"] for x in c])
+    for _ in range(3):
+        plain.decide(world, None)
+    assert len(calls) == 3
+    # The count of steps held survives a checkpoint.
+    arrays, meta = policy.state_dict()
+    again, _ = _corridor_world()
+    again.load_state_dict(arrays, meta)
+    assert again.held == policy.held and again.target == policy.target

@@ -33,6 +33,7 @@ def state_dict(ex) -> tuple[dict, dict]:
     for i, kf in enumerate(mapper.keyframes):
         arrays[f"kf_rgb_{i}"], arrays[f"kf_depth_{i}"] = np.asarray(kf.rgb), np.asarray(kf.depth)
         arrays[f"kf_R_{i}"], arrays[f"kf_t_{i}"] = np.asarray(kf.pose.R), np.asarray(kf.pose.t)
+    arrays["seen_grid"], arrays["seen_origin"] = np.asarray(ex.seen.grid), np.asarray(ex.seen.origin)
     p_arrays, p_meta = ex.policy.state_dict()
     arrays.update({_PREFIX + k: np.asarray(v) for k, v in p_arrays.items()})
     meta = {"version": VERSION, "seed": ex.seed, "config": config_mod.to_dict(ex.cfg),
@@ -68,6 +69,9 @@ def load_state_dict(ex, arrays: dict, meta: dict) -> None:
     ex.contacts = list(meta.get("contacts", []))
     ex.finished, ex.finished_at = meta.get("finished"), meta.get("finished_at")
     ex.log, ex.history = meta["log"], meta["history"]
+    if "seen_grid" in arrays:  # a checkpoint made before the seen grid existed starts it empty
+        ex.seen.set_grid(arrays["seen_grid"], arrays["seen_origin"])
+    ex.mark_footprint()
     ex.policy.load_state_dict({k[len(_PREFIX):]: v for k, v in arrays.items() if k.startswith(_PREFIX)},
                               meta["policy"])
 

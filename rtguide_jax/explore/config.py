@@ -120,6 +120,12 @@ class ExploreConfig:
     # means drift off the surface (room0, Frontier, 300 s: PSNR 22.6 -> 24.2 dB, coverage at 5 cm
     # 0.62 -> 0.35, accuracy 1.2 -> 3.8 cm; docs/findings.md), so it is not the default.
     after_finish: str = "stop"
+    # What the segment the robot executes before its next frame must pass besides the map's
+    # collision check: "seen", it lies in floor space the depth images have shown free (or that
+    # the robot's body has covered), so the robot never drives into space it has not looked at;
+    # "map", the map's collision check only (the paper, whose map holds only what was seen: a
+    # solid never in view is free to it).
+    first_segment: str = "seen"
 
 
 def replace(cfg, path: str, value):
@@ -227,6 +233,9 @@ FLAGS = (
     Flag("--after-finish", "after_finish", str, None,
          "once the method has finished: stop (the default), or refine the map over its keyframes for the rest "
          "of the budget", ("stop", "refine")),
+    Flag("--first-segment", "first_segment", str, None,
+         "what the executed segment must pass besides the map's collision check: seen (it lies in floor "
+         "space the depth images showed free) or map (the map's check only, as the paper)", ("seen", "map")),
     Flag("--iterations", "mapper.iterations", int, _at_least_one, "mapping iterations per frame"),
     Flag("--width", "camera.width", int, _at_least_one, "image width in pixels"),
     Flag("--height", "camera.height", int, _at_least_one, "image height in pixels"),
@@ -275,9 +284,11 @@ def flag_of(path: str) -> str:
 # Checkpoints of version 1 saved a flat config of these keys (new path for each) ...
 V1_KEYS = {"policy": "policy", "uncertainty_rule": "uncertainty.rule", "target_hysteresis": "commitment.hysteresis",
            "distance_scale": "guidance.distance_scale", "check_column": "planner.check_column",
-           "time_limit": "planner.time_limit", "max_expansions": "planner.max_expansions"}
+           "time_limit": "planner.time_limit", "max_expansions": "planner.max_expansions",
+           "first_segment": "first_segment"}
 # ... and a checkpoint that lacks one of them was made with this value (the default of its time).
-V1_MISSING = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200}
+V1_MISSING = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200,
+              "first_segment": "map"}
 
 
 def from_v1(flat: dict) -> dict:

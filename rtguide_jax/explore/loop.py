@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rtguide_jax import info, mapping, parallel, policies
+from rtguide_jax.baselines import FrontierMap
 from rtguide_jax.explore import checkpoint, evaluation
 from rtguide_jax.explore.config import ExploreConfig
 from rtguide_jax.explore.planning_map import PlanningMap
@@ -26,6 +27,13 @@ from rtguide_jax.types import Intrinsics, camera_pose
 
 UNCERTAINTY_RULES = ("displacement", "per_step")
 AFTER_FINISH = ("refine", "stop")
+FIRST_SEGMENT = ("seen", "map")
+# Metres beyond the body's radius that the robot's own footprint marks known on the seen grid: the
+# camera looks out from the body's centre with a 90-degree cone, so the band beside the body is
+# never in view; a disc of sqrt(2) times the radius covers what a straight or turning segment of
+# the body sweeps outside the cone (0.2 m body: 0.08 m, rounded up to the grid's 5 cm cells).
+SEEN_BODY_MARGIN = 0.1
+FOOTPRINT_POINTS = 12  # points on the body's rim (and its centre) tested on the seen grid
 # Wall seconds of a step's parts besides mapping (``map_s``), in its history row: the simulator's
 # render of the frame; the uncertainty update and the policy's bookkeeping of the frame; building
 # the planning map (collision index, utility inputs); the policy's decision (RT-GuIDE: regions,
@@ -48,6 +56,8 @@ class Explorer:
             raise ValueError(f"unknown uncertainty rule {cfg.uncertainty.rule!r}; use {' or '.join(UNCERTAINTY_RULES)}")
         if cfg.after_finish not in AFTER_FINISH:
             raise ValueError(f"unknown after_finish {cfg.after_finish!r}; use {' or '.join(AFTER_FINISH)}")
+        if cfg.first_segment not in FIRST_SEGMENT:
+            raise ValueError(f"unknown first_segment {cfg.first_segment!r}; use {' or '.join(FIRST_SEGMENT)}")
         self.scene, self.cfg, self.seed = scene, cfg, seed
         self.intr = Intrinsics.from_fov(cfg.camera.width, cfg.camera.height, cfg.camera.hfov)
         self.mapper = mapping.OnlineMapper(self.intr, cfg.mapper, seed=seed, capacity=cfg.capacity)
@@ -68,6 +78,11 @@ class Explorer:
                                                cfg.planner.omega_max)
         self.evaluator = evaluation.Evaluator(scene, cfg.evaluation, self.intr, seed=seed)
         self.device_mesh = parallel.make_mesh() if cfg.shard else None
+        # The floor space the depth images have shown free (rays cast to the sensor's range, returns
+        # above the ground band occupied) and the robot's own footprints: the executed segment's
+        # test with ``first_segment`` "seen".  It grows with what the rays reach.
+        self.seen = FrontierMap(None, resolution=0.05, max_range=float(getattr(scene, "max_depth", 5.0)),
+                                band=(cfg.ground_band, 2.0))
         self._map_s, self._frames = 0.0, 0  # mapping time and frames of the step in flight
         self._clock = dict.fromkeys(STEP_PARTS, 0.0)  # the step's other parts (STEP_PARTS)
 
@@ -98,6 +113,8 @@ class Explorer:
                                                    touched=None if rule == "displacement" else upd.touched,
                                                    per_step=rule == "per_step")
         self.policy.observe(self, depth, pose)
+        self.seen.integrate(np.asarray(depth), pose, self.intr)
+        self.mark_footprint()
         self._clock["uncertainty_s"] += time.perf_counter() - t_unc
         self.log.append({"t": self.sim_time, "x": float(self.state[0]), "y": float(self.state[1]),
                          "theta": float(self.state[2]), "step": self.step_count, "event": event})
@@ -123,16 +140,30 @@ class Explorer:
             self.last_plan = None
             return None, decision
         utility = pmap.utility if decision.use_utility else None
-        res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner)
+        first = self.seen_segments if self.cfg.first_segment == "seen" else None
+        res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner, first)
         if res.status == "start_in_collision":
             # The robot sits inside the inflated map (an obstacle seen late): escape with the bare
             # footprint for this step, then the full margin again.
             tight = pmap.escape()
-            res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner)
+            res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first)
             self.last_index = tight.index  # the index this plan was checked against (contacts)
         self.last_plan = res
         self._clock["search_s"] += time.perf_counter() - t2
         return res, decision
+
+    def mark_footprint(self) -> None:
+        """Marks where the body stands (with ``SEEN_BODY_MARGIN``) known free on :attr:`seen`."""
+        self.seen.mark_disc(self.state[:2], self.cfg.robot_radius + SEEN_BODY_MARGIN)
+
+    def seen_segments(self, samples) -> np.ndarray:
+        """(K, S, 3) states along K primitives -> (K,) bool: the body (its centre and rim) at every
+        sample lies in cells of :attr:`seen` marked free."""
+        samples = np.asarray(samples, np.float64)
+        a = np.linspace(0.0, 2 * math.pi, FOOTPRINT_POINTS, endpoint=False)
+        rim = np.concatenate([[[0.0, 0.0]], self.cfg.robot_radius * np.c_[np.cos(a), np.sin(a)]])
+        pts = samples[:, :, None, :2] + rim[None, None]
+        return self.seen.known_free(pts.reshape(-1, 2)).reshape(len(samples), -1).all(axis=1)
 
     def bumps(self) -> np.ndarray:
         """(B, 2) obstacle points found by contacts: the robot's front at its radius along the

@@ -26,7 +26,8 @@ class PlanningMap:
         self.gaussians, self.uncertainty = gaussians, uncertainty
         p = self.planner
         self.index = collision.CollisionIndex.build(gaussians, p.robot_radius, p.radius_scale, ground_band=cfg.ground_band,
-                                                    heights=p.check_heights, column=p.check_column)
+                                                    heights=p.check_heights, column=p.check_column,
+                                                    footprint=p.footprint_reach)
         self.bumps = np.zeros((0, 2)) if bumps is None else np.asarray(bumps, np.float64).reshape(-1, 2)
 
     def escape(self) -> "PlanningMap":

@@ -53,12 +53,30 @@ import numpy as np
 from rtguide_jax.types import Gaussians, capacity_bucket
 
 
-@jax.jit
-def obstacles(g: Gaussians, robot_radius, radius_scale, ground_band):
+# The footprint's alpha threshold: the renderer skips contributions below 1/255 (DESIGN).
+FOOTPRINT_ALPHA = 1.0 / 255.0
+
+
+@functools.partial(jax.jit, static_argnames="footprint")
+def obstacles(g: Gaussians, robot_radius, radius_scale, ground_band, footprint: bool = False):
     """Per Gaussian: centre (N, 3), squared influence radius (N,), obstacle mask (N,): the arrays
-    the kernels (:func:`dense_counts`, :func:`query`) test points against."""
+    the kernels (:func:`dense_counts`, :func:`query`) test points against.
+
+    ``footprint``: a Gaussian reaches no farther than where it is visible at all, its
+    alpha exp(-d^2 / 2 r^2) >= 1/255 (the renderer's footprint), i.e. its scale is
+    min(radius_scale, sqrt(2 ln(255 alpha))) and a Gaussian of alpha below 1/255 is no obstacle.
+    Opaque Gaussians (alpha >= e^4.5 / 255 = 0.35 at radius_scale 3) keep radius_scale; the
+    nearly transparent large ones that optimisation leaves at the edges of doorways (alpha
+    0.005-0.02, r 0.12-0.23 m at 80 x 60 images) shrink to what they show.  GS-Planner's test,
+    and the default, is radius_scale for every Gaussian (ours)."""
     valid = g.valid_mask() & (g.means[:, 2] > ground_band)
-    reach = robot_radius + radius_scale * jnp.exp(jnp.where(valid, g.log_radii, -30.0))
+    scale = radius_scale
+    if footprint:
+        alpha = jnp.where(valid, g.opacities, 1.0)
+        shown = alpha > FOOTPRINT_ALPHA
+        valid = valid & shown
+        scale = jnp.minimum(radius_scale, jnp.sqrt(2.0 * jnp.log(jnp.where(shown, alpha, 1.0) / FOOTPRINT_ALPHA)))
+    reach = robot_radius + scale * jnp.exp(jnp.where(valid, g.log_radii, -30.0))
     return jnp.where(valid[:, None], g.means, 0.0), reach**2, valid
 
 
@@ -113,7 +131,7 @@ def _column(column) -> float:
 
 
 def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
-               chunk: int = 65536, column: float = 0.0):
+               chunk: int = 65536, column: float = 0.0, footprint: bool = False):
     """(M,) int: how many Gaussians hit each point (its column when ``column`` > 0; dense).
 
     Gaussians with a non-finite parameter hit nothing; a point with a non-finite coordinate gets
@@ -121,18 +139,20 @@ def hit_counts(points, g: Gaussians, robot_radius: float, radius_scale: float = 
     points = jnp.asarray(points, jnp.float32)
     chex.assert_rank(points, 2)
     chex.assert_axis_dimension(points, 1, 3)
-    centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band)
+    centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band, footprint)
     chunk = int(min(chunk, max(g.capacity, 1)))
     return dense_counts(points, centres, reach_sq, valid, chunk, _column(column))
 
 
 def check(points, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
-          tolerance: int = 0, column: float = 0.0) -> jax.Array:
-    """(M,) bool, True = collides: more than ``tolerance`` Gaussians within reach (dense kernel).
+          tolerance: int = 0, column: float = 0.0, footprint: bool = False) -> jax.Array:
+    """(M,) bool, True = collides: more than ``tolerance`` Gaussians within reach (dense kernel;
+    ``footprint`` as in :func:`obstacles`).
 
     A Gaussian with a NaN or inf parameter is left out (no obstacle); a point with a NaN or inf
     coordinate is True (collides), whatever the tolerance and the map."""
-    counts = hit_counts(points, g, robot_radius, radius_scale, ground_band=ground_band, column=column)
+    counts = hit_counts(points, g, robot_radius, radius_scale, ground_band=ground_band, column=column,
+                        footprint=footprint)
     return (counts > tolerance) | ~finite_points(jnp.asarray(points, jnp.float32))
 
 
@@ -170,7 +190,8 @@ class CollisionIndex:
 
     @classmethod
     def build(cls, g: Gaussians, robot_radius: float, radius_scale: float = 3.0, *, ground_band: float = 0.1,
-              tolerance: int = 0, heights=None, column: float = 0.0, host_sort: bool = True) -> "CollisionIndex":
+              tolerance: int = 0, heights=None, column: float = 0.0, host_sort: bool = True,
+              footprint: bool = False) -> "CollisionIndex":
         """The index of ``g``'s obstacles.
 
         ``heights``: None for the 3-D grid (any point); a sequence of heights for a slab index,
@@ -178,7 +199,8 @@ class CollisionIndex:
         robot at fixed heights), listing only the Gaussians whose influence reaches that band.
         ``column`` > 0 (slab only): each point checks the vertical segment up to ``column`` above
         it (see the module docstring).  ``host_sort`` False sorts in XLA on a CPU too (the sort
-        other backends run, ``render.sort.stable_argsort``).
+        other backends run, ``render.sort.stable_argsort``).  ``footprint``: each Gaussian's reach
+        ends at its visible footprint (:func:`obstacles`).
         """
         column = _column(column)
         if column and heights is None:
@@ -192,7 +214,7 @@ class CollisionIndex:
             zlo, zhi = min(heights), max(heights) + column
         else:
             zlo = zhi = 0.0
-        centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band)
+        centres, reach_sq, valid = obstacles(g, robot_radius, radius_scale, ground_band, footprint)
         band = (jnp.float32(zlo), jnp.float32(zhi))
         stride = max(1, g.capacity // CLASS_SAMPLE)
         lowest = _lowest_octave(_octave_counts(centres, reach_sq, valid, *band, planar=planar, stride=stride))

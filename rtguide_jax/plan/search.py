@@ -39,6 +39,10 @@ class PlannerConfig:
     time_limit: float = 2.0  # seconds of wall time
     robot_radius: float = 0.25
     radius_scale: float = 3.0  # lambda_g
+    # Each Gaussian's reach ends where it is visible at all (alpha exp(-d^2 / 2 r^2) >= 1/255;
+    # plan.collision.obstacles): opaque Gaussians keep lambda_g, nearly transparent ones block
+    # only where they show (ours; GS-Planner's test is lambda_g r for every Gaussian: False).
+    footprint_reach: bool = True
     check_heights: tuple = (0.3,)
     # > 0: the robot is checked as a vertical capsule from each check height up by this much (one
     # query per point for the whole body, see plan.collision); 0: a ball at each check height.
@@ -149,9 +153,10 @@ class _Search:
             batch.append(idx)
         return batch, False
 
-    def expand(self, batch: list[int], collides: Callable) -> int:
+    def expand(self, batch: list[int], collides: Callable, first: Callable | None = None) -> int:
         """Pushes the collision-free moving children of ``batch`` (one batched check); returns the
-        points checked."""
+        points checked.  ``first(samples (K, S, 3)) -> (K,) bool``, where given, also has to pass
+        for the children of the start node (the segment the robot executes)."""
         cfg, controls = self.cfg, self.controls
         ends, samples = _children(np.stack([self.nodes[i][0] for i in batch]).astype(np.float32), controls, cfg)
         points = sample_points(samples.reshape((-1,) + samples.shape[2:]), cfg.check_heights)
@@ -159,6 +164,9 @@ class _Search:
         full = cfg.batch * len(controls) * cfg.samples_per_primitive * len(cfg.check_heights)
         padded = np.concatenate([points, np.repeat(points[:1], full - len(points), 0)])
         hit = np.asarray(collides(padded))[: len(points)].reshape(len(batch), len(controls), -1).any(axis=-1)
+        if first is not None and 0 in batch:
+            b0 = batch.index(0)
+            hit[b0] |= ~np.asarray(first(samples[b0]), bool)
         for b, idx in enumerate(batch):
             g_cost = self.nodes[idx][1]
             for c in range(len(controls)):
@@ -189,8 +197,10 @@ class _Search:
         return Trajectory(np.asarray(ctrl[::-1], np.float32).reshape(-1, 2), np.asarray(states[::-1]), float(cost))
 
 
-def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig()):
-    """A* over the primitive tree.  ``collides(points (M, 3)) -> (M,) bool``.
+def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None):
+    """A* over the primitive tree.  ``collides(points (M, 3)) -> (M,) bool``; ``first(samples
+    (K, S, 3)) -> (K,) bool``, where given, is a second test for the primitives from the start
+    (e.g. that the segment the robot executes before its next frame lies in space seen free).
 
     Returns (status, list of goal trajectories (best first), best partial trajectory, expansions,
     checked points).
@@ -216,7 +226,7 @@ def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig
         if not batch:
             continue
         expansions += len(batch)
-        checked += search.expand(batch, collides)
+        checked += search.expand(batch, collides, first)
     if search.found and status == "no_path":
         status = "ok"
     return (status, [search.unwind(i) for i in search.found], search.unwind(search.best_partial), expansions,
@@ -236,13 +246,14 @@ def goal_on_path(path_xy, robot_xy, horizon: float):
 
 
 def plan(start, goal_xy, collides: Callable, utility: Callable | None = None,
-         cfg: PlannerConfig = PlannerConfig()) -> PlanResult:
+         cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None) -> PlanResult:
     """A* candidates, then the one with the largest sum of xi at its segment end states (eq. 11).
 
-    ``utility(states (P, 3)) -> (P,)`` scores robot states (x, y, theta) in one batched call.
+    ``utility(states (P, 3)) -> (P,)`` scores robot states (x, y, theta) in one batched call;
+    ``first`` as in :func:`astar`.
     """
     t0 = time.perf_counter()
-    status, found, partial, expansions, checked = astar(start, goal_xy, collides, cfg)
+    status, found, partial, expansions, checked = astar(start, goal_xy, collides, cfg, first)
     candidates = found if found else ([partial] if partial is not None and len(partial.controls) else [])
     utilities = np.zeros(len(candidates))
     chosen = None

@@ -12,7 +12,8 @@ candidate's score is the patch-wise variance: every image average-pooled into ``
 ``PATCH`` pixel patches, the variance over the models of each patch's colour, summed over the
 channels and averaged over the patches (patches, not pixels: a sub-pixel shift of an edge between
 two models is no disagreement about the scene).  The paper trains 5 models; ``ITERATIONS`` is the
-explorer's per-frame budget halved, so the ensemble costs 2.5 mapping rounds per step.
+explorer's per-frame budget halved, so the ensemble costs 2.5 mapping rounds per scoring.  As
+FisherRF's, a chosen target is travelled to before the candidates are scored again.
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ def ensemble_scores(mapper, models: list, poses) -> np.ndarray:
 
 class Ensemble(Frontier):
     name = "ensemble"
+    commits = True  # the next best view is travelled to before the next is chosen
 
     def __init__(self, cfg, scene, *, seed: int):
         super().__init__(cfg, scene, seed=seed)

@@ -8,6 +8,10 @@ H_train is computed when the candidates are scored, at the map's current paramet
 training views: the mapper's keyframes, at most ``TRAIN_VIEWS`` of them evenly spaced over the
 run (the latest included; all of them is FisherRF's choice, which grows with the run).  The
 information images are rendered at 64 x 48 (same field of view), all candidates in one batched call.
+The chosen target is travelled to (FisherRF's loop: the next best view, then the next) and the
+candidates are scored again once it is reached, cleared or blacklisted, or after
+``frontier.COMMIT_STEPS`` steps on it; the frontier cluster that continues it (within
+``frontier.COMMIT_RADIUS``) stands for it while the frontiers shift.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ def candidate_poses(world, clusters, height: float):
 
 class FisherRF(Frontier):
     name = "fisherrf"
+    commits = True  # the next best view is travelled to before the next is chosen
 
     def __init__(self, cfg, scene, *, seed: int):
         super().__init__(cfg, scene, seed=seed)

@@ -30,8 +30,19 @@ LOOK_AROUND_STEPS = 7  # failed plans in a row towards one frontier before it is
 BLACKLIST_RADIUS = 0.5  # metres: a cluster whose centroid is this close to a blacklisted one is left out
 
 
+# Metres within which a frontier cluster of this step counts as the committed target of the last
+# (frontiers shift as the map grows) for a method that commits (``Frontier.commits``).
+COMMIT_RADIUS = 1.0
+COMMIT_STEPS = 15  # steps after which a committed method scores its candidates afresh all the same
+
+
 class Frontier(PolicyBase):
     name = "frontier"
+    # Whether a chosen target is kept until it is reached, cleared or blacklisted (FisherRF's and
+    # the Ensemble's loop: pick the next best view, travel to it, pick again), rather than chosen
+    # afresh every step.  Classic frontier exploration picks the nearest cluster every step (its
+    # choice changes only when the frontiers do).
+    commits = False
 
     def __init__(self, cfg, scene, *, seed: int):
         self.cfg = cfg
@@ -41,6 +52,7 @@ class Frontier(PolicyBase):
         self.target: tuple | None = None  # the cluster centroid of the current goal
         self.failed = 0  # failed plans in a row towards it
         self.looked = 0  # steps turned in place in a row for want of a frontier
+        self.held = 0  # steps the current target has been kept without scoring (``commits``)
 
     def observe(self, world, depth, pose) -> None:
         self.floor.integrate(np.asarray(depth), pose, world.intr)
@@ -67,12 +79,27 @@ class Frontier(PolicyBase):
                 return Decision(None, [], look_around=True)
             return Decision(None, [], finished="no reachable frontier left")
         self.looked = 0
-        target = tuple(float(v) for v in clusters[int(np.argmax(self.score(world, clusters)))]["centroid"])
-        if target != self.target:
-            self.target, self.failed = target, 0
+        kept = self.committed(clusters)
+        pick = kept if kept is not None else clusters[int(np.argmax(self.score(world, clusters)))]
+        target = tuple(float(v) for v in pick["centroid"])
+        if kept is not None:  # the same frontier, moved: the count of failed plans goes on
+            self.target, self.held = target, self.held + 1
+        else:
+            if target != self.target:
+                self.target, self.failed = target, 0
+            self.held = 0
         path = self.floor.path(dist, target)
         goal = along_free(path, target, self.cfg.guidance.frontier_horizon, pmap)
         return Decision(goal, [tuple(world.state[:2])] + [tuple(p) for p in path])
+
+    def committed(self, clusters):
+        """The cluster that continues the current target (its centroid within ``COMMIT_RADIUS``),
+        for a method that commits; None when it does not, has no target, or the target is gone."""
+        if not self.commits or self.target is None or self.held >= COMMIT_STEPS:
+            return None
+        d = [float(np.linalg.norm(np.asarray(c["centroid"]) - np.asarray(self.target))) for c in clusters]
+        k = int(np.argmin(d))
+        return clusters[k] if d[k] <= COMMIT_RADIUS else None
 
     def no_plan(self, world, decision) -> None:
         goal = decision.goal
@@ -92,7 +119,8 @@ class Frontier(PolicyBase):
 
     def state_dict(self):
         return {"frontier_grid": self.floor.grid}, {"frontier_done": self.done, "frontier_target": self.target,
-                                                    "frontier_failed": self.failed, "frontier_looked": self.looked}
+                                                    "frontier_failed": self.failed, "frontier_looked": self.looked,
+                                                    "frontier_held": self.held}
 
     def load_state_dict(self, arrays, meta):
         self.floor.grid = np.array(arrays["frontier_grid"])
@@ -101,3 +129,4 @@ class Frontier(PolicyBase):
         self.target = None if target is None else tuple(target)
         self.failed = int(meta.get("frontier_failed", 0))
         self.looked = int(meta.get("frontier_looked", 0))
+        self.held = int(meta.get("frontier_held", 0))
