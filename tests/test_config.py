@@ -64,10 +64,13 @@ def test_a_version_1_checkpoint_resumes_where_its_code_went(policy):
     grid has other ranges since, and which no longer keeps a Hessian) gets its grid back and runs on."""
     arrays, meta = rio.load_checkpoint(os.path.join(DATA, policy, "checkpoint"))
     assert "version" not in meta and "target" in meta  # the old layout
-    # That code checked the executed segment against the map only: the migrated config says so.
-    assert config.flatten(checkpoint.migrate(arrays, meta)[1]["config"])["first_segment"] == "map"
+    # That code checked the executed segment against the map only, every Gaussian at 3 r: the
+    # migrated config says so, and the run goes on with those settings.
+    migrated = config.flatten(checkpoint.migrate(arrays, meta)[1]["config"])
+    assert migrated["first_segment"] == "map" and migrated["planner.footprint_reach"] is False
     cfg = config.replace(config.replace(SMALL, "policy", policy), "capacity", 4096)
-    ex = explore.Explorer(sim.make_scene("apartment3"), config.replace(cfg, "first_segment", "map"), seed=5)
+    cfg = config.replace(config.replace(cfg, "first_segment", "map"), "planner.footprint_reach", False)
+    ex = explore.Explorer(sim.make_scene("apartment3"), cfg, seed=5)
     ex.load_state_dict(arrays, meta)
     assert ex.step_count == meta["step"]
     if policy == "fisherrf":
@@ -80,3 +83,17 @@ def test_a_version_1_checkpoint_resumes_where_its_code_went(policy):
         want = np.asarray(json.load(f))
     got = np.array([[r["x"], r["y"], r["theta"]] for r in ex.log])
     np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_a_version_2_config_without_later_settings_gets_the_values_it_ran_with():
+    """A version-2 checkpoint saved before ``first_segment`` and ``planner.footprint_reach``
+    existed migrates to the values its code had ("map", False): resuming it under today's
+    defaults names exactly those two settings."""
+    saved = config.to_dict(SMALL)
+    del saved["first_segment"], saved["planner"]["footprint_reach"]
+    _, meta = checkpoint.migrate({}, {"version": checkpoint.VERSION, "config": saved})
+    flat = config.flatten(meta["config"])
+    assert flat["first_segment"] == "map" and flat["planner.footprint_reach"] is False
+    assert config.differences(meta["config"], SMALL) == ["first_segment", "planner.footprint_reach"]
+    assert config.differences(config.to_dict(SMALL), SMALL) == []  # a complete config is left as it is
+    assert config.fill_v2(config.to_dict(SMALL)) == config.to_dict(SMALL)

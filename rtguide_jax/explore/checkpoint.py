@@ -70,6 +70,7 @@ def load_state_dict(ex, arrays: dict, meta: dict) -> None:
     ex.finished, ex.finished_at = meta.get("finished"), meta.get("finished_at")
     ex.log, ex.history = meta["log"], meta["history"]
     if "seen_grid" in arrays:  # a checkpoint made before the seen grid existed starts it empty
+        # (it ran with first_segment "map": config_mod.V2_MISSING)
         ex.seen.set_grid(arrays["seen_grid"], arrays["seen_origin"])
     ex.mark_footprint()
     ex.policy.load_state_dict({k[len(_PREFIX):]: v for k, v in arrays.items() if k.startswith(_PREFIX)},
@@ -97,6 +98,8 @@ def migrate(arrays: dict, meta: dict) -> tuple[dict, dict]:
     """A checkpoint of any version as a version-2 one (the one migration table of checkpoints)."""
     version = meta.get("version", 1)
     if version == VERSION:
+        if "config" in meta:
+            meta = {**meta, "config": config_mod.fill_v2(meta["config"])}
         return arrays, meta
     if version != 1:
         raise ValueError(f"checkpoint version {version} is newer than this rtguide_jax reads ({VERSION})")

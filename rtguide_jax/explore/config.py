@@ -285,10 +285,28 @@ def flag_of(path: str) -> str:
 V1_KEYS = {"policy": "policy", "uncertainty_rule": "uncertainty.rule", "target_hysteresis": "commitment.hysteresis",
            "distance_scale": "guidance.distance_scale", "check_column": "planner.check_column",
            "time_limit": "planner.time_limit", "max_expansions": "planner.max_expansions",
-           "first_segment": "first_segment"}
+           "first_segment": "first_segment", "footprint_reach": "planner.footprint_reach"}
 # ... and a checkpoint that lacks one of them was made with this value (the default of its time).
 V1_MISSING = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200,
-              "first_segment": "map"}
+              "first_segment": "map", "footprint_reach": False}
+# Settings added to version-2 configs since: a checkpoint that lacks one was made with this value.
+V2_MISSING = {"first_segment": "map", "planner.footprint_reach": False}
+
+
+def fill_v2(d: dict) -> dict:
+    """A version-2 config with the settings it lacks of :data:`V2_MISSING` at the value they had
+    before they existed."""
+    flat = flatten(d)
+    out = json.loads(json.dumps(d))
+    for path, value in V2_MISSING.items():
+        if path in flat:
+            continue
+        *heads, last = path.split(".")
+        node = out
+        for h in heads:
+            node = node.setdefault(h, {})
+        node[last] = value
+    return out
 
 
 def from_v1(flat: dict) -> dict:

@@ -30,8 +30,10 @@ AFTER_FINISH = ("refine", "stop")
 FIRST_SEGMENT = ("seen", "map")
 # Metres beyond the body's radius that the robot's own footprint marks known on the seen grid: the
 # camera looks out from the body's centre with a 90-degree cone, so the band beside the body is
-# never in view; a disc of sqrt(2) times the radius covers what a straight or turning segment of
-# the body sweeps outside the cone (0.2 m body: 0.08 m, rounded up to the grid's 5 cm cells).
+# never in view; a disc of sqrt(2) times the radius covers what a straight segment of the body
+# sweeps outside the cone (0.2 m body: 0.08 m, rounded up to the grid's 5 cm cells).  The
+# sharpest arcs (v 0.6, omega 0.9) sweep a little outside both: they need that floor seen by an
+# earlier frame (conservative, never the other way).
 SEEN_BODY_MARGIN = 0.1
 FOOTPRINT_POINTS = 12  # points on the body's rim (and its centre) tested on the seen grid
 # Wall seconds of a step's parts besides mapping (``map_s``), in its history row: the simulator's

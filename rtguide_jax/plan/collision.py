@@ -62,13 +62,14 @@ def obstacles(g: Gaussians, robot_radius, radius_scale, ground_band, footprint: 
     """Per Gaussian: centre (N, 3), squared influence radius (N,), obstacle mask (N,): the arrays
     the kernels (:func:`dense_counts`, :func:`query`) test points against.
 
-    ``footprint``: a Gaussian reaches no farther than where it is visible at all, its
+    ``footprint`` (ours): a Gaussian reaches no farther than where it is visible at all, its
     alpha exp(-d^2 / 2 r^2) >= 1/255 (the renderer's footprint), i.e. its scale is
-    min(radius_scale, sqrt(2 ln(255 alpha))) and a Gaussian of alpha below 1/255 is no obstacle.
-    Opaque Gaussians (alpha >= e^4.5 / 255 = 0.35 at radius_scale 3) keep radius_scale; the
-    nearly transparent large ones that optimisation leaves at the edges of doorways (alpha
-    0.005-0.02, r 0.12-0.23 m at 80 x 60 images) shrink to what they show.  GS-Planner's test,
-    and the default, is radius_scale for every Gaussian (ours)."""
+    min(radius_scale, sqrt(2 ln(255 alpha))), and a Gaussian of alpha at most 1/255 (which the
+    renderer culls) is no obstacle.  Opaque Gaussians (alpha >= e^4.5 / 255 = 0.35 at
+    radius_scale 3) keep radius_scale; the nearly transparent large ones that optimisation leaves
+    at the edges of doorways (alpha 0.005-0.02, r 0.12-0.23 m at 80 x 60 images) shrink to what
+    they show.  Without it (these kernels' default, GS-Planner's test) every Gaussian reaches
+    radius_scale r; the explorer's planner turns it on (``PlannerConfig.footprint_reach``)."""
     valid = g.valid_mask() & (g.means[:, 2] > ground_band)
     scale = radius_scale
     if footprint:

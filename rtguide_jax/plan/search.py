@@ -41,7 +41,8 @@ class PlannerConfig:
     radius_scale: float = 3.0  # lambda_g
     # Each Gaussian's reach ends where it is visible at all (alpha exp(-d^2 / 2 r^2) >= 1/255;
     # plan.collision.obstacles): opaque Gaussians keep lambda_g, nearly transparent ones block
-    # only where they show (ours; GS-Planner's test is lambda_g r for every Gaussian: False).
+    # only where they show, and those the renderer culls (alpha <= 1/255) not at all (ours;
+    # GS-Planner's test, lambda_g r for every Gaussian, is False).
     footprint_reach: bool = True
     check_heights: tuple = (0.3,)
     # > 0: the robot is checked as a vertical capsule from each check height up by this much (one

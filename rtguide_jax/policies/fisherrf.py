@@ -9,9 +9,10 @@ training views: the mapper's keyframes, at most ``TRAIN_VIEWS`` of them evenly s
 run (the latest included; all of them is FisherRF's choice, which grows with the run).  The
 information images are rendered at 64 x 48 (same field of view), all candidates in one batched call.
 The chosen target is travelled to (FisherRF's loop: the next best view, then the next) and the
-candidates are scored again once it is reached, cleared or blacklisted, or after
-``frontier.COMMIT_STEPS`` steps on it; the frontier cluster that continues it (within
-``frontier.COMMIT_RADIUS``) stands for it while the frontiers shift.
+candidates are scored again once it is blacklisted or no frontier cluster lies within
+``frontier.COMMIT_RADIUS`` of it (cleared), or after ``frontier.COMMIT_STEPS`` steps on it; until
+then the nearest cluster within that radius stands for it (the frontiers shift as the map grows),
+so the target may move up to that radius per step.
 """
 
 from __future__ import annotations
