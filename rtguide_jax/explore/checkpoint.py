@@ -98,7 +98,7 @@ def migrate(arrays: dict, meta: dict) -> tuple[dict, dict]:
     """A checkpoint of any version as a version-2 one (the one migration table of checkpoints)."""
     version = meta.get("version", 1)
     if version == VERSION:
-        if "config" in meta:
+        if isinstance(meta.get("config"), dict):
             meta = {**meta, "config": config_mod.fill_v2(meta["config"])}
         return arrays, meta
     if version != 1:
