@@ -50,11 +50,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rtguide_jax.render.projection import ALPHA_MIN
 from rtguide_jax.types import Gaussians, capacity_bucket
-
-
-# The footprint's alpha threshold: the renderer skips contributions below 1/255 (DESIGN).
-FOOTPRINT_ALPHA = 1.0 / 255.0
 
 
 @functools.partial(jax.jit, static_argnames="footprint")
@@ -74,9 +71,9 @@ def obstacles(g: Gaussians, robot_radius, radius_scale, ground_band, footprint: 
     scale = radius_scale
     if footprint:
         alpha = jnp.where(valid, g.opacities, 1.0)
-        shown = alpha > FOOTPRINT_ALPHA
+        shown = alpha > ALPHA_MIN
         valid = valid & shown
-        scale = jnp.minimum(radius_scale, jnp.sqrt(2.0 * jnp.log(jnp.where(shown, alpha, 1.0) / FOOTPRINT_ALPHA)))
+        scale = jnp.minimum(radius_scale, jnp.sqrt(2.0 * jnp.log(jnp.where(shown, alpha, 1.0) / ALPHA_MIN)))
     reach = robot_radius + scale * jnp.exp(jnp.where(valid, g.log_radii, -30.0))
     return jnp.where(valid[:, None], g.means, 0.0), reach**2, valid
 
