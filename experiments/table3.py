@@ -217,10 +217,34 @@ def summarise(rows: list[dict], grid: dict) -> dict:
 
 
 def targets(rows: list[dict]) -> dict:
-    """Recovery <= RECOVERY_TARGET and no collision on every cell: the cells that miss each."""
+    """Recovery <= RECOVERY_TARGET, every room of the reachable floor visited and no collision on
+    every cell: the cells that miss each."""
     return dict(recovery_over=[cell_name(r["scene"], r["method"], r["seed"]) for r in rows
                                if (r.get("recovery_fraction") or 0.0) > RECOVERY_TARGET],
+                rooms_missed=[cell_name(r["scene"], r["method"], r["seed"]) for r in rows
+                              if r.get("rooms_visited", 0) < r.get("rooms", 0)],
                 collided=[cell_name(r["scene"], r["method"], r["seed"]) for r in rows if r.get("collisions", 0) > 0])
+
+
+def add_rooms(rows: list[dict], out: str, settings: dict) -> None:
+    """Each row's ``rooms`` and ``rooms_visited`` (``sim.floor.rooms_visited``), from its cell's
+    trajectory.csv: the same for a row of any commit, and filled in for rows made before the
+    explorer recorded them."""
+    from rtguide_jax import sim
+    from rtguide_jax.sim import floor
+    from common import method_config
+
+    scenes = {}
+    for r in rows:
+        folder = os.path.join(out, "table3_runs", cell_name(r["scene"], r["method"], r["seed"]))
+        xy = trajectory(folder)
+        if not len(xy):
+            continue
+        if r["scene"] not in scenes:
+            scenes[r["scene"]] = sim.make_scene(r["scene"])
+        scene = scenes[r["scene"]]
+        v = floor.rooms_visited(scene, xy, method_config(r["method"], settings=settings).robot_radius)
+        r.update(rooms=v["rooms"], rooms_visited=v["visited"])
 
 
 def report(args, grid: dict, commit: str) -> None:
@@ -230,6 +254,7 @@ def report(args, grid: dict, commit: str) -> None:
         r = finished_row(args.out, c, commit, args.any_commit, grid["settings"], grid.get("coverage_every", 0))
         (rows.append(r) if r is not None else missing.append(cell_name(c["scene"], c["method"], c["seed"])))
     commits = sorted({r["commit"] for r in rows})
+    add_rooms(rows, args.out, grid["settings"])
     det = [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in rows]
     stats = summarise(det, grid)
     base = os.path.join(args.out, f"{PREFIX}{args.tag}")
@@ -263,11 +288,12 @@ def write_markdown(path, rows, grid, stats, missing, commits) -> None:
              + "; the A* is bounded by expansions only. recovery: the fraction of steps turning in place for "
              "want of a plan (over the exploring steps); finished at: when a method said it had nothing left to "
              "do, per seed (its run ends there, its map as it was then, unless the settings say after_finish = "
-             "refine).\n"]
+             "refine); rooms visited: per seed, the rooms of the reachable floor (sim.floor.rooms) the robot "
+             "entered.\n"]
     if len(commits) > 1:
         lines.append(f"**The rows come from {len(commits)} commits: not one table.**\n")
-    head = "| scene | method | n | " + " | ".join(lab for _, lab, *_ in METRICS) + " | finished at [s] |"
-    lines += [head, "|" + "---|" * (4 + len(METRICS))]
+    head = "| scene | method | n | " + " | ".join(lab for _, lab, *_ in METRICS) + " | rooms visited | finished at [s] |"
+    lines += [head, "|" + "---|" * (5 + len(METRICS))]
     for sc, _ in grid["scenes"]:
         for m in grid["methods"]:
             s = stats["summary"].get(f"{sc}/{m}")
@@ -275,9 +301,11 @@ def write_markdown(path, rows, grid, stats, missing, commits) -> None:
                 continue
             fin = [r.get("finished_at_s") for r in rows if r["scene"] == sc and r["method"] == m]
             fin_s = ", ".join("-" if t is None else f"{t:.0f}" for t in fin)
+            rooms = ", ".join(f"{r['rooms_visited']}/{r['rooms']}" if "rooms" in r else "-"
+                              for r in rows if r["scene"] == sc and r["method"] == m)
             n = max(v["n"] for v in s.values())
             lines.append(f"| {sc} | {m} | {n} | " + " | ".join(_fmt(s[k], d) for k, _, d, _ in METRICS)
-                         + f" | {fin_s} |")
+                         + f" | {rooms} | {fin_s} |")
     if stats["paired"]:
         lines += ["", f"## Paired differences: {grid.get('primary', PRIMARY)} minus each baseline (same scene and seed)\n",
                   "| baseline | scope | n | " + " | ".join(lab for _, lab, *_ in METRICS) + " |",
@@ -290,6 +318,8 @@ def write_markdown(path, rows, grid, stats, missing, commits) -> None:
     lines += ["", "## Targets\n",
               f"- recovery <= {RECOVERY_TARGET:.0%} of the steps: missed by "
               + (", ".join(t["recovery_over"]) or "no cell"),
+              "- every room of the reachable floor visited (sim.floor.rooms, the robot's logged positions): missed by "
+              + (", ".join(t["rooms_missed"]) or "no cell"),
               "- no collision: missed by " + (", ".join(t["collided"]) or "no cell")]
     if missing:
         lines += ["", f"Cells not yet run ({len(missing)} of {len(missing) + len(rows)}): " + ", ".join(missing)]

@@ -216,6 +216,7 @@ def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     assert (tmp_path / "local" / "table3_closed_loop.json").read_text() == local
     table = json.loads(local)
     assert not table["missing"] and len(table["rows"]) == 2 and "wall_time_s" not in table["rows"][0]
+    assert all(r["rooms"] == r["rooms_visited"] == 1 for r in table["rows"])  # box_room is one room
     rows = {(r["method"], r["seed"]): r for r in table["rows"]}
     for r in table["rows"]:  # the coverage after every step, with its simulated time
         over = np.asarray(r["coverage_over_time"])

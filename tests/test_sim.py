@@ -152,6 +152,55 @@ def test_sampling_stays_on_the_walkable_floor():
     assert scene.is_free(roomy, 0.5).all() and np.all(roomy[:, 0] < 2.5)
 
 
+@pytest.mark.parametrize("name", [n for n in sim.SCENES if n.startswith("apartment")])
+def test_rooms_of_a_procedural_apartment_are_its_generated_rooms(name):
+    """``floor.rooms`` finds as many rooms as the generator laid out, one label per generated room:
+    every walkable cell 0.5 m or more inside a room's walls carries that room's label (the doorways'
+    cells may go either way), each room's label is its own, and the labels cover the reachable
+    floor exactly.  A path through every room's centre visits them all; one that stays in the
+    first room visits one."""
+    from rtguide_jax.sim import floor
+
+    scene = sim.make_scene(name)
+    origin, res, labels, count = floor.rooms(scene, 0.2)
+    rects = scene.geometry.rooms
+    assert count == len(rects) > 1
+    centres = origin + (np.indices(labels.shape).reshape(2, -1).T + 0.5) * res
+    lab = labels.reshape(-1)
+    walk = floor.walkable_grid(scene, 0.2)[2].reshape(-1)
+    seen = []
+    for x0, y0, x1, y1 in rects:
+        deep = (centres[:, 0] > x0 + 0.5) & (centres[:, 0] < x1 - 0.5) & (centres[:, 1] > y0 + 0.5) & (centres[:, 1] < y1 - 0.5)
+        deep &= walk
+        own = np.unique(lab[deep])
+        assert len(own) == 1 and own[0] > 0
+        seen.append(int(own[0]))
+    assert sorted(seen) == list(range(1, count + 1))
+    # Exactly the reachable floor is labelled: every walkable cell, no solid's cell.
+    assert np.all(lab[walk] > 0)
+    assert not np.any(lab[~np.asarray(scene.is_free(centres, res / 2), bool) & ~walk])
+    # Visits: the walkable cell nearest each room's centre.
+    stops = []
+    for x0, y0, x1, y1 in rects:
+        inside = walk & (centres[:, 0] > x0) & (centres[:, 0] < x1) & (centres[:, 1] > y0) & (centres[:, 1] < y1)
+        pts = centres[inside]
+        stops.append(pts[np.argmin(np.linalg.norm(pts - [(x0 + x1) / 2, (y0 + y1) / 2], axis=1))])
+    tour = floor.rooms_visited(scene, np.array(stops), 0.2)
+    assert tour == {"rooms": count, "visited": count, "visited_rooms": list(range(1, count + 1))}
+    assert floor.rooms_visited(scene, np.array(stops[:1] * 3), 0.2)["visited"] == 1
+
+
+def test_a_single_room_and_a_sealed_piece_are_one_room():
+    """room0 (one furnished room) is one room; the split box room's small piece, free but out of
+    the walkable piece's reach, is no room, and a position in it is in none."""
+    from rtguide_jax.sim import floor
+
+    assert floor.rooms(sim.make_scene("room0"), 0.2)[3] == 1
+    scene = sim.ProceduralScene(_split_room())
+    assert floor.rooms(scene, 0.25)[3] == 1
+    assert floor.room_of(scene, np.array([[1.2, 1.5], [3.3, 1.5], [2.55, 1.5], [9.0, 1.0]]), 0.25).tolist() == [1, 0, 0, 0]
+
+
 # ------------------------------------------------------------------ the large scenes
 
 def _pieces_at(scene, step, radius=0.25):

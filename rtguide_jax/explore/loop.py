@@ -298,8 +298,18 @@ class Explorer:
                       collisions_unmapped=sum(c["in_planning_map"] is False for c in self.contacts),
                       sim_time_s=self.sim_time, steps=self.step_count, **self.policy.summary(),
                       finished=self.finished, finished_at_s=self.finished_at,
-                      recovery_fraction=evaluation.recovery_fraction(self.history))
+                      recovery_fraction=evaluation.recovery_fraction(self.history),
+                      **self.rooms_visited())
         return result, shots
+
+    def rooms_visited(self) -> dict:
+        """{"rooms": the rooms of the scene's reachable floor (``sim.floor.rooms``), "rooms_visited":
+        how many of them the robot's logged positions entered}."""
+        from rtguide_jax.sim import floor
+
+        xy = np.asarray([[r["x"], r["y"]] for r in self.log], np.float64).reshape(-1, 2)
+        v = floor.rooms_visited(self.scene, xy, self.cfg.robot_radius)
+        return {"rooms": v["rooms"], "rooms_visited": v["visited"]}
 
     def state_dict(self):
         return checkpoint.state_dict(self)

@@ -40,6 +40,9 @@ class Geometry:
     floor_color: np.ndarray  # (3,)
     ceiling_color: np.ndarray  # (3,)
     phases: np.ndarray  # (8,) texture phases
+    # (R, 4) x0, y0, x1, y1 of each room's floor between the walls' faces (make_apartment), or None
+    # (the single-space scenes): the ground truth of ``sim.floor.rooms``' tests.
+    rooms: np.ndarray | None = None
 
 
 def _texture(p, normal_axis, base, phases):
@@ -358,6 +361,8 @@ def make_apartment(seed: int = 0, *, rooms=(2, 2), room_size=(3.0, 5.0), height=
         interior_hi=np.array([xs[-1] - half, ys[-1] - half]),
         floor_color=rng.uniform(0.4, 0.7, 3), ceiling_color=np.array([0.9, 0.9, 0.88]),
         phases=rng.uniform(0, 2 * np.pi, 8),
+        rooms=np.array([[xs[i] + half, ys[j] + half, xs[i + 1] - half, ys[j + 1] - half]
+                        for i in range(nx) for j in range(ny)]),
     )
 
 
