@@ -9,7 +9,7 @@ of the (tile, Gaussian) buffer), and one iteration taken apart on the mapper's l
 each as a median over the window's views.  Run it with ``PYTHONPATH`` pointing at another
 checkout to compare code versions on the same machine, back to back.
 
-Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40] [--devices 2]
+Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40] [--devices 2] [--width 80 --height 60]
 Writes experiments/results/profile_mapper[_TAG].json.
 """
 
@@ -40,6 +40,8 @@ def parse_args():
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--skip", type=int, default=40, help="frames mapped before timing starts")
     ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--width", type=int, default=160, help="image width (pixels)")
+    ap.add_argument("--height", type=int, default=120, help="image height (pixels)")
     ap.add_argument("--densify-stride", type=int, default=2)
     ap.add_argument("--pairs", nargs="+", type=int, default=[16, 17, 18, 19], help="log2 pair-buffer sizes")
     ap.add_argument("--per-view-pairs", action="store_true", help="MapperConfig.per_view_pairs")
@@ -58,7 +60,7 @@ def main():
     args = parse_args()
     if args.devices > 1 and parallel.split_cpu(args.devices) < args.devices:  # before the first array
         raise SystemExit(f"--devices {args.devices}: only {jax.local_device_count()} devices")
-    intr = rg.Intrinsics.from_fov(160, 120, 90.0)
+    intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
     scene = sim.make_scene(args.scene)
     path = survey_poses(scene, 1.25, 8)[: args.frames]
     frames = []

@@ -139,6 +139,21 @@ class FrontierMap:
         inside &= self.grid[ii, jj] != OCCUPIED
         self.grid[ii[inside], jj[inside]] = FREE
 
+    def mark_occupied_disc(self, xy, radius: float, *, outside=None) -> None:
+        """Marks the unknown cells whose centres lie within ``radius`` of ``xy`` occupied (a bump
+        against a solid no ray has shown), except those within ``outside`` = (centre, radius)."""
+        xy = np.asarray(xy, np.float64)[:2]
+        self.ensure(xy - radius - self.margin, xy + radius + self.margin)
+        lo, hi = self.cell(xy - radius), self.cell(xy + radius)
+        ii, jj = np.mgrid[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
+        centres = self.origin + (np.stack([ii, jj], -1) + 0.5) * self.res
+        inside = np.sum((centres - xy) ** 2, -1) <= radius * radius
+        if outside is not None:
+            c, r = np.asarray(outside[0], np.float64)[:2], float(outside[1])
+            inside &= np.sum((centres - c) ** 2, -1) > r * r
+        inside &= self.grid[ii, jj] == UNKNOWN
+        self.grid[ii[inside], jj[inside]] = OCCUPIED
+
     def known_box(self):
         """(lo (2,), hi (2,)) of the cells the rays have marked free or occupied; None if none."""
         known = self.grid != UNKNOWN

@@ -764,3 +764,87 @@ def test_the_executed_segment_lies_in_space_the_robot_has_seen():
         assert np.all(in_cone | in_body)
     with pytest.raises(ValueError, match="first_segment"):
         explore.Explorer(scene, config.replace(SMALL, "first_segment", "blind"))
+
+
+def _wholly_solid(scene, grid_map, cells):
+    """(M,) bool: which cells (M, 2) of ``grid_map`` have all four corners off the free floor (in a
+    solid or outside the walls): cells no body or ray can have been in."""
+    lo = grid_map.origin + np.asarray(cells, np.float64) * grid_map.res
+    corners = np.concatenate([lo + grid_map.res * np.array(c) for c in ((0, 0), (1, 0), (0, 1), (1, 1))])
+    free = np.asarray(scene.is_free(corners, 1e-6), bool).reshape(4, -1)
+    return ~free.any(axis=0)
+
+
+def test_a_bump_marks_the_unseen_solid_occupied_and_the_robot_can_still_turn():
+    """Backing into the west wall of the box room, which no frame has shown: the contact stops the
+    body, the unknown cells ahead of where it stopped become occupied on the seen grid, and after
+    the next frame no cell within 0.5 m that lies wholly in the wall is marked free (the body's
+    footprint margin would otherwise mark it).  The same backward segment no longer passes the seen test; turning
+    in place does."""
+    from rtguide_jax.baselines import FREE, OCCUPIED
+
+    scene = sim.make_scene("box_room")
+    ex = explore.Explorer(scene, SMALL, seed=0, start=(0.5, 1.5, 0.0))  # facing east, the wall 0.45 m behind
+    ex.observe()
+    back = np.array([-0.6, 0.0], np.float32)
+    assert not ex.execute(back) and ex.collisions == 1
+    stopped = ex.state.copy()
+    assert 0.25 <= stopped[0] < 0.5
+    ex.observe("recover")
+    free = np.argwhere(ex.seen.grid == FREE)
+    near = np.linalg.norm(ex.seen.origin + (free + 0.5) * ex.seen.res - stopped[:2], axis=1) < 0.5
+    assert near.sum() > 100 and not _wholly_solid(scene, ex.seen, free[near]).any()
+    occupied = np.argwhere(ex.seen.grid == OCCUPIED)
+    assert _wholly_solid(scene, ex.seen, occupied).any()  # the bump's cells, behind the body
+
+    def line(x0, x1, th=0.0):
+        return np.stack([np.linspace(x0, x1, 8), np.full(8, stopped[1]), np.full(8, th)], -1)[None]
+
+    assert not ex.seen_segments(line(stopped[0], stopped[0] - 0.3))[0]
+    turn = np.stack([np.full(8, stopped[0]), np.full(8, stopped[1]), np.linspace(0.0, 1.5, 8)], -1)[None]
+    assert ex.seen_segments(turn)[0]
+
+
+def test_an_occupied_cell_under_the_body_does_not_pin_it_and_the_rim_misses_no_cell():
+    """A cell marked occupied that the body's rim crosses where it stands lets it turn in place
+    and drive away, but not drive into that cell; and an unknown cell whose centre lies on the rim of a
+    later sample always fails the test (the rim's points are under a cell apart), wherever on
+    the rim it lies."""
+    from rtguide_jax.baselines import OCCUPIED, UNKNOWN
+
+    scene = sim.make_scene("box_room")
+    ex = explore.Explorer(scene, SMALL, seed=0, start=(2.0, 1.5, 0.0))
+    ex.observe()
+    x, y, r = 2.0, 1.5, SMALL.robot_radius
+    for xy in ([x + 0.6, y], [x - 0.6, y], [x, y + 0.5], [x, y - 0.5]):
+        ex.seen.mark_disc(np.array(xy), 0.6)  # the floor all around seen free
+    grid = ex.seen.grid.copy()
+    a = 2 * np.pi * 14 / explore.loop.FOOTPRINT_POINTS  # one of the rim's points, behind and left
+    d = np.array([np.cos(a), np.sin(a)])
+    p = np.array([x, y]) + r * d
+    # An obstacle's cells right behind that rim point, and the cell under the point itself (a
+    # return next to the body): 15 cm across.
+    ii, jj = np.mgrid[0:ex.seen.shape[0], 0:ex.seen.shape[1]]
+    centres = ex.seen.origin + (np.stack([ii, jj], -1) + 0.5) * ex.seen.res
+    block = np.linalg.norm(centres - (p + 0.05 * d), axis=-1) < 0.09
+    block &= np.linalg.norm(centres - [x, y], axis=-1) > r - 0.01
+    ex.seen.grid[block] = OCCUPIED
+    cell = ex.seen.cell(p)
+    ex.seen.grid[cell[0], cell[1]] = OCCUPIED
+
+    def line(step):
+        return np.stack([x + np.linspace(0, 1, 8) * step[0], y + np.linspace(0, 1, 8) * step[1], np.zeros(8)], -1)[None]
+
+    turn = np.stack([np.full(8, x), np.full(8, y), np.linspace(0.0, -1.5, 8)], -1)[None]
+    assert ex.seen_segments(turn)[0] and ex.seen_segments(line(-0.4 * d))[0]
+    assert not ex.seen_segments(line(0.4 * d))[0]
+    rng = np.random.default_rng(0)
+    end = np.array([x + 0.6, y])
+    for angle in rng.uniform(0, 2 * np.pi, 200):
+        ex.seen.grid = grid.copy()
+        d = np.array([np.cos(angle), np.sin(angle)])
+        ij = ex.seen.cell(end + r * d)
+        ex.seen.grid[ij[0], ij[1]] = UNKNOWN
+        last = ex.seen.origin + (ij + 0.5) * ex.seen.res - r * d  # its rim passes through the cell's centre
+        samples = np.stack([np.linspace(x, last[0], 8), np.linspace(y, last[1], 8), np.zeros(8)], -1)
+        assert not ex.seen_segments(samples[None])[0], angle

@@ -35,7 +35,10 @@ FIRST_SEGMENT = ("seen", "map")
 # sharpest arcs (v 0.6, omega 0.9) sweep a little outside both: they need that floor seen by an
 # earlier frame (conservative, never the other way).
 SEEN_BODY_MARGIN = 0.1
-FOOTPRINT_POINTS = 12  # points on the body's rim (and its centre) tested on the seen grid
+# Points on the body's rim (and its centre) tested on the seen grid: 32 keep neighbouring rim
+# points under one 5 cm cell apart for a body of radius up to 0.25 m, so no cell the rim crosses
+# falls between two of them.
+FOOTPRINT_POINTS = 32
 # Wall seconds of a step's parts besides mapping (``map_s``), in its history row: the simulator's
 # render of the frame; the uncertainty update and the policy's bookkeeping of the frame; building
 # the planning map (collision index, utility inputs); the policy's decision (RT-GuIDE: regions,
@@ -159,13 +162,27 @@ class Explorer:
         self.seen.mark_disc(self.state[:2], self.cfg.robot_radius + SEEN_BODY_MARGIN)
 
     def seen_segments(self, samples) -> np.ndarray:
-        """(K, S, 3) states along K primitives -> (K,) bool: the body (its centre and rim) at every
-        sample lies in cells of :attr:`seen` marked free."""
+        """(K, S, 3) states along K primitives from the robot's state -> (K,) bool: the body (its
+        centre and rim) at every sample lies in cells of :attr:`seen` marked free, or under the
+        body where it stands now (it is there: a cell an obstacle's return marked occupied next to
+        the rim does not pin the robot, and turning in place always passes)."""
         samples = np.asarray(samples, np.float64)
+        r = self.cfg.robot_radius
         a = np.linspace(0.0, 2 * math.pi, FOOTPRINT_POINTS, endpoint=False)
-        rim = np.concatenate([[[0.0, 0.0]], self.cfg.robot_radius * np.c_[np.cos(a), np.sin(a)]])
-        pts = samples[:, :, None, :2] + rim[None, None]
-        return self.seen.known_free(pts.reshape(-1, 2)).reshape(len(samples), -1).all(axis=1)
+        rim = np.concatenate([[[0.0, 0.0]], r * np.c_[np.cos(a), np.sin(a)]])
+        pts = (samples[:, :, None, :2] + rim[None, None]).reshape(-1, 2)
+        here = np.sum((pts - self.state[:2]) ** 2, axis=-1) <= r * r * (1 + 1e-9)
+        ok = self.seen.known_free(pts) | here
+        return ok.reshape(len(samples), -1).all(axis=1)
+
+    def mark_bump(self, blocked, stopped) -> None:
+        """After a contact: the unknown cells of :attr:`seen` within the body's radius plus
+        ``SEEN_BODY_MARGIN`` of the ``blocked`` sample and beyond the body where it ``stopped``
+        are marked occupied (the solid is somewhere there, never in view), so the body's own
+        footprint (:meth:`mark_footprint`) does not mark it free and no first segment drives
+        into it again."""
+        self.seen.mark_occupied_disc(np.asarray(blocked, np.float64)[:2], self.cfg.robot_radius + SEEN_BODY_MARGIN,
+                                     outside=(np.asarray(stopped, np.float64)[:2], self.cfg.robot_radius))
 
     def bumps(self) -> np.ndarray:
         """(B, 2) obstacle points found by contacts: the robot's front at its radius along the
@@ -185,6 +202,7 @@ class Explorer:
             self._record_contact(samples[k], control)
             if k > 0:
                 self.state = samples[k - 1]
+            self.mark_bump(samples[k], self.state)
             # The bump takes time (at least one sample's), so a plan repeated into the same
             # obstacle cannot stall the budget.
             self.sim_time += dt * max(k, 1) / 8
