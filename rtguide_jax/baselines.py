@@ -233,11 +233,16 @@ class FrontierMap:
             cells.append(ij)
         return self.origin + (np.asarray(cells[::-1], np.float64) + 0.5) * self.res
 
-    def clusters(self, robot_xy, dist=None):
+    def clusters(self, robot_xy, dist=None, piece: float | None = None):
         """Frontier clusters: [{centroid (x, y), size, distance}], reachable ones, nearest first.
 
         ``centroid`` is the cluster's reachable cell nearest its mean; ``distance`` the travel
-        distance to its nearest reachable cell.
+        distance to its nearest reachable cell.  With ``piece`` (metres), a cluster whose cells
+        span more than ``piece`` (its bounding box's diagonal) is cut by a ``piece`` x ``piece``
+        lattice into pieces, each a cluster of its own if it has ``min_cluster`` cells (the whole
+        cluster is kept when none has): in open space the frontier is one ring around the known
+        floor, whose mean lies inside it, near the robot, and whose one centroid stands for all
+        of it when blacklisted.
         """
         from scipy import ndimage
 
@@ -252,10 +257,20 @@ class FrontierMap:
         cells, lab = cells[order], lab[order]
         bounds = np.searchsorted(lab, np.arange(1, n + 2))
         out = []
+        groups = []
         for k in range(n):
             c = cells[bounds[k] : bounds[k + 1]]
             if len(c) < self.min_cluster:
                 continue
+            if piece is not None and np.linalg.norm(np.ptp(c, axis=0)) * self.res > piece:
+                square = np.floor((self.origin + (c + 0.5) * self.res) / piece).astype(np.int64)
+                _, part = np.unique(square, axis=0, return_inverse=True)
+                parts = [c[part.reshape(-1) == q] for q in range(int(part.max()) + 1)]
+                parts = [q for q in parts if len(q) >= self.min_cluster]
+                groups.extend(parts or [c])
+            else:
+                groups.append(c)
+        for c in groups:
             dd = dist[c[:, 0], c[:, 1]]
             ok = np.isfinite(dd)
             if not ok.any():

@@ -71,6 +71,36 @@ def test_clusters_follow_their_definition():
     assert sorted(x["size"] for x in fm.clusters((0.1, 0.1))) == sizes[1:]
 
 
+def test_a_wide_cluster_is_cut_into_lattice_pieces_and_a_narrow_one_kept_whole():
+    """A disc of known floor (radius 2 m) in unknown space: its frontier is one ring cluster, whose
+    mean is the disc's centre.  With ``piece`` the ring falls into one cluster per lattice square
+    it crosses (sizes equal to a per-square count of the ring's cells), each centroid in its own
+    square; a 1 m frontier across a lattice line stays one cluster."""
+    fm = FrontierMap((np.zeros(3), np.array([8.0, 8.0, 2.0])), min_cluster=3)
+    centres = fm.origin + (np.stack(np.meshgrid(np.arange(fm.shape[0]), np.arange(fm.shape[1]), indexing="ij"), -1)
+                           + 0.5) * fm.res
+    fm.grid[np.linalg.norm(centres - [4.1, 3.9], axis=-1) < 2.0] = FREE
+    ring = fm.frontier_mask()
+    (whole,) = fm.clusters((4.1, 3.9))
+    assert whole["size"] == ring.sum()
+    pieces = fm.clusters((4.1, 3.9), piece=1.5)
+    squares = {}
+    for i, j in np.argwhere(ring):
+        key = tuple(np.floor((fm.origin + (np.array([i, j]) + 0.5) * fm.res) / 1.5).astype(int))
+        squares[key] = squares.get(key, 0) + 1
+    assert sorted(c["size"] for c in pieces) == sorted(n for n in squares.values() if n >= 3)
+    assert len(pieces) >= 8
+    keys = [tuple(np.floor(np.asarray(c["centroid"]) / 1.5).astype(int)) for c in pieces]
+    assert len(set(keys)) == len(pieces) and set(keys) <= set(squares)
+    assert [c["distance"] for c in pieces] == sorted(c["distance"] for c in pieces)
+    small = FrontierMap((np.zeros(3), np.array([4.0, 4.0, 2.0])), min_cluster=3)
+    small.grid[:, :40] = FREE  # y < 2 m known free, unknown beyond: the frontier along column 39
+    small.grid[:20] = OCCUPIED
+    small.grid[40:] = OCCUPIED  # x in [1, 2) m: 1 m of frontier, across the lattice line x = 1.5 m
+    (one,) = small.clusters((1.5, 1.0), piece=1.5)
+    assert one["size"] == 20 and one == small.clusters((1.5, 1.0))[0]
+
+
 def test_integrate_marks_free_space_and_the_wall():
     fm = FrontierMap((np.array([-1.0, -1.0, 0]), np.array([4.0, 2.0, 2.0])), ray_stride=2)
     intr = rg.Intrinsics.from_fov(32, 24, 90.0)

@@ -1,9 +1,9 @@
 """Frontier exploration (Yamauchi): the nearest frontier cluster by travel distance.
 
 The policy keeps a 5 cm occupancy grid of the floor (:class:`rtguide_jax.baselines.FrontierMap`)
-from the depth images; frontiers are known-free cells next to unknown ones, clustered; the
-primitives follow the grid path to the chosen cluster (its furthest point within the guidance's
-``frontier_horizon``).  A frontier reached but not cleared (unknown cells the camera cannot see
+from the depth images; frontiers are known-free cells next to unknown ones, clustered (a cluster
+wider than ``PIECE`` cut into pieces); the primitives follow the grid path to the chosen cluster
+(its furthest point within the guidance's ``frontier_horizon``).  A frontier reached but not cleared (unknown cells the camera cannot see
 from there), or one towards which ``MAX_FAILED_PLANS`` plans in a row failed, is blacklisted (as
 explore_lite does) and never chosen again.  When no reachable frontier is left, the robot turns in
 place to look around; after a full turn with none, the method has finished: the run ends and
@@ -28,6 +28,11 @@ MAX_FAILED_PLANS = 2
 # up on finding a frontier: it looks around first, as at its start.
 LOOK_AROUND_STEPS = 7  # failed plans in a row towards one frontier before it is blacklisted
 BLACKLIST_RADIUS = 0.5  # metres: a cluster whose centroid is this close to a blacklisted one is left out
+# Metres: a frontier cluster spanning more than this is cut into lattice squares of this size
+# (``FrontierMap.clusters(piece=)``), each a goal of its own, as RT-GuIDE's boundary viewpoints
+# are: in open space the frontier is one ring around the robot, and its single centroid, near the
+# robot, once reached and blacklisted, took the whole ring with it.
+PIECE = 2.5
 
 
 # Metres within which a frontier cluster of this step counts as the committed target of the last
@@ -60,7 +65,7 @@ class Frontier(PolicyBase):
     def clusters(self, world):
         """Reachable frontier clusters, nearest first, without the reached ones; and the distance field."""
         dist = self.floor.distances(world.state[:2])
-        clusters = self.floor.clusters(world.state[:2], dist)
+        clusters = self.floor.clusters(world.state[:2], dist, piece=PIECE)
         done = np.asarray(self.done, np.float64).reshape(-1, 2)
         clusters = [c for c in clusters if not len(done) or
                     np.min(np.linalg.norm(done - np.asarray(c["centroid"]), axis=1)) > BLACKLIST_RADIUS]
