@@ -270,16 +270,39 @@ def run(scene_name, method, args, intr, info_intr, mesh):
     return res
 
 
+def views_seen(scene_name, path, intr, samples: dict, n: int = 4000) -> dict:
+    """What a run's taken views reach, whatever map they made: the share of the scene's observable
+    surface samples (``sim.observable_samples``, n of them) that some view of ``path`` sees
+    (``sim.seen_from``), and the median over the views of each view's median ray-cast depth
+    (a method that keeps looking at near surfaces sees little of the room)."""
+    scene = sim.make_scene(scene_name)
+    if scene_name not in samples:
+        samples[scene_name] = sim.observable_samples(scene, n)
+    pts = samples[scene_name]
+    grid = Grid(scene)
+    poses = grid.poses([tuple(v) for v in path])
+    seen = np.zeros(len(pts), bool)
+    depths = []
+    for i in range(poses.R.shape[0]):
+        pose = rg.Pose(poses.R[i], poses.t[i])
+        _, depth = scene.render(intr, pose)
+        depth = np.asarray(depth)
+        seen |= sim.seen_from(scene, intr, pose, pts, depth=depth)
+        depths.append(float(np.median(depth[depth > 0])) if (depth > 0).any() else float("nan"))
+    return {"views_coverage": float(seen.mean()), "view_depth_median_m": float(np.nanmedian(depths))}
+
+
 def table(rows, methods, scenes):
     cols = [("psnr", "PSNR [dB]"), ("ssim", "SSIM"), ("lpips", "LPIPS"), ("depth_rmse", "RMSE [m]"),
-            ("metric_time_per_step_s", "metric s/step")]
+            ("metric_time_per_step_s", "metric s/step"), ("views_coverage", "views' coverage")]
     lines = ["| method | " + " | ".join(c[1] for c in cols) + " | scenes |", "|---" * (len(cols) + 2) + "|"]
     for m in methods:
         sel = [r for r in rows if r["method"] == m and r["scene"] in scenes]
         if not sel:
             continue
-        vals = [np.mean([r[c] for r in sel]) for c, _ in cols]
-        fmt = ["%.2f" % vals[0], "%.3f" % vals[1], "%.3f" % vals[2], "%.3f" % vals[3], "%.4f" % vals[4]]
+        vals = [np.mean([r.get(c, np.nan) for r in sel]) for c, _ in cols]
+        fmt = ["%.2f" % vals[0], "%.3f" % vals[1], "%.3f" % vals[2], "%.3f" % vals[3], "%.4f" % vals[4],
+               "%.3f" % vals[5]]
         lines.append(f"| {METHODS[m]['label']} | " + " | ".join(fmt) + f" | {len(sel)} |")
     return "\n".join(lines)
 
@@ -330,11 +353,16 @@ def write(out_dir, tag, payload):
                          r.get("heuristic_occluded_time_per_step_s", float("nan")))
             md.append(f"| {r['scene']} | {METHODS[r['method']]['label']} | {e:.3f} | {hp:.4f} | {e / hp:.0f}x | "
                       f"{ho:.4f} | {e / ho:.0f}x |")
-    md += ["", "## Per scene", "", "| scene | method | PSNR | SSIM | LPIPS | RMSE | metric s/step | Gaussians |",
-           "|---|---|---|---|---|---|---|---|"]
+    md += ["", "## Per scene", "",
+           "The taken views' reach, whatever map they made: the share of the observable surface some taken "
+           "view sees, and the median over the views of each view's median depth.", "",
+           "| scene | method | PSNR | SSIM | LPIPS | RMSE | metric s/step | Gaussians | views' coverage | view depth [m] |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        reach = (f"{r['views_coverage']:.3f} | {r['view_depth_median_m']:.2f}" if "views_coverage" in r else "- | -")
         md.append(f"| {r['scene']} | {METHODS[r['method']]['label']} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
-                  f"{r['lpips']:.3f} | {r['depth_rmse']:.3f} | {r['metric_time_per_step_s']:.4f} | {r['n_gaussians']} |")
+                  f"{r['lpips']:.3f} | {r['depth_rmse']:.3f} | {r['metric_time_per_step_s']:.4f} | {r['n_gaussians']} | "
+                  f"{reach} |")
     t = payload.get("targets")
     if t:
         md += ["", "## Targets", ""] + [f"- {k}: {v}" for k, v in t.items()]
@@ -473,6 +501,10 @@ def main():
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items() if k != "path"}),
                   flush=True)
             write(args.out, args.tag, {"machine": machine, "settings": settings, "rows": rows, "targets": targets(rows)})
+    samples: dict = {}
+    for r in rows:  # the views' reach, from the path (rows of earlier commits too)
+        if "views_coverage" not in r and r.get("path"):
+            r.update(views_seen(r["scene"], r["path"], intr, samples))
     if rows:  # the tables and targets again, also when every run was already finished
         write(args.out, args.tag, {"machine": machine, "settings": settings, "rows": rows, "targets": targets(rows)})
 
