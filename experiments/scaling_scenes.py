@@ -7,7 +7,7 @@ each, then plans from the same state; medians over the repeats after a warm-up p
 process, so the ratios hold on a shared machine.
 
     python experiments/scaling_scenes.py [--boxes 10 40 100] [--repeats 7]
-    python experiments/scaling_scenes.py --closed-loop [--scenes plaza0 warehouse0] [--budget 900]
+    python experiments/scaling_scenes.py --closed-loop [--scenes plaza0 warehouse0] [--budget 900] [--report-only]
 
 --closed-loop runs the cells of experiments/table3.py's grid "large" (RT-GuIDE with boundary
 viewpoints and Frontier on each scene, 80 x 60, the A* bounded by expansions; checkpointed under
@@ -119,6 +119,8 @@ def closed_loop(args):
             "--set", "camera.width=80", "camera.height=60", "--tag", tag, "--out", args.out, "--workers", str(args.workers)]
     if args.methods:
         argv += ["--methods", *args.methods]
+    if args.report_only:  # the finished cells as they are, of whichever commit (the table names them)
+        argv += ["--report-only", "--any-commit"]
     table3.main(argv)
     with open(os.path.join(args.out, f"table3_closed_loop{tag}.json")) as f:
         table = json.load(f)
@@ -168,6 +170,8 @@ def main():
     ap.add_argument("--methods", nargs="+", help="closed loop: instead of the grid's (rtguide_boundary frontier)")
     ap.add_argument("--workers", type=int, default=1, help="closed loop: cells at once")
     ap.add_argument("--out", default=RESULTS, help="closed loop: the results folder (default experiments/results)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="closed loop: run nothing; the table and plots from the finished cells, of any commit")
     args = ap.parse_args()
     os.makedirs(RESULTS, exist_ok=True)
     closed_loop(args) if args.closed_loop else scaling(args)

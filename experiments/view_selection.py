@@ -100,8 +100,8 @@ METHODS.update({
     "exact_trace_per_step": dict(metric="exact", kind="l2", noise=0.0, touched=True, per_step=True,
                                  label="exact trace (u per gradient step)"),
 })
-TABLE_I = ["rtguide", "exact_trace", "fisherrf", "random"]
-TABLE_I_PER_STEP = ["rtguide_per_step", "rtguide_per_step_occluded", "exact_trace_per_step", "fisherrf", "random"]
+TABLE_I = ["rtguide", "exact_trace", "fisherrf", "ensemble", "random"]
+TABLE_I_PER_STEP = ["rtguide_per_step", "rtguide_per_step_occluded", "exact_trace_per_step", "fisherrf", "ensemble", "random"]
 TABLE_II = ["rtguide", "rtguide_sum", "rtguide_sq", "rtguide_noise", "rtguide_sq_noise"]
 TABLE_II_PER_STEP = ["rtguide_per_step_occluded", "rtguide_per_step_occluded_sum", "rtguide_per_step_occluded_sq",
                      "rtguide_per_step_occluded_noise", "rtguide_per_step_occluded_sq_noise"]
@@ -408,7 +408,7 @@ def targets(rows):
             best = max(p[exact], p["fisherrf"])
             t[f"within 1.5 dB of the better exact metric{tag}"] = (
                 f"{p[heur] - best:+.2f} dB ({'met' if p[heur] >= best - 1.5 else 'NOT met'})")
-        for other in ("random",) + ((sum_m,) if sum_m else ()):
+        for other in ("random", "ensemble") + ((sum_m,) if sum_m else ()):
             if p[heur] is not None and p[other] is not None:
                 t[f"above {other}{tag}"] = f"{p[heur] - p[other]:+.2f} dB ({'met' if p[heur] > p[other] else 'NOT met'})"
     return t
