@@ -127,27 +127,27 @@ class FrontierMap:
             out[inside] = self.grid[ij[:, 0], ij[:, 1]] == FREE
         return out
 
-    def mark_disc(self, xy, radius: float) -> None:
-        """Marks the cells whose centres lie within ``radius`` of ``xy`` free (where the robot's body
-        has been), except cells a return marked occupied."""
+    def _disc(self, xy, radius: float):
+        """(rows, cols, centres, inside) of the cells around ``xy`` (the grid grown to hold them):
+        ``inside`` where a cell's centre lies within ``radius`` of ``xy``."""
         xy = np.asarray(xy, np.float64)[:2]
         self.ensure(xy - radius - self.margin, xy + radius + self.margin)
         lo, hi = self.cell(xy - radius), self.cell(xy + radius)
         ii, jj = np.mgrid[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
         centres = self.origin + (np.stack([ii, jj], -1) + 0.5) * self.res
-        inside = np.sum((centres - xy) ** 2, -1) <= radius * radius
+        return ii, jj, centres, np.sum((centres - xy) ** 2, -1) <= radius * radius
+
+    def mark_disc(self, xy, radius: float) -> None:
+        """Marks the cells whose centres lie within ``radius`` of ``xy`` free (where the robot's body
+        has been), except cells a return marked occupied."""
+        ii, jj, _, inside = self._disc(xy, radius)
         inside &= self.grid[ii, jj] != OCCUPIED
         self.grid[ii[inside], jj[inside]] = FREE
 
     def mark_occupied_disc(self, xy, radius: float, *, outside=None) -> None:
         """Marks the unknown cells whose centres lie within ``radius`` of ``xy`` occupied (a bump
         against a solid no ray has shown), except those within ``outside`` = (centre, radius)."""
-        xy = np.asarray(xy, np.float64)[:2]
-        self.ensure(xy - radius - self.margin, xy + radius + self.margin)
-        lo, hi = self.cell(xy - radius), self.cell(xy + radius)
-        ii, jj = np.mgrid[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
-        centres = self.origin + (np.stack([ii, jj], -1) + 0.5) * self.res
-        inside = np.sum((centres - xy) ** 2, -1) <= radius * radius
+        ii, jj, centres, inside = self._disc(xy, radius)
         if outside is not None:
             c, r = np.asarray(outside[0], np.float64)[:2], float(outside[1])
             inside &= np.sum((centres - c) ** 2, -1) > r * r
