@@ -52,6 +52,10 @@ class FrontierMap:
         ij = np.floor((np.asarray(xy, np.float64) - self.origin) / self.res).astype(int)
         return np.clip(ij, 0, np.array(self.shape) - 1)
 
+    def centres(self, ij) -> np.ndarray:
+        """(..., 2) cell indices -> the (x, y) of the cells' centres."""
+        return self.origin + (np.asarray(ij, np.float64) + 0.5) * self.res
+
     def contains(self, xy):
         """(M,) bool: which floor positions (M, 2) lie on the grid (elsewhere :meth:`cell` clips)."""
         ij = np.floor((np.atleast_2d(np.asarray(xy, np.float64)) - self.origin) / self.res)
@@ -134,7 +138,7 @@ class FrontierMap:
         self.ensure(xy - radius - self.margin, xy + radius + self.margin)
         lo, hi = self.cell(xy - radius), self.cell(xy + radius)
         ii, jj = np.mgrid[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1]
-        centres = self.origin + (np.stack([ii, jj], -1) + 0.5) * self.res
+        centres = self.centres(np.stack([ii, jj], -1))
         return ii, jj, centres, np.sum((centres - xy) ** 2, -1) <= radius * radius
 
     def mark_disc(self, xy, radius: float) -> None:
@@ -231,7 +235,7 @@ class FrontierMap:
                 raise RuntimeError("broken distance field")
             ij = best
             cells.append(ij)
-        return self.origin + (np.asarray(cells[::-1], np.float64) + 0.5) * self.res
+        return self.centres(cells[::-1])
 
     def clusters(self, robot_xy, dist=None, piece: float | None = None):
         """Frontier clusters: [{centroid (x, y), size, distance}], reachable ones, nearest first.
@@ -263,7 +267,7 @@ class FrontierMap:
             if len(c) < self.min_cluster:
                 continue
             if piece is not None and np.linalg.norm(np.ptp(c, axis=0)) * self.res > piece:
-                square = np.floor((self.origin + (c + 0.5) * self.res) / piece).astype(np.int64)
+                square = np.floor(self.centres(c) / piece).astype(np.int64)
                 _, part = np.unique(square, axis=0, return_inverse=True)
                 parts = [c[part.reshape(-1) == q] for q in range(int(part.max()) + 1)]
                 parts = [q for q in parts if len(q) >= self.min_cluster]
@@ -277,6 +281,6 @@ class FrontierMap:
                 continue
             mean = c.mean(0)
             pick = c[np.argmin(np.where(ok, np.linalg.norm(c - mean, axis=1), np.inf))]
-            out.append({"centroid": tuple(self.origin + (pick + 0.5) * self.res), "size": int(len(c)),
+            out.append({"centroid": tuple(self.centres(pick)), "size": int(len(c)),
                         "distance": float(dd[ok].min())})
         return sorted(out, key=lambda c: c["distance"])

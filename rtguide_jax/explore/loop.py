@@ -181,8 +181,8 @@ class Explorer:
         are marked occupied (the solid is somewhere there, never in view), so the body's own
         footprint (:meth:`mark_footprint`) does not mark it free and no first segment drives
         into it again."""
-        self.seen.mark_occupied_disc(np.asarray(blocked, np.float64)[:2], self.cfg.robot_radius + SEEN_BODY_MARGIN,
-                                     outside=(np.asarray(stopped, np.float64)[:2], self.cfg.robot_radius))
+        self.seen.mark_occupied_disc(blocked, self.cfg.robot_radius + SEEN_BODY_MARGIN,
+                                     outside=(stopped, self.cfg.robot_radius))
 
     def bumps(self) -> np.ndarray:
         """(B, 2) obstacle points found by contacts: the robot's front at its radius along the

@@ -3,9 +3,10 @@
 The policy keeps a 5 cm occupancy grid of the floor (:class:`rtguide_jax.baselines.FrontierMap`)
 from the depth images; frontiers are known-free cells next to unknown ones, clustered (a cluster
 wider than ``PIECE`` cut into pieces); the primitives follow the grid path to the chosen cluster
-(its furthest point within the guidance's ``frontier_horizon``).  A frontier reached but not cleared (unknown cells the camera cannot see
-from there), or one towards which ``MAX_FAILED_PLANS`` plans in a row failed, is blacklisted (as
-explore_lite does) and never chosen again.  When no reachable frontier is left, the robot turns in
+(its furthest point within the guidance's ``frontier_horizon``).  A frontier reached but not
+cleared (unknown cells the camera cannot see from there), or one towards which
+``MAX_FAILED_PLANS`` plans in a row failed, is blacklisted (as explore_lite does) and never
+chosen again.  When no reachable frontier is left, the robot turns in
 place to look around; after a full turn with none, the method has finished: the run ends and
 records when.
 """
@@ -30,8 +31,8 @@ LOOK_AROUND_STEPS = 7  # failed plans in a row towards one frontier before it is
 BLACKLIST_RADIUS = 0.5  # metres: a cluster whose centroid is this close to a blacklisted one is left out
 # Metres: a frontier cluster spanning more than this is cut into lattice squares of this size
 # (``FrontierMap.clusters(piece=)``), each a goal of its own, as RT-GuIDE's boundary viewpoints
-# are: in open space the frontier is one ring around the robot, and its single centroid, near the
-# robot, once reached and blacklisted, took the whole ring with it.
+# are: in open space the frontier is one ring around the robot, whose single centroid lies near
+# the robot and, once reached and blacklisted, would take the whole ring with it.
 PIECE = 2.5
 
 

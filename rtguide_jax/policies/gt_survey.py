@@ -220,7 +220,7 @@ class GTSurvey(PolicyBase):
         """The true free floor on a 5 cm grid (cells where the robot's disc plus 5 cm fits)."""
         if self._grid is None:
             fm = FrontierMap(self.scene.bounds, resolution=0.05, robot_radius=0.0)
-            centres = fm.origin + (np.indices(fm.shape).reshape(2, -1).T + 0.5) * fm.res
+            centres = fm.centres(np.indices(fm.shape).reshape(2, -1).T)
             free = self.scene.is_free(centres, self.cfg.robot_radius + 0.05).reshape(fm.shape)
             fm.grid[...] = np.where(free, FREE, OCCUPIED)
             self._grid = fm

@@ -191,7 +191,7 @@ def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float 
     # A cluster is cut into pieces of one ``piece`` x ``piece`` metre lattice square each, so a
     # ring of boundary around the robot gives a viewpoint on every side, each facing outward.
     cells = np.argwhere(labels > 0)
-    square = np.floor((fm.origin + (cells + 0.5) * fm.res) / piece).astype(np.int64)
+    square = np.floor(fm.centres(cells) / piece).astype(np.int64)
     _, lab = np.unique(np.c_[labels[cells[:, 0], cells[:, 1]], square], axis=0, return_inverse=True)
     lab = lab.reshape(-1)
     n = int(lab.max()) + 1
@@ -204,7 +204,7 @@ def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float 
     vps = []
     for k in np.flatnonzero(size >= fm.min_cluster):
         i, j = cells[first[k]]
-        xy = fm.origin + (np.array([i, j]) + 0.5) * fm.res
+        xy = fm.centres([i, j])
         vps.append((xy[0], xy[1], math.atan2(gj[k], gi[k]), dist[i, j]))
     vps = np.asarray(vps, np.float64).reshape(-1, 4)
     return vps[np.argsort(vps[:, 3])][:limit, :3]
