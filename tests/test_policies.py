@@ -347,6 +347,81 @@ def test_guidance_in_open_space_goes_to_the_known_space_boundary():
     assert policy.choose(ex, pmap, policy.candidates(ex, pmap)).reason == "no_candidates"
 
 
+def _open_space_explorer(hysteresis):
+    """An explorer with boundary viewpoints in an empty 40 x 40 m box after a look around from its middle."""
+    scene = sim.ProceduralScene(sim.make_box_room(size=(40.0, 40.0), height=20.0))
+    cfg = config.replace(config.replace(SMALL, "guidance.boundary_viewpoints", True), "commitment.hysteresis",
+                         hysteresis)
+    ex = explore.Explorer(scene, cfg, seed=0, start=(20.0, 20.0, 0.0))
+    for k in range(4):
+        ex.state = np.array([20.0, 20.0, 0.1 + k * np.pi / 2])
+        ex.observe()
+    return ex
+
+
+def test_a_boundary_viewpoint_reached_with_its_boundary_still_there_is_never_offered_again():
+    """The robot put on the chosen boundary viewpoint without a new frame (its piece of boundary
+    not cleared): the viewpoint joins the blacklist, no boundary candidate lies within
+    BOUNDARY_DONE_RADIUS of it, and the others are still offered; a checkpoint keeps the list."""
+    from rtguide_jax.policies import rtguide
+
+    ex = _open_space_explorer(0.0)
+    policy, pmap = ex.policy, ex.planning_map()
+    first = policy.candidates(ex, pmap)
+    assert first.boundary.all() and not policy.boundary_done  # the regions offer nothing here
+    x, y = policy.choose(ex, pmap, first).chosen[:2]
+    ex.state = np.array([x, y, 0.0])
+    again = policy.candidates(ex, pmap)
+    done = np.asarray(policy.boundary_done)
+    assert len(done) >= 1 and np.min(np.hypot(done[:, 0] - x, done[:, 1] - y)) <= rtguide.BOUNDARY_REACHED
+    near = np.min(np.linalg.norm(again.viewpoints[:, None, :2] - done[None], axis=-1), 1)
+    assert len(again.viewpoints) and np.all(near > rtguide.BOUNDARY_DONE_RADIUS)
+    # Every first-step viewpoint away from the blacklisted ones is still offered.
+    away = np.min(np.linalg.norm(first.viewpoints[:, None, :2] - done[None], axis=-1), 1) > rtguide.BOUNDARY_DONE_RADIUS
+    assert {tuple(v) for v in first.viewpoints[away, :2]} <= {tuple(v) for v in again.viewpoints[:, :2]}
+    arrays, meta = policy.state_dict()
+    other = _open_space_explorer(0.0).policy
+    other.load_state_dict(arrays, json.loads(json.dumps(meta)))
+    assert other.boundary_done == policy.boundary_done
+
+
+def test_a_boundary_target_is_held_with_its_pieces_omega_until_its_piece_is_gone():
+    """With commitment, a boundary target stays a candidate with (1 + hysteresis) x the Omega of
+    the boundary viewpoints within BOUNDARY_RADIUS of it (an empty region's Omega is 0 and would
+    drop it at once); once no boundary viewpoint is left there (cleared), it is dropped."""
+    from rtguide_jax.policies import commitment
+
+    ex = _open_space_explorer(0.5)
+    policy, pmap = ex.policy, ex.planning_map()
+    seen = []
+    choose = policy.inner.choose
+    policy.inner.choose = lambda w, p, c: seen.append(c) or choose(w, p, c)
+    policy.decide(ex, pmap)
+    target = policy.target
+    assert target is not None and policy.target_boundary
+    policy.decide(ex, pmap)
+    c = seen[-1]
+    assert policy.target[:3] == target[:3]  # held (its region found anew)
+    t = np.flatnonzero((c.viewpoints[:, 0] == target[0]) & (c.viewpoints[:, 1] == target[1]) & c.boundary)
+    near = c.boundary & (np.hypot(c.viewpoints[:, 0] - target[0], c.viewpoints[:, 1] - target[1])
+                         <= commitment.BOUNDARY_RADIUS)
+    near[t[-1]] = False
+    assert len(t) == 2 and t[-1] == len(c.viewpoints) - 1  # its piece's viewpoint (same map) and the held row
+    assert c.omega[t[-1]] == pytest.approx(1.5 * c.omega[near].max()) and c.omega[near].max() > 0
+    # Its piece cleared: the inner policy offers no boundary viewpoint near the target any more.
+    candidates = policy.inner.candidates
+
+    def cleared(w, p):
+        out = candidates(w, p)
+        keep = np.hypot(out.viewpoints[:, 0] - target[0], out.viewpoints[:, 1] - target[1]) > 2.0
+        return out._replace(viewpoints=out.viewpoints[keep], omega=out.omega[keep], region=out.region[keep],
+                            boundary=out.boundary[keep])
+
+    policy.inner.candidates = cleared
+    policy.decide(ex, pmap)
+    assert policy.target is not None and np.hypot(policy.target[0] - target[0], policy.target[1] - target[1]) > 2.0
+
+
 def test_a_committed_method_keeps_its_target_until_it_is_gone_or_held_long_enough():
     """A method that commits (FisherRF, Ensemble) scores its candidates only when it has no target
     to continue: the cluster whose centroid lies within COMMIT_RADIUS of the last target stands

@@ -8,7 +8,10 @@ viewpoints within ``abandon_radius`` of it are no candidates for ``abandon_steps
 replanning the best viewpoint can swap between rooms from one step to the next, and the robot then
 dithers between them; the commitment holds it to one.  The inner policy must offer
 ``candidates(world, pmap)`` and ``choose(world, pmap, candidates)``
-(:class:`rtguide_jax.policies.rtguide.RTGuide` does).
+(:class:`rtguide_jax.policies.rtguide.RTGuide` does).  A target on the known space's boundary
+(``Candidates.boundary``) is held with the Omega of this step's boundary viewpoints within
+``BOUNDARY_RADIUS`` of it (its piece of boundary, shifted as the map grew) and dropped once no
+such viewpoint is left (the boundary there is cleared).
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ import numpy as np
 from rtguide_jax.plan import graph, regions
 from rtguide_jax.policies.base import Decision, PolicyBase
 
+# Metres within which a boundary viewpoint of this step continues a boundary target (as
+# RTGuide's BOUNDARY_DONE_RADIUS: the same piece of boundary).
+BOUNDARY_RADIUS = 1.0
 
 class Commitment(PolicyBase):
     def __init__(self, inner, cfg, *, goal_radius: float):
@@ -31,6 +37,7 @@ class Commitment(PolicyBase):
         self.goal_radius = goal_radius
         # (x, y, yaw, region, best travel distance so far, steps since it last shrank)
         self.target: tuple | None = None
+        self.target_boundary = False  # whether the target is a boundary viewpoint
         self.abandoned: list = []  # given-up targets (x, y, until step)
 
     def decide(self, world, pmap) -> Decision:
@@ -42,23 +49,36 @@ class Commitment(PolicyBase):
                                          2 * math.atan(0.5 * intr.height / intr.fy))
             k = regions.region_near(c.regions, (x + far * math.cos(yaw), y + far * math.sin(yaw)))
             self.target = (x, y, yaw, k, best, since)
-        vps, om, rid = self.keep_target(world, c.viewpoints, c.omega, c.region, c.region_omega, c.travel)
-        choice = self.inner.choose(world, pmap, c._replace(viewpoints=vps, omega=om, region=rid))
+        bnd = np.zeros(len(c.viewpoints), bool) if c.boundary is None else np.asarray(c.boundary, bool)
+        held = None
+        if self.target is not None and self.target_boundary:  # its piece's Omega, 0 when cleared
+            near = bnd & (np.hypot(c.viewpoints[:, 0] - self.target[0], c.viewpoints[:, 1] - self.target[1])
+                          <= BOUNDARY_RADIUS)
+            held = float(np.max(c.omega[near])) if near.any() else 0.0
+        vps, om, rid = self.keep_target(world, c.viewpoints, c.omega, c.region, c.region_omega, c.travel, held=held)
+        bnd = bnd[self.not_abandoned(c.viewpoints)]
+        if self.target is not None:
+            bnd = np.append(bnd, self.target_boundary)
+        choice = self.inner.choose(world, pmap, c._replace(viewpoints=vps, omega=om, region=rid, boundary=bnd))
         if choice.chosen is None:
             if choice.reason != "no_candidates":
                 self.target = None
         elif self.target is None or tuple(self.target[:4]) != choice.chosen:  # a new target: progress starts now
+            k = np.flatnonzero((vps[:, 0] == choice.chosen[0]) & (vps[:, 1] == choice.chosen[1]))
             self.target = choice.chosen + (c.travel(choice.chosen[0], choice.chosen[1]), 0)
+            self.target_boundary = bool(len(k) and bnd[k[0]])
         return choice.decision
 
-    def keep_target(self, world, vps, om, rid, omega, travel):
+    def keep_target(self, world, vps, om, rid, omega, travel, held=None):
         """Appends the held target to the candidates with its bonus, unless it is reached, its region
-        no longer holds any Omega, or it is given up; drops the candidates near given-up targets."""
+        no longer holds any Omega, or it is given up; drops the candidates near given-up targets.
+        ``held``: the target's Omega this step where it is not its region's (a boundary target's)."""
         cfg, state, step = self.cfg, world.state, world.step_count
         self.abandoned = [a for a in self.abandoned if a[2] > step]
         if self.target is not None:
             x, y, yaw, k, best, since = self.target
-            if math.hypot(x - state[0], y - state[1]) <= self.goal_radius or omega[k] <= 0:
+            value = float(omega[k]) if held is None else held
+            if math.hypot(x - state[0], y - state[1]) <= self.goal_radius or value <= 0:
                 self.target = None
             else:
                 d = travel(x, y)
@@ -67,15 +87,20 @@ class Commitment(PolicyBase):
                 if cfg.patience > 0 and since >= cfg.patience:
                     self.abandoned.append((x, y, step + cfg.abandon_steps))
                     self.target = None
-        if self.abandoned and len(vps):
-            a = np.asarray(self.abandoned, np.float64)[:, :2]
-            far = np.min(np.linalg.norm(vps[:, None, :2] - a[None], axis=-1), 1) > cfg.abandon_radius
-            vps, om, rid = vps[far], om[far], rid[far]
+        far = self.not_abandoned(vps)
+        vps, om, rid = vps[far], om[far], rid[far]
         if self.target is None:
             return vps, om, rid
         x, y, yaw, k = self.target[:4]
-        return (np.vstack([vps, [[x, y, yaw]]]), np.append(om, (1.0 + cfg.hysteresis) * float(omega[k])),
-                np.append(rid, k))
+        value = float(omega[k]) if held is None else held
+        return (np.vstack([vps, [[x, y, yaw]]]), np.append(om, (1.0 + cfg.hysteresis) * value), np.append(rid, k))
+
+    def not_abandoned(self, vps) -> np.ndarray:
+        """(V,) bool: the viewpoints farther than ``abandon_radius`` from every given-up target."""
+        if not self.abandoned or not len(vps):
+            return np.ones(len(vps), bool)
+        a = np.asarray(self.abandoned, np.float64)[:, :2]
+        return np.min(np.linalg.norm(vps[:, None, :2] - a[None], axis=-1), 1) > self.cfg.abandon_radius
 
     # ------------------------------------------------------------ the rest is the inner policy's
     def observe(self, world, depth, pose) -> None:
@@ -93,6 +118,7 @@ class Commitment(PolicyBase):
     def state_dict(self):
         arrays, meta = self.inner.state_dict()
         return arrays, {**meta, "target": None if self.target is None else list(self.target),
+                        "target_boundary": self.target_boundary,
                         "abandoned": [list(a) for a in self.abandoned]}
 
     def load_state_dict(self, arrays, meta):
@@ -101,3 +127,5 @@ class Commitment(PolicyBase):
         self.target = None if t is None else (float(t[0]), float(t[1]), float(t[2]), int(t[3]),
                                               float(t[4]) if len(t) > 4 else math.inf, int(t[5]) if len(t) > 5 else 0)
         self.abandoned = [(float(a[0]), float(a[1]), int(a[2])) for a in meta.get("abandoned", [])]
+        self.target_boundary = bool(meta.get("target_boundary", False))
+

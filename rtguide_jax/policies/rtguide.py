@@ -28,6 +28,7 @@ class Candidates(NamedTuple):
     region_omega: np.ndarray  # (R,) Omega of every region
     travel: Callable  # (x, y) -> the robot's travel distance there (metres)
     regions: regions.RegionUtilities
+    boundary: np.ndarray | None = None  # (V,) bool, the viewpoints on the known space's boundary
 
 
 class Choice(NamedTuple):
@@ -42,6 +43,8 @@ class RTGuide(PolicyBase):
     def __init__(self, cfg, scene, *, seed: int):
         if cfg.guidance.links not in ("straight", "grid"):
             raise ValueError(f"unknown guidance links {cfg.guidance.links!r}; use straight or grid")
+        if cfg.guidance.boundary_omega not in ("max", "mean"):
+            raise ValueError(f"unknown guidance boundary_omega {cfg.guidance.boundary_omega!r}; use max or mean")
         self.cfg = cfg
         # The robot is not told the scene's extent: regions, viewpoints and the floor grid follow
         # the map's (regions.known_box), so their cost per step follows the mapped area.
@@ -52,6 +55,8 @@ class RTGuide(PolicyBase):
         use_floor = cfg.guidance.links == "grid" or cfg.guidance.boundary_viewpoints
         self.floor = new_floor_grid(scene, cfg) if use_floor else None
         self.known = None  # (lo (3,), hi (3,)) the known box of the last decision
+        # Boundary viewpoints (x, y) reached with their boundary still there: no candidates again.
+        self.boundary_done: list = []
 
     # ------------------------------------------------------------ the loop's hooks
     def observe(self, world, depth, pose) -> None:
@@ -80,15 +85,18 @@ class RTGuide(PolicyBase):
         if gc.boundary_viewpoints:
             u = np.asarray(world.uncertainty.value)[active]
             prior = float(u.mean()) if len(u) else 0.0
-            bv = boundary_viewpoints(self.floor, dist, limit=gc.top_regions * gc.viewpoints_per_region,
-                                     piece=gc.region_size)
+            if gc.boundary_omega == "max":
+                prior = max(prior, float(np.max(reg.omega)) if np.size(reg.omega) else 0.0)
+            bv = self.open_boundary(dist, world.state)
             if len(bv):
                 ijk = np.clip(np.floor((np.c_[bv[:, :2], np.zeros(len(bv))] - reg.lo) / reg.cell).astype(int), 0,
                               np.array(reg.dims) - 1)
                 brid = (ijk[:, 0] * reg.dims[1] + ijk[:, 1]) * reg.dims[2] + ijk[:, 2]
                 bom = np.maximum(np.asarray(reg.omega)[brid], prior)
                 vps, om, rid = np.vstack([vps, bv]), np.concatenate([om, bom]), np.concatenate([rid, brid])
-        return Candidates(vps, om, rid, np.asarray(reg.omega), lambda x, y: self.travel(world.state, x, y, dist), reg)
+        boundary = np.arange(len(vps)) >= len(vps) - (len(bv) if gc.boundary_viewpoints else 0)
+        return Candidates(vps, om, rid, np.asarray(reg.omega), lambda x, y: self.travel(world.state, x, y, dist), reg,
+                          boundary)
 
     def choose(self, world, pmap, c: Candidates) -> Choice:
         """The best viewpoint by cost-benefit over the tree (and the floor grid) and the A*'s goal."""
@@ -122,6 +130,23 @@ class RTGuide(PolicyBase):
         chosen = (float(vps[best, 0]), float(vps[best, 1]), float(vps[best, 2]), int(rid[best]))
         return Choice(Decision(goal, path, True, reg), chosen, "ok")
 
+    def open_boundary(self, dist, state) -> np.ndarray:
+        """The boundary viewpoints of this step, without those reached before: one within
+        ``BOUNDARY_REACHED`` of the robot whose piece of boundary is still there was not cleared
+        from where it stands, and it and every viewpoint within ``BOUNDARY_DONE_RADIUS`` of it are
+        left out from now on (explore_lite's blacklist of frontiers reached but not cleared)."""
+        gc = self.cfg.guidance
+        limit = gc.top_regions * gc.viewpoints_per_region
+        for _ in range(2):  # the second pass: the limit's nearest, once the reached are gone
+            done = np.asarray(self.boundary_done, np.float64).reshape(-1, 2)
+            bv = boundary_viewpoints(self.floor, dist, limit=limit, piece=gc.region_size,
+                                     exclude=(done, BOUNDARY_DONE_RADIUS))
+            reached = np.hypot(bv[:, 0] - state[0], bv[:, 1] - state[1]) <= BOUNDARY_REACHED
+            if not reached.any():
+                break
+            self.boundary_done += bv[reached, :2].tolist()
+        return bv[~reached]
+
     def travel(self, state, x, y, dist=None) -> float:
         """The robot's travel distance to (x, y): over the floor grid's distances ``dist`` where
         given and finite there, else straight."""
@@ -150,13 +175,14 @@ class RTGuide(PolicyBase):
     def state_dict(self):
         arrays = {} if self.floor is None else {"floor_grid": self.floor.grid, "floor_origin": self.floor.origin}
         meta = {"graph": {"odom": self.graph.odom, "edges": {str(k): v for k, v in self.graph.odom_edges.items()}},
-                "rng": rng_state(self.rng)}
+                "rng": rng_state(self.rng), "boundary_done": self.boundary_done}
         return arrays, meta
 
     def load_state_dict(self, arrays, meta):
         self.graph.odom = [tuple(p) for p in meta["graph"]["odom"]]
         self.graph.odom_edges = {int(k): [tuple(e) for e in v] for k, v in meta["graph"]["edges"].items()}
         self.rng.bit_generator.state = meta["rng"]
+        self.boundary_done = [list(map(float, p)) for p in meta.get("boundary_done", [])]
         if self.floor is not None and "floor_grid" in arrays:
             self.floor.set_grid(arrays["floor_grid"], arrays.get("floor_origin"))
 
@@ -167,12 +193,20 @@ def new_floor_grid(scene, cfg) -> FrontierMap:
     return FrontierMap(None, resolution=0.05, max_range=5.0, robot_radius=cfg.planner.robot_radius)
 
 
-def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float = 2.5) -> np.ndarray:
+# Metres: a boundary viewpoint this close to the robot counts as reached (the planner's goal
+# radius, 0.4 m, and the 10 cm Frontier allows); one within BOUNDARY_DONE_RADIUS of a reached
+# one that stayed is the same piece of boundary (pieces shift as the map grows).
+BOUNDARY_REACHED = 0.5
+BOUNDARY_DONE_RADIUS = 1.0
+
+
+def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float = 2.5,
+                        exclude=None) -> np.ndarray:
     """(V <= limit, 3) viewpoints (x, y, yaw) on the known space's boundary: one per frontier
     cluster of the floor grid (known-free cells within 3 cells of unknown space, joined up to 7 cells apart, at least
     ``fm.min_cluster`` cells, cut by a ``piece`` metre lattice) that ``dist`` (the travel
     distances from the robot) reaches, at the cell nearest the piece's mean, facing the unknown
-    side; the nearest first."""
+    side; the nearest first, without those within ``exclude = (points (P, 2), radius)``."""
     from scipy import ndimage
 
     # Unknown space is the unknown cells left after closing the known ones over 2 cells: specks
@@ -207,4 +241,7 @@ def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float 
         xy = fm.centres([i, j])
         vps.append((xy[0], xy[1], math.atan2(gj[k], gi[k]), dist[i, j]))
     vps = np.asarray(vps, np.float64).reshape(-1, 4)
+    if exclude is not None and len(exclude[0]) and len(vps):
+        near = np.min(np.linalg.norm(vps[:, None, :2] - np.asarray(exclude[0])[None], axis=-1), 1)
+        vps = vps[near > exclude[1]]
     return vps[np.argsort(vps[:, 3])][:limit, :3]
