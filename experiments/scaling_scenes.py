@@ -7,7 +7,8 @@ each, then plans from the same state; medians over the repeats after a warm-up p
 process, so the ratios hold on a shared machine.
 
     python experiments/scaling_scenes.py [--boxes 10 40 100] [--repeats 7]
-    python experiments/scaling_scenes.py --closed-loop [--scenes plaza0 warehouse0] [--budget 900] [--report-only]
+    python experiments/scaling_scenes.py --closed-loop [--scenes plaza0 warehouse0] [--budget 900] [--seeds 0 1 2]
+                                         [--report-only]
 
 --closed-loop runs the cells of experiments/table3.py's grid "large" (RT-GuIDE with boundary
 viewpoints and Frontier on each scene, 80 x 60, the A* bounded by expansions; checkpointed under
@@ -115,7 +116,8 @@ def closed_loop(args):
     import table3  # beside this script
 
     tag = "_large_scenes"
-    argv = ["--grid", "large", "--scenes", *[f"{sc}:{args.budget:g}" for sc in args.scenes], "--seeds", str(args.seed),
+    argv = ["--grid", "large", "--scenes", *[f"{sc}:{args.budget:g}" for sc in args.scenes],
+            "--seeds", *[str(s) for s in args.seeds],
             "--set", "camera.width=80", "camera.height=60", "--tag", tag, "--out", args.out, "--workers", str(args.workers)]
     if args.methods:
         argv += ["--methods", *args.methods]
@@ -129,14 +131,14 @@ def closed_loop(args):
         folder = os.path.join(args.out, "table3_runs", table3.cell_name(r["scene"], r["method"], r["seed"]))
         txy = table3.trajectory(folder, ("t", "x", "y"))
         dist = np.hypot(txy[:, 1] - txy[0, 1], txy[:, 2] - txy[0, 2])
-        results[f"{r['scene']}/{r['method']}"] = {
+        results[f"{r['scene']}/{r['method']}/s{r['seed']}"] = {
             **{k: r.get(k) for k in ("scene", "method", "seed", "budget", "psnr", "coverage", "collisions", "steps",
                                      "finished_at_s", "recovery_fraction")},
             "farthest_m": float(dist.max()), "t": txy[:, 0].tolist(), "dist_m": dist.tolist(),
             "farthest_so_far_m": np.maximum.accumulate(dist).tolist(),
             "coverage_over_time": r.get("coverage_over_time", [])}
     out = {"command": "python experiments/scaling_scenes.py --closed-loop " + " ".join(
-        [f"--scenes {' '.join(args.scenes)}", f"--budget {args.budget:g}", f"--seed {args.seed}"]),
+        [f"--scenes {' '.join(args.scenes)}", f"--budget {args.budget:g}", f"--seeds {' '.join(map(str, args.seeds))}"]),
            "table": f"table3_closed_loop{tag}.md", **machine(), "commits": table["commits"], "runs": results}
     with open(os.path.join(args.out, "scaling_scenes_closed_loop.json"), "w") as f:
         json.dump(out, f, indent=1)
@@ -145,14 +147,24 @@ def closed_loop(args):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for name, res in results.items():
-        line, = axes[0].plot(res["t"], res["dist_m"], lw=0.8, label=f"{name} distance")
-        axes[0].plot(res["t"], res["farthest_so_far_m"], "--", color=line.get_color(), label=f"{name} farthest")
-        if res["coverage_over_time"]:
-            axes[1].plot(*zip(*res["coverage_over_time"]), "-", color=line.get_color(), label=name)
-    axes[0].set_xlabel("simulated s"); axes[0].set_ylabel("m from the start"); axes[0].legend(fontsize=6)
-    axes[1].set_xlabel("simulated s"); axes[1].set_ylabel("coverage (2000 samples)"); axes[1].legend(fontsize=6)
+    scenes = sorted({res["scene"] for res in results.values()}, key=args.scenes.index)
+    methods = sorted({res["method"] for res in results.values()})
+    colours = {m: f"C{k}" for k, m in enumerate(methods)}
+    fig, axes = plt.subplots(len(scenes), 2, figsize=(10, 3.6 * len(scenes)), squeeze=False)
+    for row, scene in zip(axes, scenes):
+        for name, res in results.items():
+            if res["scene"] != scene:
+                continue
+            c, first = colours[res["method"]], res["seed"] == min(args.seeds)
+            row[0].plot(res["t"], res["farthest_so_far_m"], "-", color=c, lw=1.0,
+                        label=f"{res['method']} farthest so far" if first else None)
+            row[0].plot(res["t"], res["dist_m"], ":", color=c, lw=0.5, label=f"{res['method']} distance" if first else None)
+            if res["coverage_over_time"]:
+                row[1].plot(*zip(*res["coverage_over_time"]), "-", color=c, lw=1.0, label=res["method"] if first else None)
+        row[0].set_title(f"{scene}: metres from the start (one line per seed)", fontsize=9)
+        row[1].set_title(f"{scene}: coverage (2000 samples)", fontsize=9)
+        for ax in row:
+            ax.set_xlabel("simulated s"); ax.legend(fontsize=6)
     fig.suptitle(f"{out['date'][:10]} {' + '.join(out['commits'])} (2-core CPU)", fontsize=8)
     fig.tight_layout(); fig.savefig(os.path.join(args.out, "scaling_scenes_closed_loop.png"), dpi=120)
     for name, res in results.items():
@@ -166,7 +178,7 @@ def main():
     ap.add_argument("--closed-loop", action="store_true")
     ap.add_argument("--scenes", nargs="+", default=["plaza0", "warehouse0"])
     ap.add_argument("--budget", type=float, default=900.0)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--methods", nargs="+", help="closed loop: instead of the grid's (rtguide_boundary frontier)")
     ap.add_argument("--workers", type=int, default=1, help="closed loop: cells at once")
     ap.add_argument("--out", default=RESULTS, help="closed loop: the results folder (default experiments/results)")

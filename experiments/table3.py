@@ -61,7 +61,7 @@ GRIDS = {
     # Frontier; the coverage of 2000 samples every 10 steps, for the coverage-over-time plot of
     # experiments/scaling_scenes.py --closed-loop.
     "large": dict(scenes=[("plaza0", 900.0), ("warehouse0", 900.0)], methods=["rtguide_boundary", "frontier"],
-                  seeds=[0], primary="rtguide_boundary", coverage_every=10),
+                  seeds=[0, 1, 2], primary="rtguide_boundary", coverage_every=10),
 }
 PRIMARY = "rtguide"  # the method the paired differences are taken from (a grid may name another)
 # The metrics of the table: (field, label, digits, better: +1 higher, -1 lower).

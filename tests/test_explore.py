@@ -353,6 +353,8 @@ def test_unknown_policy_uncertainty_rule_or_setting_fails_clearly():
         explore.Explorer(scene, config.replace(SMALL, "uncertainty.rule", "gradient"))
     with pytest.raises(ValueError, match="guidance links"):
         explore.Explorer(scene, config.replace(SMALL, "guidance.links", "rrt"))
+    with pytest.raises(ValueError, match="boundary_omega 'median'"):
+        explore.Explorer(scene, config.replace(SMALL, "guidance.boundary_omega", "median"))
     with pytest.raises(ValueError, match="unknown setting 'mapper.lr_mean'"):
         config.from_dict({"mapper": {"lr_mean": 1e-3}})
     ex = explore.Explorer(scene, config.replace(SMALL, "mapper.iterations", 3))

@@ -385,6 +385,31 @@ def test_a_boundary_viewpoint_reached_with_its_boundary_still_there_is_never_off
     assert other.boundary_done == policy.boundary_done
 
 
+def test_boundary_viewpoints_take_the_largest_region_omega_or_the_mean_uncertainty():
+    """On plaza0 after a look around from the start (obstacles in view, so the regions' Omega
+    differ): with boundary_omega = "max" every boundary viewpoint scores the largest region Omega
+    of the map (or its own region's, were that larger); with "mean", the larger of its region's
+    and the map's mean u, below the largest region's."""
+    scene = sim.make_scene("plaza0")
+    cfg = config.replace(config.replace(SMALL, "guidance.boundary_viewpoints", True), "commitment.hysteresis", 0.0)
+    ex = explore.Explorer(scene, cfg, seed=0)
+    x, y, _ = ex.state
+    for k in range(4):
+        ex.state = np.array([x, y, 0.1 + k * np.pi / 2])
+        ex.observe()
+    pmap = ex.planning_map()
+    c = ex.policy.candidates(ex, pmap)
+    top = float(np.max(c.region_omega))
+    assert top > 0 and c.boundary.any()
+    np.testing.assert_allclose(c.omega[c.boundary], np.maximum(c.region_omega[c.region[c.boundary]], top), rtol=1e-6)
+    ex.policy.cfg = config.replace(cfg, "guidance.boundary_omega", "mean")
+    ex.policy.boundary_done = []
+    m = ex.policy.candidates(ex, pmap)
+    u = np.asarray(ex.uncertainty.value)[np.asarray(ex.mapper.gaussians.active) > 0.5]
+    np.testing.assert_allclose(m.omega[m.boundary], np.maximum(m.region_omega[m.region[m.boundary]], u.mean()), rtol=1e-6)
+    assert np.min(m.omega[m.boundary]) < top
+
+
 def test_a_boundary_target_is_held_with_its_pieces_omega_until_its_piece_is_gone():
     """With commitment, a boundary target stays a candidate with (1 + hysteresis) x the Omega of
     the boundary viewpoints within BOUNDARY_RADIUS of it (an empty region's Omega is 0 and would
