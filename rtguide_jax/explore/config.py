@@ -50,9 +50,10 @@ class GuidanceConfig:
     known_margin: float = 0.5
     # Besides the regions' viewpoints, one on each reachable frontier cluster of the floor grid
     # (the known space's boundary), facing the unknown: the robot keeps going outward in open
-    # space, where few Gaussians rise above the ground band (ours; docs/architecture.md).  A
-    # boundary viewpoint the robot reached while its piece of boundary stayed (unknown cells the
-    # camera cannot see from there) is dropped for good, as Frontier blacklists such clusters.
+    # space, where few Gaussians rise above the ground band (ours; docs/architecture.md, "The
+    # guidance in open space").  A boundary viewpoint the robot reached while its piece of
+    # boundary stayed (unknown cells the camera cannot see from there) is dropped for good, as
+    # Frontier blacklists such clusters.
     boundary_viewpoints: bool = False
     # The Omega of a boundary viewpoint, with its region's where that is larger: "max", the
     # largest region Omega of the map (unseen space counts as uncertain as the most uncertain
