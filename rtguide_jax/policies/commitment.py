@@ -27,6 +27,7 @@ from rtguide_jax.policies.base import Decision, PolicyBase
 # RTGuide's BOUNDARY_DONE_RADIUS: the same piece of boundary).
 BOUNDARY_RADIUS = 1.0
 
+
 class Commitment(PolicyBase):
     def __init__(self, inner, cfg, *, goal_radius: float):
         if cfg.hysteresis <= 0:
@@ -128,4 +129,3 @@ class Commitment(PolicyBase):
                                               float(t[4]) if len(t) > 4 else math.inf, int(t[5]) if len(t) > 5 else 0)
         self.abandoned = [(float(a[0]), float(a[1]), int(a[2])) for a in meta.get("abandoned", [])]
         self.target_boundary = bool(meta.get("target_boundary", False))
-
