@@ -23,7 +23,7 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import machine_info, median_time  # noqa: E402
+from common import median_time, provenance  # noqa: E402
 from view_selection import Grid, pad_poses  # noqa: E402
 
 import rtguide_jax as rg  # noqa: E402
@@ -77,6 +77,7 @@ def main():
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="")
+    ap.add_argument("--note", default="", help="recorded with the machine (e.g. that other work shared it)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args()
     intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
@@ -93,7 +94,7 @@ def main():
                 row[f"ratio_{metric[:-2]}_{heur[10:-2]}"] = row[metric] / row[heur]
         rows.append(row)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
-    machine = machine_info()
+    machine = provenance(args.note, __file__)
     os.makedirs(args.out, exist_ok=True)
     base = os.path.join(args.out, f"info_timing{args.tag}")
     with open(base + ".json", "w") as f:
