@@ -22,10 +22,11 @@ import numpy as np
 
 from rtguide_jax.plan import graph, regions
 from rtguide_jax.policies.base import Decision, PolicyBase
+from rtguide_jax.policies.rtguide import BOUNDARY_DONE_RADIUS
 
-# Metres within which a boundary viewpoint of this step continues a boundary target (as
-# RTGuide's BOUNDARY_DONE_RADIUS: the same piece of boundary).
-BOUNDARY_RADIUS = 1.0
+# Metres within which a boundary viewpoint of this step continues a boundary target: the same
+# piece of boundary, as RTGuide's blacklist counts it.
+BOUNDARY_RADIUS = BOUNDARY_DONE_RADIUS
 
 
 class Commitment(PolicyBase):
@@ -92,8 +93,7 @@ class Commitment(PolicyBase):
         vps, om, rid = vps[far], om[far], rid[far]
         if self.target is None:
             return vps, om, rid
-        x, y, yaw, k = self.target[:4]
-        value = float(omega[k]) if held is None else held
+        x, y, yaw, k = self.target[:4]  # still held: ``value`` is its Omega of this step
         return (np.vstack([vps, [[x, y, yaw]]]), np.append(om, (1.0 + cfg.hysteresis) * value), np.append(rid, k))
 
     def not_abandoned(self, vps) -> np.ndarray:

@@ -82,19 +82,20 @@ class RTGuide(PolicyBase):
         # plans against the map); cells near a seen obstacle (robot radius) do not.
         dist = self.floor.distances(world.state[:2], unknown=True) if self.floor is not None else None
         self._dist = dist
+        boundary = np.zeros(len(vps), bool)
         if gc.boundary_viewpoints:
             u = np.asarray(world.uncertainty.value)[active]
             prior = float(u.mean()) if len(u) else 0.0
             if gc.boundary_omega == "max":
                 prior = max(prior, float(np.max(reg.omega)) if np.size(reg.omega) else 0.0)
             bv = self.open_boundary(dist, world.state)
+            boundary = np.r_[boundary, np.ones(len(bv), bool)]
             if len(bv):
                 ijk = np.clip(np.floor((np.c_[bv[:, :2], np.zeros(len(bv))] - reg.lo) / reg.cell).astype(int), 0,
                               np.array(reg.dims) - 1)
                 brid = (ijk[:, 0] * reg.dims[1] + ijk[:, 1]) * reg.dims[2] + ijk[:, 2]
                 bom = np.maximum(np.asarray(reg.omega)[brid], prior)
                 vps, om, rid = np.vstack([vps, bv]), np.concatenate([om, bom]), np.concatenate([rid, brid])
-        boundary = np.arange(len(vps)) >= len(vps) - (len(bv) if gc.boundary_viewpoints else 0)
         return Candidates(vps, om, rid, np.asarray(reg.omega), lambda x, y: self.travel(world.state, x, y, dist), reg,
                           boundary)
 
@@ -137,10 +138,10 @@ class RTGuide(PolicyBase):
         left out from now on (explore_lite's blacklist of frontiers reached but not cleared)."""
         gc = self.cfg.guidance
         limit = gc.top_regions * gc.viewpoints_per_region
+        pieces = boundary_pieces(self.floor, dist, piece=gc.region_size)  # the grid's work, once
         for _ in range(2):  # the second pass: the limit's nearest, once the reached are gone
             done = np.asarray(self.boundary_done, np.float64).reshape(-1, 2)
-            bv = boundary_viewpoints(self.floor, dist, limit=limit, piece=gc.region_size,
-                                     exclude=(done, BOUNDARY_DONE_RADIUS))
+            bv = nearest_pieces(pieces, limit, exclude=(done, BOUNDARY_DONE_RADIUS))
             reached = np.hypot(bv[:, 0] - state[0], bv[:, 1] - state[1]) <= BOUNDARY_REACHED
             if not reached.any():
                 break
@@ -200,13 +201,22 @@ BOUNDARY_REACHED = 0.5
 BOUNDARY_DONE_RADIUS = 1.0
 
 
-def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float = 2.5,
-                        exclude=None) -> np.ndarray:
-    """(V <= limit, 3) viewpoints (x, y, yaw) on the known space's boundary: one per frontier
-    cluster of the floor grid (known-free cells within 3 cells of unknown space, joined up to 7 cells apart, at least
-    ``fm.min_cluster`` cells, cut by a ``piece`` metre lattice) that ``dist`` (the travel
-    distances from the robot) reaches, at the cell nearest the piece's mean, facing the unknown
-    side; the nearest first, without those within ``exclude = (points (P, 2), radius)``."""
+def nearest_pieces(pieces, limit: int, exclude=None) -> np.ndarray:
+    """(V <= limit, 3) of :func:`boundary_pieces`' rows, nearest by travel distance first,
+    without those within ``exclude = (points (P, 2), radius)``."""
+    vps = pieces
+    if exclude is not None and len(exclude[0]) and len(vps):
+        near = np.min(np.linalg.norm(vps[:, None, :2] - np.asarray(exclude[0])[None], axis=-1), 1)
+        vps = vps[near > exclude[1]]
+    return vps[np.argsort(vps[:, 3])][:limit, :3]
+
+
+def boundary_pieces(fm: FrontierMap, dist, *, piece: float = 2.5) -> np.ndarray:
+    """(N, 4) x, y, yaw and travel distance of one viewpoint per piece of the known space's
+    boundary: per frontier cluster of the floor grid (known-free cells within 3 cells of unknown
+    space, joined up to 7 cells apart, at least ``fm.min_cluster`` cells, cut by a ``piece``
+    metre lattice) that ``dist`` (the travel distances from the robot) reaches, at the cell
+    nearest the piece's mean, facing the unknown side; in no particular order."""
     from scipy import ndimage
 
     # Unknown space is the unknown cells left after closing the known ones over 2 cells: specks
@@ -219,7 +229,7 @@ def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float 
     labels, n = ndimage.label(ndimage.binary_dilation(mask, np.ones((3, 3)), iterations=3), structure=np.ones((3, 3)))
     labels = np.where(mask, labels, 0)
     if n == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 4))
     # The outward direction: the gradient of the unknown space's share over 9 x 9 cells.
     out_i, out_j = np.gradient(ndimage.uniform_filter(unknown.astype(np.float64), size=9))
     # A cluster is cut into pieces of one ``piece`` x ``piece`` metre lattice square each, so a
@@ -240,8 +250,4 @@ def boundary_viewpoints(fm: FrontierMap, dist, *, limit: int = 32, piece: float 
         i, j = cells[first[k]]
         xy = fm.centres([i, j])
         vps.append((xy[0], xy[1], math.atan2(gj[k], gi[k]), dist[i, j]))
-    vps = np.asarray(vps, np.float64).reshape(-1, 4)
-    if exclude is not None and len(exclude[0]) and len(vps):
-        near = np.min(np.linalg.norm(vps[:, None, :2] - np.asarray(exclude[0])[None], axis=-1), 1)
-        vps = vps[near > exclude[1]]
-    return vps[np.argsort(vps[:, 3])][:limit, :3]
+    return np.asarray(vps, np.float64).reshape(-1, 4)
