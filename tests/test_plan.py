@@ -305,6 +305,45 @@ def test_an_overhang_blocks_only_a_planner_that_checks_its_height():
 
 # ------------------------------------------------------------ graph, regions
 
+def goal_by_dense_walk(path, robot, horizon, n=4000):
+    """The last of many points sampled along the polyline that lies within ``horizon``."""
+    pts = np.asarray(path, np.float64)
+    best = None
+    for a, b in zip(pts[:-1], pts[1:]):
+        t = np.linspace(0, 1, n)[:, None]
+        s = a + t * (b - a)
+        inside = np.flatnonzero(np.linalg.norm(s - robot, axis=1) <= horizon)
+        if len(inside):
+            best = s[inside.max()]
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.integers(2, 7), st.floats(0.5, 6.0))
+def test_goal_on_path_is_the_furthest_point_along_the_path_within_the_horizon(seed, n, horizon):
+    rng = np.random.default_rng(seed)
+    robot = rng.uniform(-1, 1, 2)
+    path = np.vstack([robot, rng.uniform(-8, 8, (n - 1, 2))])  # the guidance path starts at the robot
+    got = search.goal_on_path(path, robot, horizon)
+    want = goal_by_dense_walk(path, robot, horizon)
+    assert np.linalg.norm(got - robot) <= horizon + 1e-9
+    # The dense walk's last point lies within one sample's step before the exact crossing.
+    step = max(np.linalg.norm(b - a) for a, b in zip(path[:-1], path[1:])) / 4000
+    assert np.linalg.norm(got - want) <= step + 1e-9
+
+
+def test_goal_on_path_leaves_the_robot_when_the_next_vertex_is_beyond_the_horizon():
+    robot = np.array([1.0, 2.0])
+    got = search.goal_on_path([robot, (9.0, 8.0)], robot, 5.0)  # a straight 10 m link
+    np.testing.assert_allclose(got, robot + 5.0 * np.array([0.8, 0.6]), atol=1e-9)
+    # A path wholly outside the disc: the horizon's point towards its first vertex.
+    np.testing.assert_allclose(search.goal_on_path([(10.0, 0.0), (20.0, 0.0)], (0.0, 0.0), 5.0), [5.0, 0.0])
+    # Within the horizon everywhere: the path's end.
+    np.testing.assert_allclose(search.goal_on_path([(0.0, 0.0), (1.0, 1.0), (2.0, 0.0)], (0.0, 0.0), 5.0), [2.0, 0.0])
+    with pytest.raises(ValueError, match="at least one point"):
+        search.goal_on_path(np.zeros((0, 2)), (0.0, 0.0), 5.0)
+
+
 def test_dijkstra_equals_floyd_warshall():
     rng = np.random.default_rng(0)
     n = 30

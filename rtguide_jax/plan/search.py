@@ -235,15 +235,34 @@ def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig
 
 
 def goal_on_path(path_xy, robot_xy, horizon: float):
-    """The furthest point of the guidance path within ``horizon`` of the robot (paper: R_H)."""
+    """The furthest point along the guidance path (a polyline) that lies within ``horizon`` of
+    the robot (paper: p_goal within R_H).  The path is continuous, not its vertices alone: when the
+    robot stands at the path's first vertex and the next lies beyond the horizon, the goal is
+    where that segment leaves the horizon's disc, not the robot's own position.  A path wholly
+    outside the disc: the point at the horizon towards its first vertex."""
     pts = np.asarray(path_xy, np.float64).reshape(-1, 2)
-    d = np.linalg.norm(pts - np.asarray(robot_xy)[:2], axis=1)
-    inside = np.flatnonzero(d <= horizon)
-    if len(inside) == 0:
-        # Walk along the first segment up to the horizon.
-        direction = pts[0] - np.asarray(robot_xy)[:2]
-        return np.asarray(robot_xy)[:2] + direction / max(np.linalg.norm(direction), 1e-9) * horizon
-    return pts[inside.max()]
+    r = np.asarray(robot_xy, np.float64)[:2]
+    if len(pts) == 0:
+        raise ValueError("goal_on_path needs a path of at least one point")
+    # Per segment a -> b: the largest t in [0, 1] with |a + t (b - a) - r| <= horizon, from
+    # |e|^2 t^2 + 2 (f . e) t + |f|^2 - R^2 <= 0 with e = b - a, f = a - r.
+    a, b = pts[:-1], pts[1:]
+    e, f = b - a, a - r
+    ee, fe, ff = np.sum(e * e, 1), np.sum(f * e, 1), np.sum(f * f, 1) - horizon ** 2
+    disc = fe ** 2 - ee * ff
+    ok = (disc >= 0) & (ee > 0)
+    den = np.where(ee > 0, ee, 1.0)
+    root = np.sqrt(np.maximum(disc, 0.0))
+    t_lo, t_hi = (-fe - root) / den, (-fe + root) / den
+    hit = np.flatnonzero(ok & (t_hi >= 0) & (t_lo <= 1))  # the segments that meet the disc
+    if len(hit):
+        k = int(hit.max())
+        return a[k] + min(1.0, float(t_hi[k])) * e[k]
+    inside = np.flatnonzero(np.linalg.norm(pts - r, axis=1) <= horizon)  # a one-point path (or repeated points)
+    if len(inside):
+        return pts[inside.max()]
+    direction = pts[0] - r
+    return r + direction / max(np.linalg.norm(direction), 1e-9) * horizon
 
 
 def plan(start, goal_xy, collides: Callable, utility: Callable | None = None,
