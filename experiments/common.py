@@ -45,16 +45,17 @@ def machine_info() -> dict:
 
 def provenance(note: str, script: str) -> dict:
     """:func:`machine_info` with the devices, the date, the commit (with a '+dirty' mark where
-    the package or ``script`` differ from it), the load average and ``note``."""
+    the package, this module or ``script`` differ from it; paths from the repository's root), the
+    load average and ``note``."""
     def git(*a):
         try:
             return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10,
-                                  cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+                                  cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
 
     commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "rtguide_jax",
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "rtguide_jax", "experiments/common.py",
                 os.path.relpath(os.path.abspath(script), os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
     out = dict(machine_info(), devices=[str(d) for d in jax.devices()],
                date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),

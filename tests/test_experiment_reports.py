@@ -227,3 +227,24 @@ def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     assert np.isnan(pair["se"])  # one pair: no standard error
     assert (tmp_path / "local" / "table3_closed_loop.png").stat().st_size > 10_000
     assert "| box_room | rtguide | 1 |" in (tmp_path / "local" / "table3_closed_loop.md").read_text()
+
+
+def _commit_field(repo: Path) -> str:
+    code = "import common; print(common.provenance('', 'step_trace.py')['commit'])"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=repo / "experiments", env=dict(_env(), PYTHONPATH=str(repo)))
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.strip().splitlines()[-1]
+
+
+def test_provenance_marks_a_changed_package_dirty_from_any_working_directory(tmp_path):
+    """The results' commit field: the clone's HEAD, '+dirty' once a package file differs from it
+    (asked from experiments/, where the scripts run)."""
+    repo = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", "--depth", "1", f"file://{ROOT}", str(repo)], check=True, timeout=300)
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=repo, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    assert _commit_field(repo) == head
+    with open(repo / "rtguide_jax" / "plan" / "search.py", "a") as f:
+        f.write("\n# a change\n")
+    assert _commit_field(repo) == head + "+dirty"
