@@ -24,11 +24,13 @@ from rtguide_jax import explore, sim
 
 
 def target_of(policy):
-    """(x, y, yaw, boundary) of a Commitment's held target, or None."""
+    """(x, y, yaw, boundary, best travel distance, steps without progress, failed searches in a
+    row) of a Commitment's held target, or None."""
     t = getattr(policy, "target", None)
     if t is None:
         return None
-    return [float(t[0]), float(t[1]), float(t[2]), bool(getattr(policy, "target_boundary", False))]
+    return [float(t[0]), float(t[1]), float(t[2]), bool(getattr(policy, "target_boundary", False)), float(t[4]),
+            int(t[5]), int(getattr(policy, "failed", 0))]
 
 
 def trace(ex, budget: float, progress: bool = True) -> list[dict]:

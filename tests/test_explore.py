@@ -584,6 +584,32 @@ def test_a_target_without_progress_is_given_up_and_its_neighbourhood_avoided():
     assert len(c.keep_target(world, vps, om, rid, omega, travel)[0]) == 2 and not c.abandoned
 
 
+def test_a_target_whose_searches_keep_failing_is_given_up_despite_progress():
+    """failed_searches A* searches in a row that end short of the goal region (a timeout's partial
+    plan) give the target up, though each step still shrinks its travel distance; a search that
+    reaches the goal region starts the count again; 0 turns the rule off."""
+    for limit in (3, 0):
+        c, world, travel = _commitment(hysteresis=0.5, patience=10, progress=0.3, abandon_radius=1.0,
+                                       abandon_steps=5, failed_searches=limit)
+        c.inner.after_step = lambda w: None
+        c.target = (6.0, 0.0, 0.0, 1, math.inf, 0)
+        vps, om, rid, omega = np.array([[0.0, 3.0, 0.0]]), np.array([1.0]), np.array([0]), np.array([1.0, 1.0])
+        statuses = ["timeout", "timeout", "ok", "timeout", "timeout", "timeout", "timeout"]
+        for step, status in enumerate(statuses):
+            world.state, world.step_count = np.array([0.4 * step, 0.0, 0.0]), step
+            c.keep_target(world, vps, om, rid, omega, travel)
+            if c.target is None:
+                break
+            assert c.target[5] == 0  # progress every step: the patience rule never fires
+            world.last_plan = SimpleNamespace(status=status)
+            c.after_step(world)
+        if limit:
+            # Given up at the step after the third failure in a row (the count restarted at "ok").
+            assert c.target is None and step == 6 and c.abandoned == [(6.0, 0.0, 6 + 5)] and c.failed == 0
+        else:
+            assert c.target is not None and c.failed == 4 and not c.abandoned
+
+
 def test_cli_keeps_a_persistent_compilation_cache_unless_told_not_to(tmp_path):
     """The CLI writes compiled kernels to its cache directory, and a second run reads them back
     instead of compiling; --no-compile-cache writes none."""

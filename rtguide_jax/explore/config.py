@@ -68,8 +68,9 @@ class CommitmentConfig:
 
     The last target stays a candidate, scored with its region's current Omega times
     (1 + hysteresis), until it is reached, its region's Omega is gone, or it is given up: a target
-    whose travel distance has not shrunk by ``progress`` metres within ``patience`` steps is
-    dropped, and viewpoints within ``abandon_radius`` of it are no candidates for ``abandon_steps``.
+    whose travel distance has not shrunk by ``progress`` metres within ``patience`` steps, or whose
+    last ``failed_searches`` A* searches all ended short of the goal region, is dropped, and
+    viewpoints within ``abandon_radius`` of it are no candidates for ``abandon_steps``.
     """
 
     hysteresis: float = 0.5  # 0: off (the paper)
@@ -77,6 +78,11 @@ class CommitmentConfig:
     progress: float = 0.3  # metres
     abandon_radius: float = 1.0  # metres
     abandon_steps: int = 60
+    # A target is given up as well (the same abandonment) once this many A* searches in a row
+    # towards it ended without reaching the goal region (a timeout's partial plan, or no path):
+    # a doorway the planner's margin closes while the floor grid's path goes through (ours, as
+    # explore_lite blacklists a goal after failed plans).  0: off.
+    failed_searches: int = 5
 
 
 @dataclasses.dataclass(frozen=True)

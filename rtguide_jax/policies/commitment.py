@@ -3,7 +3,8 @@
 ``Commitment(RTGuide(...), cfg.commitment)`` behaves as the inner policy except that the last
 target viewpoint stays a candidate, with its region's current Omega times (1 + hysteresis),
 until the robot is within the planner's goal radius of it, its region's Omega is gone, or it is
-given up (no progress of ``progress`` metres in travel distance within ``patience`` steps; then
+given up (no progress of ``progress`` metres in travel distance within ``patience`` steps, or
+``failed_searches`` A* searches in a row towards it that ended short of the goal region; then
 viewpoints within ``abandon_radius`` of it are no candidates for ``abandon_steps`` steps).  At 1 Hz
 replanning the best viewpoint can swap between rooms from one step to the next, and the robot then
 dithers between them; the commitment holds it to one.  The inner policy must offer
@@ -41,6 +42,7 @@ class Commitment(PolicyBase):
         self.target: tuple | None = None
         self.target_boundary = False  # whether the target is a boundary viewpoint
         self.abandoned: list = []  # given-up targets (x, y, until step)
+        self.failed = 0  # A* searches in a row towards the target that ended short of its goal region
 
     def decide(self, world, pmap) -> Decision:
         c = self.inner.candidates(world, pmap)
@@ -69,6 +71,7 @@ class Commitment(PolicyBase):
             k = np.flatnonzero((vps[:, 0] == choice.chosen[0]) & (vps[:, 1] == choice.chosen[1]))
             self.target = choice.chosen + (c.travel(choice.chosen[0], choice.chosen[1]), 0)
             self.target_boundary = bool(len(k) and bnd[k[0]])
+            self.failed = 0
         return choice.decision
 
     def keep_target(self, world, vps, om, rid, omega, travel, held=None):
@@ -86,9 +89,12 @@ class Commitment(PolicyBase):
                 d = travel(x, y)
                 best, since = (d, 0) if d <= best - cfg.progress else (best, since + 1)
                 self.target = (x, y, yaw, k, best, since)
-                if cfg.patience > 0 and since >= cfg.patience:
+                stalled = cfg.patience > 0 and since >= cfg.patience
+                if stalled or 0 < cfg.failed_searches <= self.failed:
                     self.abandoned.append((x, y, step + cfg.abandon_steps))
                     self.target = None
+        if self.target is None:
+            self.failed = 0
         far = self.not_abandoned(vps)
         vps, om, rid = vps[far], om[far], rid[far]
         if self.target is None:
@@ -111,6 +117,12 @@ class Commitment(PolicyBase):
         self.inner.no_plan(world, decision)
 
     def after_step(self, world) -> None:
+        """Counts the step's A* search towards the target: one that ended short of its goal region
+        (status other than "ok", a partial plan or none) adds one, one that reached it starts
+        the count again."""
+        plan = getattr(world, "last_plan", None)
+        if self.target is not None and plan is not None:
+            self.failed = 0 if plan.status == "ok" else self.failed + 1
         self.inner.after_step(world)
 
     def summary(self) -> dict:
@@ -119,7 +131,7 @@ class Commitment(PolicyBase):
     def state_dict(self):
         arrays, meta = self.inner.state_dict()
         return arrays, {**meta, "target": None if self.target is None else list(self.target),
-                        "target_boundary": self.target_boundary,
+                        "target_boundary": self.target_boundary, "failed_searches": self.failed,
                         "abandoned": [list(a) for a in self.abandoned]}
 
     def load_state_dict(self, arrays, meta):
@@ -129,3 +141,4 @@ class Commitment(PolicyBase):
                                               float(t[4]) if len(t) > 4 else math.inf, int(t[5]) if len(t) > 5 else 0)
         self.abandoned = [(float(a[0]), float(a[1]), int(a[2])) for a in meta.get("abandoned", [])]
         self.target_boundary = bool(meta.get("target_boundary", False))
+        self.failed = int(meta.get("failed_searches", 0))
