@@ -43,23 +43,31 @@ def machine_info() -> dict:
             "backend": jax.default_backend()}
 
 
-def provenance(note: str, script: str) -> dict:
-    """:func:`machine_info` with the devices, the date, the commit (with a '+dirty' mark where
-    the package, this module or ``script`` differ from it; paths from the repository's root), the
-    load average and ``note``."""
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository's root
+
+
+def code_commit(*scripts: str, length: int | None = None) -> str:
+    """HEAD's abbreviated hash (``length`` digits; git's default when None), with "+dirty" where
+    the package, this module or one of ``scripts`` differ from it; git asked from the
+    repository's root, so the paths match wherever the script runs from; "unknown" without git."""
     def git(*a):
         try:
-            return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10,
-                                  cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))).stdout.strip()
+            return subprocess.run(["git", *a], capture_output=True, text=True, timeout=10, cwd=ROOT).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             return ""
 
-    commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "rtguide_jax", "experiments/common.py",
-                os.path.relpath(os.path.abspath(script), os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    head = git("rev-parse", "--short" if length is None else f"--short={length}", "HEAD") or "unknown"
+    paths = ["rtguide_jax", "experiments/common.py"] + [os.path.relpath(os.path.abspath(s), ROOT) for s in scripts]
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", *paths)
+    return head + ("+dirty" if dirty else "")
+
+
+def provenance(note: str, script: str) -> dict:
+    """:func:`machine_info` with the devices, the date, the commit (:func:`code_commit` of
+    ``script``), the load average and ``note``."""
     out = dict(machine_info(), devices=[str(d) for d in jax.devices()],
                date=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-               commit=commit + ("+dirty" if dirty else ""), load_average=list(os.getloadavg()))
+               commit=code_commit(script), load_average=list(os.getloadavg()))
     if note:
         out["note"] = note
     return out

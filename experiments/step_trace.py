@@ -72,18 +72,22 @@ def trace(ex, budget: float, progress: bool = True) -> list[dict]:
     return rows
 
 
+def target_changes(rows) -> list[float]:
+    """The simulated times of the steps whose held target (its x, y) differs from the step before's."""
+    xy = [None if r["target"] is None else tuple(r["target"][:2]) for r in rows]
+    return [r["t"] for r, a, b in zip(rows[1:], xy, xy[1:]) if a != b]
+
+
 def summary(rows) -> dict:
     moved = np.array([r["moved"] for r in rows])
-    targets = [tuple(r["target"][:2]) if r["target"] else None for r in rows]
-    changes = sum(a != b for a, b in zip(targets, targets[1:]))
     ctrl = [r["control"] for r in rows if r["control"]]
     turn = sum(abs(c[0]) < 1e-6 for c in ctrl)
-    bnd = [r for r in rows if r["target"]]
+    held = [r for r in rows if r["target"]]
     return {"steps": len(rows), "path_m": float(moved.sum()), "moved_lt_0.15m": int((moved < 0.15).sum()),
             "branches": {b: sum(r["branch"] == b for r in rows) for b in sorted({r["branch"] for r in rows})},
-            "target_changes": int(changes), "turn_in_place_controls": int(turn), "controls": len(ctrl),
-            "steps_with_boundary_target": sum(r["target"][3] for r in bnd), "steps_with_region_target":
-            sum(not r["target"][3] for r in bnd), "blacklist_final": rows[-1]["blacklist"] if rows else 0}
+            "target_changes": len(target_changes(rows)), "turn_in_place_controls": int(turn), "controls": len(ctrl),
+            "steps_with_boundary_target": sum(r["target"][3] for r in held), "steps_with_region_target":
+            sum(not r["target"][3] for r in held), "blacklist_final": rows[-1]["blacklist"] if rows else 0}
 
 
 def plot(path, rows, scene, title):
@@ -111,7 +115,7 @@ def plot(path, rows, scene, title):
     a.plot(t, np.cumsum([r["moved"] for r in rows]), label="path length [m]")
     far = np.maximum.accumulate(np.hypot(*(xy - xy[0]).T))
     a.plot(t, far, label="farthest from start [m]")
-    changes = [r["t"] for r, q in zip(rows[1:], rows) if (r["target"] or [None])[:2] != (q["target"] or [None])[:2]]
+    changes = target_changes(rows)
     a.vlines(changes, 0, 2, color="k", lw=0.4, label=f"target changes ({len(changes)})")
     a.plot(t, [r["blacklist"] for r in rows], label="blacklisted boundary viewpoints")
     a.set_xlabel("simulated time [s]"); a.legend(fontsize=7); a.grid(alpha=0.3)

@@ -33,7 +33,6 @@ import datetime
 import json
 import math
 import os
-import subprocess
 import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -41,10 +40,9 @@ import multiprocessing
 
 import numpy as np
 
-from common import METHODS, TIMING_FIELDS, machine_info, parse_settings  # beside this script
+from common import METHODS, TIMING_FIELDS, code_commit, machine_info, parse_settings  # beside this script
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-ROOT = os.path.dirname(HERE)
 PREFIX = "table3_closed_loop"
 
 # The grids: (scene, budget in simulated s) x methods x seeds.  "table3": the mesh apartment at
@@ -69,17 +67,6 @@ METRICS = [("psnr", "PSNR [dB]", 2, 1), ("ssim", "SSIM", 3, 1), ("lpips", "LPIPS
            ("depth_rmse", "depth RMSE [m]", 3, -1), ("coverage", "coverage", 3, 1),
            ("collisions", "collisions", 1, -1), ("recovery_fraction", "recovery", 3, -1)]
 RECOVERY_TARGET = 0.10  # no run spends more than this fraction of its steps in recovery
-
-
-def code_commit() -> str:
-    """The commit of the code (HEAD), with "+dirty" when the library or the experiments differ from it."""
-    def git(*a):
-        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-
-    head = git("rev-parse", "--short=12", "HEAD") or "unknown"
-    dirty = git("status", "--porcelain", "--untracked-files=no", "--", "rtguide_jax", "experiments/common.py",
-                "experiments/table3.py")
-    return head + ("+dirty" if dirty else "")
 
 
 def cell_name(scene: str, method: str, seed: int) -> str:
@@ -448,7 +435,7 @@ def main(argv=None):
     if bad:
         ap.error(f"unknown scene(s) {', '.join(bad)}; built-in scenes: {', '.join(known)}")
     os.makedirs(args.out, exist_ok=True)
-    commit = code_commit()
+    commit = code_commit(__file__, length=12)  # the cells record it; a changed library marks it +dirty
     if not args.report_only:
         every = grid.get("coverage_every", 0)
         todo = [c for c in cells_of(grid)
