@@ -248,3 +248,28 @@ def test_provenance_marks_a_changed_package_dirty_from_any_working_directory(tmp
     with open(repo / "rtguide_jax" / "plan" / "search.py", "a") as f:
         f.write("\n# a change\n")
     assert _commit_field(repo) == head + "+dirty"
+
+
+
+def test_doorway_clearance_measures_the_generators_doorway_within_the_ground_truth(tmp_path):
+    """experiments/doorway_clearance.py on one frame from 1 m: the door it measures is the gap
+    make_warehouse cut in the front wall, and the width the planning map leaves free for the
+    robot's centre is no wider than the ground truth's (door minus the robot's diameter)."""
+    from rtguide_jax.sim import procedural
+
+    proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "doorway_clearance.py"), "--distances", "1",
+                           "--sizes", "80x60:1", "--frames", "1", "--far-near", "0", "0", "--out", str(tmp_path)],
+                          capture_output=True, text=True, env=_env(), cwd=ROOT, timeout=TIMEOUT_S)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = json.loads((tmp_path / "doorway_clearance_warehouse0.json").read_text())
+    (run,) = out["runs"]
+    x0, x1 = run["door"]
+    g = procedural.make_warehouse(0)
+    lo, hi = np.asarray(g.box_lo), np.asarray(g.box_hi)
+    wall = (lo[:, 1] < 24.0) & (hi[:, 1] > 24.0) & (hi[:, 1] - lo[:, 1] < 0.5)
+    assert x0 == pytest.approx(hi[wall & (hi[:, 0] <= x0 + 0.01), 0].max(), abs=0.01)
+    assert x1 == pytest.approx(lo[wall & (lo[:, 0] >= x1 - 0.01), 0].min(), abs=0.01)
+    (frame,) = run["frames"]
+    assert run["densify_stride"] == 1 and frame["edge_gaussians"] > 0
+    assert 0.0 <= frame["free_lane_m"] <= frame["free_on_wall_line_m"] <= x1 - x0 - 2 * out["robot_radius"] + 0.03
+    assert (tmp_path / "doorway_clearance_warehouse0.png").stat().st_size > 0
