@@ -253,12 +253,14 @@ def test_provenance_marks_a_changed_package_dirty_from_any_working_directory(tmp
 
 def test_doorway_clearance_measures_the_generators_doorway_within_the_ground_truth(tmp_path):
     """experiments/doorway_clearance.py on one frame from 1 m: the door it measures is the gap
-    make_warehouse cut in the front wall, and the width the planning map leaves free for the
-    robot's centre is no wider than the ground truth's (door minus the robot's diameter)."""
+    make_warehouse cut in the front wall, the width the planning map leaves free for the
+    robot's centre is no wider than the ground truth's (door minus the robot's diameter), and the
+    A* gets through."""
     from rtguide_jax.sim import procedural
 
     proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "doorway_clearance.py"), "--distances", "1",
-                           "--sizes", "80x60:1", "--frames", "1", "--far-near", "0", "0", "--out", str(tmp_path)],
+                           "--sizes", "80x60:1", "--frames", "1", "--far-near", "0", "0", "--oblique", "0", "0", "--starts", "1",
+                           "--out", str(tmp_path)],
                           capture_output=True, text=True, env=_env(), cwd=ROOT, timeout=TIMEOUT_S)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = json.loads((tmp_path / "doorway_clearance_warehouse0.json").read_text())
@@ -272,4 +274,10 @@ def test_doorway_clearance_measures_the_generators_doorway_within_the_ground_tru
     (frame,) = run["frames"]
     assert run["densify_stride"] == 1 and frame["edge_gaussians"] > 0
     assert 0.0 <= frame["free_lane_m"] <= frame["free_on_wall_line_m"] <= x1 - x0 - 2 * out["robot_radius"] + 0.03
+    # The A* from straight in front goes through the real door with either lattice, and through
+    # the map's, which is open from 1 m at stride 1 (0.6 m of lane).
+    assert frame["free_lane_m"] > 0.3
+    for which in ("explorer/ground_truth", "fine/ground_truth", "explorer/map", "fine/map"):
+        (search,) = run["passage"][which]
+        assert search["status"] == "ok" and search["crossed"], (which, search)
     assert (tmp_path / "doorway_clearance_warehouse0.png").stat().st_size > 0
