@@ -18,8 +18,8 @@ For the large-scene runs' doorways: the planner's margin r_robot + 3 r closes a 
 whenever the Gaussians at its edges are wider than (0.6 - r_robot) / 3 = 0.13 m.
 
     python experiments/doorway_clearance.py [--distances 1 2 3 4 5] [--sizes 80x60 80x60:1 160x120] [--frames 10] \
-        [--far-near 5 1] [--near-frames 30] [--oblique 3.5 60] [--starts 5]
-    -> experiments/results/doorway_clearance_warehouse0.json, .png
+        [--far-near 5 1] [--near-frames 30] [--oblique 3.5 60] [--starts 5] [--set PATH=VALUE ...] [--tag _NAME]
+    -> experiments/results/doorway_clearance_warehouse0{tag}.json, .png
 """
 
 from __future__ import annotations
@@ -120,13 +120,14 @@ def passage(ex, scene, door, n_starts: int) -> dict:
     return out
 
 
-def measure(size: tuple[int, int, int], schedule, seed: int, n_starts: int) -> dict:
+def measure(size: tuple[int, int, int], schedule, seed: int, n_starts: int, settings: dict | None = None) -> dict:
     """A fresh map of ``size`` (width, height, densify stride) built along ``schedule``,
     [(distance, frames, angle), ...] (the pose ``distance`` from the door's centre, ``angle``
     degrees off the wall's normal, facing the door's centre): the clearance after every frame, and the A*'s passage through the
-    door on the final map (``n_starts`` starts; 0: none)."""
+    door on the final map (``n_starts`` starts; 0: none).  ``settings``: dotted settings over
+    the explorer's (``--set``)."""
     w, h, stride = size
-    cfg = common.method_config("rtguide_boundary", settings={"camera.width": w, "camera.height": h,
+    cfg = common.method_config("rtguide_boundary", settings={**(settings or {}), "camera.width": w, "camera.height": h,
                                                              "mapper.densify_stride": stride})
     scene = sim.make_scene(SCENE)
     door = door_opening(scene)
@@ -227,9 +228,13 @@ def main(argv=None):
                     help="besides, a map built from DISTANCE, ANGLE degrees off the wall's normal (--frames frames); 0 0: none")
     ap.add_argument("--starts", type=int, default=5, help="A* starts in front of the door on each final map (0: no searches)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", nargs="*", default=[], metavar="PATH=VALUE",
+                    help="settings over the explorer's (e.g. mapper.retire_coarse=2)")
+    ap.add_argument("--tag", default="", help="suffix of the result files")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
     args = ap.parse_args(argv)
     sizes = [parse_size(s) for s in args.sizes]
+    settings = common.parse_settings(args.set)
     from tqdm import tqdm
 
     schedules = [[(d, args.frames, 0.0)] for d in args.distances]
@@ -237,14 +242,14 @@ def main(argv=None):
         schedules.append([(args.far_near[0], args.frames, 0.0), (args.far_near[1], args.near_frames, 0.0)])
     if args.oblique[0] > 0:
         schedules.append([(args.oblique[0], args.frames, args.oblique[1])])
-    runs = [measure(s, sch, args.seed, args.starts) for s in sizes for sch in tqdm(schedules, desc=label(s))]
+    runs = [measure(s, sch, args.seed, args.starts, settings) for s in sizes for sch in tqdm(schedules, desc=label(s))]
     cfg = common.method_config("rtguide_boundary")
     out = {"scene": SCENE, "frames": args.frames, "seed": args.seed, "robot_radius": cfg.planner.robot_radius,
            "radius_scale": cfg.planner.radius_scale, "band_m": BAND, "start_distance_m": START_DISTANCE,
-           "start_spread_deg": math.degrees(START_SPREAD), "goal_behind_m": GOAL_BEHIND, "fine_lattice": FINE, "runs": runs,
+           "settings": settings, "start_spread_deg": math.degrees(START_SPREAD), "goal_behind_m": GOAL_BEHIND, "fine_lattice": FINE, "runs": runs,
            **common.provenance("", __file__)}
     os.makedirs(args.out, exist_ok=True)
-    stem = os.path.join(args.out, f"doorway_clearance_{SCENE}")
+    stem = os.path.join(args.out, f"doorway_clearance_{SCENE}{args.tag}")
     with open(stem + ".json", "w") as f:
         json.dump(out, f, indent=1)
     plot(stem + ".png", runs, cfg.planner.robot_radius)

@@ -76,6 +76,13 @@ class MapperConfig:
     # rule off.  Chosen by a sweep of coverage at 5 cm against map size on the room surveys.
     min_spacing: float = 0.04
     spacing_factor: float = 0.5
+    # > 0 (ours; SplaTAM and 3DGS keep a Gaussian until its opacity or size prunes it): a Gaussian
+    # wider than retire_coarse x the radius of a new Gaussian seeded within its radius is removed
+    # when that frame densifies, so a surface seen from afar and then from close by keeps the
+    # close view's resolution alone.  The far view's Gaussians otherwise stay, their radii moving
+    # at lr_log_radii, and their reach r_robot + lambda_g r closes doorways to the planner
+    # (docs/findings.md, warehouse0's doorways).  0: off.
+    retire_coarse: float = 0.0
     keyframe_every: int = 1  # every keyframe_every-th frame is kept as a keyframe
     tile_capacity: int = 1024  # Gaussians kept per tile in the iterations' renders (the nearest)
     # Gaussians composited per loop step in the iterations' renders; 8, not the renderer's 16: less
@@ -257,6 +264,31 @@ def sparse_mask(map_means, points, thresholds) -> np.ndarray:
         return np.ones(len(points), bool)
     dist, _ = cKDTree(map_means).query(points, k=1, distance_upper_bound=float(thresholds.max()))
     return dist >= thresholds
+
+
+def coarse_mask(means, radii, seeds, seed_radii, factor: float) -> np.ndarray:
+    """(N,) bool: rows of ``means`` / ``radii`` (N,) with a row of ``seeds`` (P, 3) within their
+    radius whose ``seed_radii`` (P,) times ``factor`` is below their own radius.
+
+    A k-d tree on the seeds (scipy, on the host as :func:`sparse_mask`); only the Gaussians wider
+    than ``factor`` x the smallest seed can qualify, so only those are queried.
+    """
+    from scipy.spatial import cKDTree
+
+    means = np.asarray(means, np.float64).reshape(-1, 3)
+    radii = np.asarray(radii, np.float64).reshape(-1)
+    seeds = np.asarray(seeds, np.float64).reshape(-1, 3)
+    seed_radii = np.asarray(seed_radii, np.float64).reshape(-1)
+    out = np.zeros(len(means), bool)
+    if len(seeds) == 0 or len(means) == 0:
+        return out
+    todo = np.flatnonzero(radii > factor * seed_radii.min())
+    if len(todo) == 0:
+        return out
+    tree = cKDTree(seeds)
+    for i, near in zip(todo, tree.query_ball_point(means[todo], radii[todo])):
+        out[i] = bool(near) and factor * seed_radii[near].min() < radii[i]
+    return out
 
 
 def depth_noise_std(depth) -> float:
@@ -533,6 +565,8 @@ class OnlineMapper:
         k = int(np.asarray(new.active).sum())
         if k == 0:
             return 0
+        if self.cfg.retire_coarse > 0:
+            self._retire_coarse(new)
         old_cap = self.gaussians.capacity
         was_free = np.asarray(self.gaussians.active) <= 0.5
         self.gaussians = self.gaussians.append(new)
@@ -544,6 +578,22 @@ class OnlineMapper:
         # No render here to size the pair buffer for the grown map: the round's candidate count
         # over the window (_pair_budgets, this view included) does it, with headroom.
         return k
+
+    def _retire_coarse(self, new: Gaussians) -> int:
+        """Removes the active Gaussians :func:`coarse_mask` finds over ``new``'s active seeds
+        (``MapperConfig.retire_coarse``); returns how many."""
+        g = self.gaussians
+        active = np.asarray(g.active) > 0.5
+        seeded = np.asarray(new.active) > 0.5
+        idx = np.flatnonzero(active)
+        kill = coarse_mask(np.asarray(g.means)[idx], np.asarray(g.radii)[idx], np.asarray(new.means)[seeded],
+                           np.asarray(new.radii)[seeded], self.cfg.retire_coarse)
+        if not kill.any():
+            return 0
+        off = np.zeros(g.capacity, bool)
+        off[idx[kill]] = True
+        self.gaussians = dataclasses.replace(g, active=jnp.where(jnp.asarray(off), 0.0, g.active))
+        return int(kill.sum())
 
     def _too_sparse(self, new: Gaussians, frame: Frame) -> jax.Array:
         """(S,) float32 over the seeding pixels of :func:`backproject` (``new``, one candidate
@@ -630,7 +680,7 @@ def view_mask(g: Gaussians, intr: Intrinsics, pose: Pose, *, margin: float = 8.0
 _SHELL_FIELDS = ("iterations", "silhouette_threshold", "depth_error_factor", "new_opacity", "prune_opacity",
                  "max_radius", "keyframe_window", "densify_stride", "keyframe_every", "cull", "cull_margin",
                  "reset_optimizer", "pair_headroom", "per_view_pairs", "min_spacing", "spacing_factor",
-                 "staged_sorts")
+                 "retire_coarse", "staged_sorts")
 
 
 def _step_config(cfg: MapperConfig) -> MapperConfig:

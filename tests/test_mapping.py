@@ -117,6 +117,44 @@ def test_spacing_rule_fills_a_surface_the_map_holds_too_sparsely():
     assert m._densify(frame) - splatam <= 0.05 * 300  # of the 20 x 15 seeding pixels
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 30), st.integers(0, 30), st.floats(1.0, 4.0), st.integers(0, 2**31 - 1))
+def test_coarse_mask_equals_brute_force(n, p, factor, seed):
+    rng = np.random.default_rng(seed)
+    means, radii = rng.uniform(-1, 1, (n, 3)), rng.uniform(0.01, 0.8, n)
+    seeds, seed_radii = rng.uniform(-1, 1, (p, 3)), rng.uniform(0.01, 0.3, p)
+    d = np.sqrt(((means[:, None] - seeds[None]) ** 2).sum(-1)) if n and p else np.zeros((n, p))
+    expected = ((d <= radii[:, None]) & (factor * seed_radii[None] < radii[:, None])).any(1) if p else np.zeros(n, bool)
+    np.testing.assert_array_equal(mapping.coarse_mask(means, radii, seeds, seed_radii, factor), expected)
+
+
+def test_retire_coarse_replaces_a_far_views_gaussians_by_the_near_views():
+    """A wall seen from 4 m, then from 1 m: with retire_coarse the wall's Gaussians in the near
+    view are the near view's resolution (radius stride x depth / f) and the far view's remain only
+    outside it; off, the far view's stay everywhere (SplaTAM).  The near view renders the wall as
+    fully either way."""
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    f = 0.5 * (intr.fx + intr.fy)
+    wall_z = 4.0
+    rgb = np.full((30, 40, 3), 0.5, np.float32)
+    far, near = rg.Pose(np.eye(3, dtype=np.float32), np.zeros(3, np.float32)), \
+        rg.Pose(np.eye(3, dtype=np.float32), np.array([0.0, 0.0, wall_z - 1.0], np.float32))
+    out = {}
+    for factor in (0.0, 2.0):
+        m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=0, densify_stride=2, retire_coarse=factor))
+        for pose, d in ((far, wall_z), (near, 1.0)):
+            m._densify(mapping.Frame(jnp.asarray(rgb), jnp.full((30, 40), d, jnp.float32), pose))
+        act = np.asarray(m.gaussians.active) > 0.5
+        means, radii = np.asarray(m.gaussians.means)[act], np.asarray(m.gaussians.radii)[act]
+        in_near = np.all(np.abs(means[:, :2]) < 0.9, axis=1)  # well inside the near view's 2 x 1.5 m of wall
+        out[factor] = radii[in_near], m.render(near).silhouette
+    coarse_r, fine_r = 2 * wall_z / f, 2 * 1.0 / f
+    off, on = out[0.0][0], out[2.0][0]
+    assert np.isclose(off.max(), coarse_r, rtol=1e-3) and np.isclose(off.min(), fine_r, rtol=1e-3)
+    np.testing.assert_allclose(on, fine_r, rtol=1e-3)  # only the near view's Gaussians in its middle
+    assert float(jnp.mean(out[2.0][1] > 0.5)) >= 0.99 and float(jnp.mean(out[0.0][1] > 0.5)) >= 0.99
+
+
 def test_depth_noise_estimate():
     rng = np.random.default_rng(1)
     yy, xx = np.mgrid[0:120, 0:160]
