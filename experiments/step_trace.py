@@ -25,12 +25,15 @@ from rtguide_jax import explore, sim
 
 def target_of(policy):
     """(x, y, yaw, boundary, best travel distance, steps without progress, failed searches in a
-    row) of a Commitment's held target, or None."""
+    row) of a Commitment's held target, or None.  Frontier holds a cluster's centroid (x, y)
+    alone: its yaw and travel distance are NaN, its steps without progress 0."""
     t = getattr(policy, "target", None)
     if t is None:
         return None
-    return [float(t[0]), float(t[1]), float(t[2]), bool(getattr(policy, "target_boundary", False)), float(t[4]),
-            int(t[5]), int(getattr(policy, "failed", 0))]
+    t = list(t)
+    return [float(t[0]), float(t[1]), float(t[2]) if len(t) > 2 else math.nan,
+            bool(getattr(policy, "target_boundary", False)), float(t[4]) if len(t) > 4 else math.nan,
+            int(t[5]) if len(t) > 5 else 0, int(getattr(policy, "failed", 0))]
 
 
 def trace(ex, budget: float, progress: bool = True) -> list[dict]:
@@ -138,6 +141,7 @@ def main(argv=None):
     ex = explore.Explorer(scene, cfg, seed=args.seed)
     rows = trace(ex, args.budget)
     s = summary(rows)
+    os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"step_trace_{args.scene}_{args.method}_s{args.seed}{args.tag}")
     out = {"scene": args.scene, "method": args.method, "seed": args.seed, "budget": args.budget,
            "settings": settings, "summary": s, "steps": rows, **common.provenance("", __file__)}
