@@ -17,6 +17,7 @@ from rtguide_jax import cli, explore, io as rio, sim
 from rtguide_jax.explore import config
 from rtguide_jax.plan import search
 from rtguide_jax.policies import Commitment, RTGuide
+from rtguide_jax.policies.base import Decision
 from configs import SMALL
 from reference import brute_dijkstra
 
@@ -876,3 +877,25 @@ def test_an_occupied_cell_under_the_body_does_not_pin_it_and_the_rim_misses_no_c
         last = ex.seen.origin + (ij + 0.5) * ex.seen.res - r * d  # its rim passes through the cell's centre
         samples = np.stack([np.linspace(x, last[0], 8), np.linspace(y, last[1], 8), np.zeros(8)], -1)
         assert not ex.seen_segments(samples[None])[0], angle
+
+
+def test_a_robot_its_bare_footprint_holds_escapes_with_a_smaller_body(monkeypatch):
+    """A Gaussian mapped 0.15 m from the robot's centre (inside its 0.2 m body, as a surface seen
+    only once the robot stands beside it): the bare-footprint escape still starts in collision,
+    the half body plans; with the bare footprint alone (the ladder cut to one rung) it stays stuck."""
+    scene = sim.make_scene("box_room")
+    ex = explore.Explorer(scene, SMALL, seed=0, start=(2.0, 1.5, 0.0))
+    ex.observe()
+    post = rg.Gaussians.create(np.array([[2.0, 1.65, 0.5]]), np.array([0.01]), np.full((1, 3), 0.5), np.array([0.99]))
+    ex.mapper.gaussians = ex.mapper.gaussians.append(post)
+    start = np.array([[2.0, 1.5, SMALL.planner.check_heights[0]]], np.float32)
+    pmap = ex.planning_map()
+    assert pmap.collides(start)[0] and pmap.escape().collides(start)[0]
+    assert not pmap.escape(0.5 * SMALL.planner.robot_radius).collides(start)[0]
+    # A goal 1.2 m ahead, whatever the policy makes of this one frame.
+    monkeypatch.setattr(ex.policy, "decide", lambda world, pmap: Decision(np.array([3.2, 1.5]), []))
+    res, decision = ex.plan()
+    assert res.status != "start_in_collision" and res.chosen is not None
+    monkeypatch.setattr(explore.loop, "ESCAPE_BODIES", (1.0,))
+    stuck, _ = ex.plan()
+    assert stuck.status == "start_in_collision" and stuck.chosen is None

@@ -35,6 +35,10 @@ FIRST_SEGMENT = ("seen", "map")
 # sharpest arcs (v 0.6, omega 0.9) sweep a little outside both: they need that floor seen by an
 # earlier frame (conservative, never the other way).
 SEEN_BODY_MARGIN = 0.1
+# The planner's robot, as fractions of its radius, in the escapes from a start the map holds in
+# collision (Explorer.plan): the bare footprint first, then a half and a quarter body (ours; as
+# move_base's recoveries clear the costmap around the robot when it cannot plan).
+ESCAPE_BODIES = (1.0, 0.5, 0.25)
 # Points on the body's rim (and its centre) tested on the seen grid: 32 keep neighbouring rim
 # points under one 5 cm cell apart for a body of radius up to 0.25 m, so no cell the rim crosses
 # falls between two of them.
@@ -147,12 +151,18 @@ class Explorer:
         utility = pmap.utility if decision.use_utility else None
         first = self.seen_segments if self.cfg.first_segment == "seen" else None
         res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner, first)
-        if res.status == "start_in_collision":
+        for body in ESCAPE_BODIES if res.status == "start_in_collision" else ():
             # The robot sits inside the inflated map (an obstacle seen late): escape with the bare
-            # footprint for this step, then the full margin again.
-            tight = pmap.escape()
+            # footprint for this step, then the full margin again.  If the bare footprint holds it
+            # too (a surface mapped within its body's reach only once it stood there, e.g. beside a
+            # goal in unknown space), with a body of ``body`` x its radius: the segment it executes
+            # is still checked against the space seen free, and the simulator's contact test
+            # keeps the full body.
+            tight = pmap.escape(body * pmap.planner.robot_radius)
             res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first)
             self.last_index = tight.index  # the index this plan was checked against (contacts)
+            if res.status != "start_in_collision":
+                break
         self.last_plan = res
         self._clock["search_s"] += time.perf_counter() - t2
         return res, decision

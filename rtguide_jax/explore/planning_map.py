@@ -30,10 +30,12 @@ class PlanningMap:
                                                     footprint=p.footprint_reach)
         self.bumps = np.zeros((0, 2)) if bumps is None else np.asarray(bumps, np.float64).reshape(-1, 2)
 
-    def escape(self) -> "PlanningMap":
-        """The same map with the bare footprint (no radius inflation): for a robot that sits inside
-        the inflated map (an obstacle seen late) to get out."""
-        tight = dataclasses.replace(self.planner, radius_scale=1.0)
+    def escape(self, robot_radius: float | None = None) -> "PlanningMap":
+        """The same map with the bare footprint (no radius inflation), and the planner's robot
+        ``robot_radius`` wide (None: as it is): for a robot that sits inside the inflated map (an
+        obstacle seen late) to get out."""
+        tight = dataclasses.replace(self.planner, radius_scale=1.0,
+                                    robot_radius=self.planner.robot_radius if robot_radius is None else robot_radius)
         return PlanningMap(self.gaussians, self.uncertainty, self.intr, self.cfg, tight, bumps=self.bumps,
                            mesh=self.mesh)
 
