@@ -81,7 +81,8 @@ class MapperConfig:
     # when that frame densifies, so a surface seen from afar and then from close by keeps the
     # close view's resolution alone.  The far view's Gaussians otherwise stay, their radii moving
     # at lr_log_radii, and their reach r_robot + lambda_g r closes doorways to the planner
-    # (docs/findings.md, warehouse0's doorways).  0: off.
+    # (docs/findings.md, warehouse0's doorways).  2 opens them (warehouse0, 900 s, seed 0: 4 of
+    # 7 rooms visited against 1) but costs the images (PSNR 13.5 against 16.1 dB).  0: off.
     retire_coarse: float = 0.0
     keyframe_every: int = 1  # every keyframe_every-th frame is kept as a keyframe
     tile_capacity: int = 1024  # Gaussians kept per tile in the iterations' renders (the nearest)
