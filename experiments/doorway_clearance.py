@@ -86,13 +86,18 @@ def clearance(ex, door) -> dict:
             "edge_gaussians": int(edge.sum()), "edge_radius_median_m": float(q[0]), "edge_radius_p90_m": float(q[1])}
 
 
-def starts(door, n: int) -> np.ndarray:
-    """``n`` poses (x, y, theta) on an arc START_DISTANCE in front of the door's centre, each
-    facing it, spread over +- START_SPREAD from the wall's normal (one: straight in front)."""
+def facing(door, distance, angle) -> np.ndarray:
+    """Poses (..., 3) ``distance`` metres in front of the door's centre, ``angle`` radians off
+    the wall's normal (arrays broadcast), each facing the centre."""
     cx = 0.5 * (door[0] + door[1])
-    ang = np.linspace(-START_SPREAD, START_SPREAD, n) if n > 1 else np.zeros(1)
-    x, y = cx + START_DISTANCE * np.sin(ang), WALL_Y - START_DISTANCE * np.cos(ang)
-    return np.c_[x, y, np.arctan2(WALL_Y - y, cx - x)]
+    x, y = cx + distance * np.sin(angle), WALL_Y - distance * np.cos(angle)
+    return np.stack(np.broadcast_arrays(x, y, np.arctan2(WALL_Y - y, cx - x)), -1).astype(np.float64)
+
+
+def starts(door, n: int) -> np.ndarray:
+    """``n`` poses on an arc START_DISTANCE in front of the door's centre, each facing it, spread
+    over +- START_SPREAD from the wall's normal (one: straight in front)."""
+    return facing(door, START_DISTANCE, np.linspace(-START_SPREAD, START_SPREAD, n) if n > 1 else np.zeros(1))
 
 
 def lattices(planner) -> dict:
@@ -133,11 +138,8 @@ def measure(size: tuple[int, int, int], schedule, seed: int, n_starts: int, sett
     door = door_opening(scene)
     ex = explore.Explorer(scene, cfg, seed=seed)
     rows = []
-    cx = 0.5 * (door[0] + door[1])
     for d, frames, angle in schedule:
-        a = math.radians(angle)
-        x, y = cx + d * math.sin(a), WALL_Y - d * math.cos(a)
-        ex.state = np.array([x, y, math.atan2(WALL_Y - y, cx - x)])
+        ex.state = facing(door, d, math.radians(angle))
         for _ in range(frames):
             ex.observe()
             rows.append(dict(frame=len(rows) + 1, distance_m=d, **clearance(ex, door)))

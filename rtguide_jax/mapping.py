@@ -589,12 +589,9 @@ class OnlineMapper:
         idx = np.flatnonzero(active)
         kill = coarse_mask(np.asarray(g.means)[idx], np.asarray(g.radii)[idx], np.asarray(new.means)[seeded],
                            np.asarray(new.radii)[seeded], self.cfg.retire_coarse)
-        if not kill.any():
-            return 0
         off = np.zeros(g.capacity, bool)
         off[idx[kill]] = True
-        self.gaussians = dataclasses.replace(g, active=jnp.where(jnp.asarray(off), 0.0, g.active))
-        return int(kill.sum())
+        return self._deactivate(off)
 
     def _too_sparse(self, new: Gaussians, frame: Frame) -> jax.Array:
         """(S,) float32 over the seeding pixels of :func:`backproject` (``new``, one candidate
@@ -618,7 +615,10 @@ class OnlineMapper:
         return jnp.asarray(far)
 
     def _prune(self) -> int:
-        kill = prune_mask(self.gaussians, self.cfg)
+        return self._deactivate(prune_mask(self.gaussians, self.cfg))
+
+    def _deactivate(self, kill) -> int:
+        """Frees the slots where ``kill`` (capacity,) is True; returns how many."""
         n = int(np.asarray(kill).sum())
         if n:
             self.gaussians = dataclasses.replace(self.gaussians, active=jnp.where(kill, 0.0, self.gaussians.active))

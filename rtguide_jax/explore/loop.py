@@ -151,18 +151,19 @@ class Explorer:
         utility = pmap.utility if decision.use_utility else None
         first = self.seen_segments if self.cfg.first_segment == "seen" else None
         res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner, first)
-        for body in ESCAPE_BODIES if res.status == "start_in_collision" else ():
-            # The robot sits inside the inflated map (an obstacle seen late): escape with the bare
-            # footprint for this step, then the full margin again.  If the bare footprint holds it
-            # too (a surface mapped within its body's reach only once it stood there, e.g. beside a
-            # goal in unknown space), with a body of ``body`` x its radius: the segment it executes
-            # is still checked against the space seen free, and the simulator's contact test
-            # keeps the full body.
-            tight = pmap.escape(body * pmap.planner.robot_radius)
-            res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first)
-            self.last_index = tight.index  # the index this plan was checked against (contacts)
-            if res.status != "start_in_collision":
-                break
+        # The robot sits inside the inflated map (an obstacle seen late): escape with the bare
+        # footprint for this step, then the full margin again.  If the bare footprint holds it too
+        # (a surface mapped within its body's reach only once it stood there, e.g. beside a goal in
+        # unknown space), with the smaller bodies of ESCAPE_BODIES in turn: the segment it executes
+        # is still checked against the space seen free, and the simulator's contact test keeps the
+        # full body.
+        if res.status == "start_in_collision":
+            for body in ESCAPE_BODIES:
+                tight = pmap.escape(body * pmap.planner.robot_radius)
+                res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first)
+                self.last_index = tight.index  # the index this plan was checked against (contacts)
+                if res.status != "start_in_collision":
+                    break
         self.last_plan = res
         self._clock["search_s"] += time.perf_counter() - t2
         return res, decision
