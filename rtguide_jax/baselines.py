@@ -131,6 +131,17 @@ class FrontierMap:
             out[inside] = self.grid[ij[:, 0], ij[:, 1]] == FREE
         return out
 
+    def occupied(self, xy) -> np.ndarray:
+        """(M, 2) floor positions -> (M,) bool: on the grid and in a cell marked occupied (a
+        return's cell: no later ray marks it free)."""
+        xy = np.atleast_2d(np.asarray(xy, np.float64))
+        inside = self.contains(xy)
+        out = np.zeros(len(xy), bool)
+        if inside.any():
+            ij = self.cell(xy[inside])
+            out[inside] = self.grid[ij[:, 0], ij[:, 1]] == OCCUPIED
+        return out
+
     def _disc(self, xy, radius: float):
         """(rows, cols, centres, inside) of the cells around ``xy`` (the grid grown to hold them):
         ``inside`` where a cell's centre lies within ``radius`` of ``xy``."""

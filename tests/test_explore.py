@@ -768,7 +768,8 @@ def test_the_executed_segment_lies_in_space_the_robot_has_seen():
     its samples lies in floor cells the depth images showed free or the body has covered: after
     one frame looking along +x, ahead passes and behind does not, and every primitive that
     passes keeps its rim inside the camera's 90-degree cone (to its depth return) or the body's
-    own disc.  Turning in place always passes."""
+    own disc; with ``unknown`` (after a turn in place) behind passes too.  Turning in place
+    always passes."""
     scene = sim.make_scene("box_room")  # 4 x 3 m
     ex = explore.Explorer(scene, SMALL, seed=0, start=(1.0, 1.5, 0.0))
     ex.observe()
@@ -780,6 +781,8 @@ def test_the_executed_segment_lies_in_space_the_robot_has_seen():
     ahead, behind = np.linspace(1.0, 1.6, 8), np.linspace(1.0, 0.5, 8)
     assert ex.seen_segments(states(ahead, np.full(8, 1.5)))[0]
     assert not ex.seen_segments(states(behind, np.full(8, 1.5)))[0]
+    # The test of a segment after a turn in place refuses known obstacles alone: behind is unknown.
+    assert ex.seen_segments(states(behind, np.full(8, 1.5)), unknown=True)[0]
     controls = np.asarray(ex.controls)
     samples = search._children(ex.state[None].astype(np.float32), controls, ex.cfg.planner)[1][0]
     ok = ex.seen_segments(samples)
@@ -808,8 +811,8 @@ def test_a_bump_marks_the_unseen_solid_occupied_and_the_robot_can_still_turn():
     """Backing into the west wall of the box room, which no frame has shown: the contact stops the
     body, the unknown cells ahead of where it stopped become occupied on the seen grid, and after
     the next frame no cell within 0.5 m that lies wholly in the wall is marked free (the body's
-    footprint margin would otherwise mark it).  The same backward segment no longer passes the seen test; turning
-    in place does."""
+    footprint margin would otherwise mark it).  The same backward segment no longer passes the seen test,
+    not even the test after a turn in place (``unknown``); turning in place does."""
     from rtguide_jax.baselines import FREE, OCCUPIED
 
     scene = sim.make_scene("box_room")
@@ -830,6 +833,7 @@ def test_a_bump_marks_the_unseen_solid_occupied_and_the_robot_can_still_turn():
         return np.stack([np.linspace(x0, x1, 8), np.full(8, stopped[1]), np.full(8, th)], -1)[None]
 
     assert not ex.seen_segments(line(stopped[0], stopped[0] - 0.3))[0]
+    assert not ex.seen_segments(line(stopped[0], stopped[0] - 0.3), unknown=True)[0]  # what no turn changes
     turn = np.stack([np.full(8, stopped[0]), np.full(8, stopped[1]), np.linspace(0.0, 1.5, 8)], -1)[None]
     assert ex.seen_segments(turn)[0]
 

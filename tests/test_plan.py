@@ -515,3 +515,41 @@ def test_the_first_segment_test_binds_only_the_start_and_changes_nothing_when_it
     # Asked once, of the start's children: their first samples lie one sample's travel from it.
     assert len(asked) == 1
     assert np.linalg.norm(asked[0][:, :2] - start[:2], axis=1).max() <= cfg.v_max * cfg.dt / cfg.samples_per_primitive + 1e-6
+
+
+def test_a_segment_after_turning_in_place_meets_the_test_of_what_no_turn_changes():
+    """``turned`` is asked of the primitives from the states the start reaches by turning in
+    place alone.  A wall of known obstacle just ahead (x > 0.05 refused to any segment leaving
+    the start's position): with ``first`` alone the plan turns a little and then drives through it
+    (the dither of the closed loop: one step on, that segment is the first and is refused); with
+    ``turned`` too, the plan turns until a moving segment clears it, and still reaches the goal."""
+    cfg = search.PlannerConfig(goal_radius=0.4, max_expansions=6000, time_limit=math.inf)
+    free = lambda pts: np.zeros(len(pts), bool)  # noqa: E731 - an empty world
+    start, goal = np.array([0.0, 0.0, 0.0]), np.array([1.5, 0.0])
+    asked = []
+
+    def behind(samples):
+        samples = np.asarray(samples)
+        asked.append(samples[:, 0].copy())
+        return np.all(samples[:, :, 0] <= 0.05, axis=1)
+
+    def leaving_start(traj):
+        """The controls up to and including the first moving one, and the samples of that one."""
+        k = int(np.flatnonzero(traj.controls[:, 0] > 0)[0])
+        _, samples = search._children(traj.states[k][None].astype(np.float32), traj.controls[k:k + 1], cfg)
+        return k, samples[0]
+
+    old = search.plan(start, goal, free, None, cfg, first=behind)
+    assert old.status == "ok"
+    k, samples = leaving_start(old.chosen)
+    assert k > 0 and not behind(samples).all()  # it turns, then drives through the refused space
+    asked.clear()
+    res = search.plan(start, goal, free, None, cfg, first=behind, turned=behind)
+    assert res.status == "ok" and np.linalg.norm(res.chosen.states[-1][:2] - goal) <= cfg.goal_radius
+    k, samples = leaving_start(res.chosen)
+    assert np.all(res.chosen.controls[:k, 0] == 0.0) and behind(samples).all()
+    assert np.all(np.abs(res.chosen.states[:k + 1, :2] - start[:2]) < 1e-6)
+    # Asked only of segments leaving the start's position: their first samples lie within one
+    # sample's travel of it.
+    reach = cfg.v_max * cfg.dt / cfg.samples_per_primitive + 1e-6
+    assert len(asked) > 1 and all(np.linalg.norm(a[:, :2] - start[:2], axis=1).max() <= reach for a in asked)

@@ -9,6 +9,7 @@ draw progress through ``run``'s ``callback``.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import Callable
@@ -149,8 +150,10 @@ class Explorer:
             self.last_plan = None
             return None, decision
         utility = pmap.utility if decision.use_utility else None
-        first = self.seen_segments if self.cfg.first_segment == "seen" else None
-        res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner, first)
+        first = turned = None
+        if self.cfg.first_segment == "seen":
+            first, turned = self.seen_segments, functools.partial(self.seen_segments, unknown=True)
+        res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner, first, turned)
         # The robot sits inside the inflated map (an obstacle seen late): escape with the bare
         # footprint for this step, then the full margin again.  If the bare footprint holds it too
         # (a surface mapped within its body's reach only once it stood there, e.g. beside a goal in
@@ -160,7 +163,7 @@ class Explorer:
         if res.status == "start_in_collision":
             for body in ESCAPE_BODIES:
                 tight = pmap.escape(body * pmap.planner.robot_radius)
-                res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first)
+                res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first, turned)
                 self.last_index = tight.index  # the index this plan was checked against (contacts)
                 if res.status != "start_in_collision":
                     break
@@ -172,18 +175,21 @@ class Explorer:
         """Marks where the body stands (with ``SEEN_BODY_MARGIN``) known free on :attr:`seen`."""
         self.seen.mark_disc(self.state[:2], self.cfg.robot_radius + SEEN_BODY_MARGIN)
 
-    def seen_segments(self, samples) -> np.ndarray:
-        """(K, S, 3) states along K primitives from the robot's state -> (K,) bool: the body (its
-        centre and rim) at every sample lies in cells of :attr:`seen` marked free, or under the
-        body where it stands now (it is there: a cell an obstacle's return marked occupied next to
-        the rim does not pin the robot, and turning in place always passes)."""
+    def seen_segments(self, samples, unknown: bool = False) -> np.ndarray:
+        """(K, S, 3) states along K primitives from the robot's position -> (K,) bool: the body
+        (its centre and rim) at every sample lies in cells of :attr:`seen` marked free, or under
+        the body where it stands now (it is there: a cell an obstacle's return marked occupied
+        next to the rim does not pin the robot, and turning in place always passes).  With
+        ``unknown``, cells not seen yet pass too: the test of a segment the robot may execute
+        after turning in place (the turn's frames may show those cells; an occupied cell stays
+        occupied)."""
         samples = np.asarray(samples, np.float64)
         r = self.cfg.robot_radius
         a = np.linspace(0.0, 2 * math.pi, FOOTPRINT_POINTS, endpoint=False)
         rim = np.concatenate([[[0.0, 0.0]], r * np.c_[np.cos(a), np.sin(a)]])
         pts = (samples[:, :, None, :2] + rim[None, None]).reshape(-1, 2)
         here = np.sum((pts - self.state[:2]) ** 2, axis=-1) <= r * r * (1 + 1e-9)
-        ok = self.seen.known_free(pts) | here
+        ok = (~self.seen.occupied(pts) if unknown else self.seen.known_free(pts)) | here
         return ok.reshape(len(samples), -1).all(axis=1)
 
     def mark_bump(self, blocked, stopped) -> None:

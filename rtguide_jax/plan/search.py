@@ -115,6 +115,9 @@ class _Search:
         self.goal = np.asarray(goal_xy, np.float64)[:2]
         self.h_scale = cost_per_metre(cfg)
         self.nodes = [(start, 0.0, -1, -1)]
+        # Nodes the start reaches by turning in place alone (the start itself excluded): a segment
+        # from one of them may be the next one the robot executes, after the turn.
+        self.turned: set = set()
         self.heap = [(self.h(start), 0, 0)]
         self.closed: set = set()
         self.found: list[int] = []
@@ -154,10 +157,12 @@ class _Search:
             batch.append(idx)
         return batch, False
 
-    def expand(self, batch: list[int], collides: Callable, first: Callable | None = None) -> int:
+    def expand(self, batch: list[int], collides: Callable, first: Callable | None = None,
+               turned: Callable | None = None) -> int:
         """Pushes the collision-free moving children of ``batch`` (one batched check); returns the
         points checked.  ``first(samples (K, S, 3)) -> (K,) bool``, where given, also has to pass
-        for the children of the start node (the segment the robot executes)."""
+        for the children of the start node (the segment the robot executes); ``turned`` likewise
+        for the children of the nodes the start reaches by turning in place alone."""
         cfg, controls = self.cfg, self.controls
         ends, samples = _children(np.stack([self.nodes[i][0] for i in batch]).astype(np.float32), controls, cfg)
         points = sample_points(samples.reshape((-1,) + samples.shape[2:]), cfg.check_heights)
@@ -165,9 +170,10 @@ class _Search:
         full = cfg.batch * len(controls) * cfg.samples_per_primitive * len(cfg.check_heights)
         padded = np.concatenate([points, np.repeat(points[:1], full - len(points), 0)])
         hit = np.asarray(collides(padded))[: len(points)].reshape(len(batch), len(controls), -1).any(axis=-1)
-        if first is not None and 0 in batch:
-            b0 = batch.index(0)
-            hit[b0] |= ~np.asarray(first(samples[b0]), bool)
+        for b, idx in enumerate(batch):
+            test = first if idx == 0 else turned if idx in self.turned else None
+            if test is not None:
+                hit[b] |= ~np.asarray(test(samples[b]), bool)
         for b, idx in enumerate(batch):
             g_cost = self.nodes[idx][1]
             for c in range(len(controls)):
@@ -179,6 +185,8 @@ class _Search:
                     continue
                 g_child = g_cost + float(self.costs[c])
                 self.nodes.append((child, g_child, idx, c))
+                if controls[c, 0] == 0.0 and (idx == 0 or idx in self.turned):
+                    self.turned.add(len(self.nodes) - 1)
                 hc = self.h(child)
                 heapq.heappush(self.heap, (g_child + hc, self.tie, len(self.nodes) - 1))
                 self.tie += 1
@@ -198,10 +206,16 @@ class _Search:
         return Trajectory(np.asarray(ctrl[::-1], np.float32).reshape(-1, 2), np.asarray(states[::-1]), float(cost))
 
 
-def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None):
+def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None,
+          turned: Callable | None = None):
     """A* over the primitive tree.  ``collides(points (M, 3)) -> (M,) bool``; ``first(samples
     (K, S, 3)) -> (K,) bool``, where given, is a second test for the primitives from the start
-    (e.g. that the segment the robot executes before its next frame lies in space seen free).
+    (e.g. that the segment the robot executes before its next frame lies in space seen free);
+    ``turned``, where given, the test for the primitives from the states the start reaches by
+    turning in place alone: after such a turn the robot plans again from where it stands, and
+    its next segment meets ``first`` then, so a plan whose moving segment fails what no turn can
+    change (e.g. an obstacle already seen) would be refused one step on, and the robot, turning
+    towards it and away again, would dither in place.
 
     Returns (status, list of goal trajectories (best first), best partial trajectory, expansions,
     checked points).
@@ -227,7 +241,7 @@ def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig
         if not batch:
             continue
         expansions += len(batch)
-        checked += search.expand(batch, collides, first)
+        checked += search.expand(batch, collides, first, turned)
     if search.found and status == "no_path":
         status = "ok"
     return (status, [search.unwind(i) for i in search.found], search.unwind(search.best_partial), expansions,
@@ -266,14 +280,15 @@ def goal_on_path(path_xy, robot_xy, horizon: float):
 
 
 def plan(start, goal_xy, collides: Callable, utility: Callable | None = None,
-         cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None) -> PlanResult:
+         cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None,
+         turned: Callable | None = None) -> PlanResult:
     """A* candidates, then the one with the largest sum of xi at its segment end states (eq. 11).
 
     ``utility(states (P, 3)) -> (P,)`` scores robot states (x, y, theta) in one batched call;
-    ``first`` as in :func:`astar`.
+    ``first`` and ``turned`` as in :func:`astar`.
     """
     t0 = time.perf_counter()
-    status, found, partial, expansions, checked = astar(start, goal_xy, collides, cfg, first)
+    status, found, partial, expansions, checked = astar(start, goal_xy, collides, cfg, first, turned)
     candidates = found if found else ([partial] if partial is not None and len(partial.controls) else [])
     utilities = np.zeros(len(candidates))
     chosen = None
