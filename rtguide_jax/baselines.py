@@ -123,23 +123,21 @@ class FrontierMap:
 
     def known_free(self, xy) -> np.ndarray:
         """(M, 2) floor positions -> (M,) bool: on the grid and in a cell marked free."""
-        xy = np.atleast_2d(np.asarray(xy, np.float64))
-        inside = self.contains(xy)
-        out = np.zeros(len(xy), bool)
-        if inside.any():
-            ij = self.cell(xy[inside])
-            out[inside] = self.grid[ij[:, 0], ij[:, 1]] == FREE
-        return out
+        return self._marked(xy, FREE)
 
     def occupied(self, xy) -> np.ndarray:
         """(M, 2) floor positions -> (M,) bool: on the grid and in a cell marked occupied (a
         return's cell: no later ray marks it free)."""
+        return self._marked(xy, OCCUPIED)
+
+    def _marked(self, xy, value) -> np.ndarray:
+        """(M, 2) floor positions -> (M,) bool: on the grid and in a cell holding ``value``."""
         xy = np.atleast_2d(np.asarray(xy, np.float64))
         inside = self.contains(xy)
         out = np.zeros(len(xy), bool)
         if inside.any():
             ij = self.cell(xy[inside])
-            out[inside] = self.grid[ij[:, 0], ij[:, 1]] == OCCUPIED
+            out[inside] = self.grid[ij[:, 0], ij[:, 1]] == value
         return out
 
     def _disc(self, xy, radius: float):
