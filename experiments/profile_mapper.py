@@ -9,13 +9,20 @@ of the (tile, Gaussian) buffer), and one iteration taken apart on the mapper's l
 each as a median over the window's views.  Run it with ``PYTHONPATH`` pointing at another
 checkout to compare code versions on the same machine, back to back.
 
+With ``--checkpoint DIR`` (a closed-loop run's checkpoint: ``rtguide explore --checkpoint`` or a
+Table III cell's) the mapper is the run's, restored with the map it had, and the frames are
+rendered at the last ``--frames`` poses of its log (every other one): the cost of a frame on a
+grown map, e.g. of a large scene late in a run; the camera and mapper settings are the run's.
+
 Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40] [--devices 2] [--width 80 --height 60]
+        python experiments/profile_mapper.py --checkpoint DIR --scene plaza0 --frames 16 --skip 2 [--cull]
 Writes experiments/results/profile_mapper[_TAG].json.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -51,6 +58,8 @@ def parse_args():
     ap.add_argument("--tile-size", type=int, default=mapping.MapperConfig.tile_size, help="MapperConfig.tile_size")
     ap.add_argument("--devices", type=int, default=1,
                     help="MapperConfig.devices; on a CPU, split into that many devices (parallel.split_cpu)")
+    ap.add_argument("--checkpoint", default=None, metavar="DIR",
+                    help="profile the mapper of this closed-loop checkpoint (its map and settings) at its last poses")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     return ap.parse_args()
@@ -60,19 +69,22 @@ def main():
     args = parse_args()
     if args.devices > 1 and parallel.split_cpu(args.devices) < args.devices:  # before the first array
         raise SystemExit(f"--devices {args.devices}: only {jax.local_device_count()} devices")
-    intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
     scene = sim.make_scene(args.scene)
-    path = survey_poses(scene, 1.25, 8)[: args.frames]
-    frames = []
-    for x, y, th in path:
-        pose = rg.camera_pose(x, y, th, 0.5)
-        rgb, depth = scene.render(intr, pose)
-        frames.append((rgb, depth, pose))
-    m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride,
-                                                              per_view_pairs=args.per_view_pairs, cull=args.cull,
-                                                              min_spacing=args.min_spacing,
-                                                              spacing_factor=args.spacing_factor,
-                                                              tile_size=args.tile_size, devices=args.devices))
+    if args.checkpoint:
+        m, intr, frames = from_checkpoint(args.checkpoint, scene, args.frames, cull=args.cull)
+    else:
+        intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
+        path = survey_poses(scene, 1.25, 8)[: args.frames]
+        frames = []
+        for x, y, th in path:
+            pose = rg.camera_pose(x, y, th, 0.5)
+            rgb, depth = scene.render(intr, pose)
+            frames.append((rgb, depth, pose))
+        m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride,
+                                                            per_view_pairs=args.per_view_pairs, cull=args.cull,
+                                                            min_spacing=args.min_spacing,
+                                                            spacing_factor=args.spacing_factor,
+                                                            tile_size=args.tile_size, devices=args.devices))
     per_frame = time_frames(m, frames, args.skip)
     by_pairs = grad_by_pairs(m, intr, frames[-8:], args.pairs)
     parts = iteration_parts(m, intr, frames[-1])
@@ -82,6 +94,7 @@ def main():
     out = {"machine": machine_info(),
            "settings": {k: v for k, v in vars(args).items() if k != "out"},
            "code": os.path.dirname(rg.__file__),
+           "camera": [intr.width, intr.height], "mapper": dataclasses.asdict(m.cfg),
            "gaussians": int(np.asarray(m.gaussians.num_active())), "mapper_max_pairs": int(m.max_pairs),
            "per_frame_median_s": per_frame, "value_and_grad_8_views_s_by_max_pairs": by_pairs,
            "iteration_parts_ms": parts, "walk": walk}
@@ -89,6 +102,25 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, f"profile_mapper{args.tag}.json"), "w") as f:
         json.dump(out, f, indent=2)
+
+
+def from_checkpoint(folder: str, scene, n_frames: int, cull: bool = False):
+    """(mapper, intrinsics, frames) of a closed-loop checkpoint: its explorer restored (its
+    configuration, ``mapper.cull`` set by ``cull``), and RGB-D frames rendered at every other of
+    the last ``n_frames`` poses of its log."""
+    from rtguide_jax import explore, io as rio
+    from rtguide_jax.explore import checkpoint, config
+
+    arrays, meta = checkpoint.migrate(*rio.load_checkpoint(folder))
+    cfg = config.replace(config.from_dict(meta["config"]), "mapper.cull", bool(cull))
+    ex = explore.Explorer(scene, cfg, seed=int(meta["seed"]))
+    ex.load_state_dict(arrays, meta)
+    frames = []
+    for r in meta["log"][-n_frames::2]:
+        pose = ex.pose(np.array([r["x"], r["y"], r["theta"]]))
+        rgb, depth = scene.render(ex.intr, pose)
+        frames.append((rgb, depth, pose))
+    return ex.mapper, ex.intr, frames
 
 
 def time_frames(m, frames, skip):
