@@ -74,12 +74,8 @@ def main():
         m, intr, frames = from_checkpoint(args.checkpoint, scene, args.frames, cull=args.cull)
     else:
         intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
-        path = survey_poses(scene, 1.25, 8)[: args.frames]
-        frames = []
-        for x, y, th in path:
-            pose = rg.camera_pose(x, y, th, 0.5)
-            rgb, depth = scene.render(intr, pose)
-            frames.append((rgb, depth, pose))
+        frames = render_frames(scene, intr, [rg.camera_pose(x, y, th, 0.5)
+                                             for x, y, th in survey_poses(scene, 1.25, 8)[: args.frames]])
         m = mapping.OnlineMapper(intr, mapping.MapperConfig(iterations=args.iterations, densify_stride=args.densify_stride,
                                                             per_view_pairs=args.per_view_pairs, cull=args.cull,
                                                             min_spacing=args.min_spacing,
@@ -115,12 +111,13 @@ def from_checkpoint(folder: str, scene, n_frames: int, cull: bool = False):
     cfg = config.replace(config.from_dict(meta["config"]), "mapper.cull", bool(cull))
     ex = explore.Explorer(scene, cfg, seed=int(meta["seed"]))
     ex.load_state_dict(arrays, meta)
-    frames = []
-    for r in meta["log"][-n_frames::2]:
-        pose = ex.pose(np.array([r["x"], r["y"], r["theta"]]))
-        rgb, depth = scene.render(ex.intr, pose)
-        frames.append((rgb, depth, pose))
-    return ex.mapper, ex.intr, frames
+    poses = [ex.pose(np.array([r["x"], r["y"], r["theta"]])) for r in meta["log"][-n_frames::2]]
+    return ex.mapper, ex.intr, render_frames(scene, ex.intr, poses)
+
+
+def render_frames(scene, intr, poses) -> list:
+    """(rgb, depth, pose) of the scene at each of ``poses``."""
+    return [(*scene.render(intr, pose), pose) for pose in poses]
 
 
 def time_frames(m, frames, skip):
