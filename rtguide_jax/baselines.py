@@ -184,45 +184,72 @@ class FrontierMap:
         nb[1:] |= unknown[:-1]; nb[:-1] |= unknown[1:]; nb[:, 1:] |= unknown[:, :-1]; nb[:, :-1] |= unknown[:, 1:]
         return free & nb
 
-    def passable(self, unknown: bool = False):
-        """Known-free cells (and unknown ones, with ``unknown``) farther than ``robot_radius``
-        from every occupied cell."""
-        free = self.grid != OCCUPIED if unknown else self.grid == FREE
-        r = int(np.ceil(self.robot_radius / self.res))
-        if r <= 0:
+    def passable(self, unknown: bool = False, radius: float | None = None):
+        """Known-free cells (and unknown ones, with ``unknown``) farther than ``radius`` (default
+        ``robot_radius``) from every occupied cell."""
+        return self._passable(self.grid, unknown, self.robot_radius if radius is None else radius)
+
+    def _passable(self, grid, unknown: bool, radius: float):
+        free = grid != OCCUPIED if unknown else grid == FREE
+        if int(np.ceil(radius / self.res)) <= 0:
             return free
         from scipy import ndimage
 
-        occ = self.grid == OCCUPIED
+        occ = grid == OCCUPIED
         if not occ.any():
             return free
         clearance = ndimage.distance_transform_edt(~occ) * self.res  # metres to the nearest occupied cell
-        return free & (clearance > self.robot_radius)
+        return free & (clearance > radius)
 
-    def distances(self, xy, unknown: bool = False):
+    def distances(self, xy, unknown: bool = False, *, radius: float | None = None, within=None):
         """Shortest travel distance (metres, 8-connected: steps of res and res * sqrt 2) over
-        passable cells from ``xy`` (unknown cells too, with ``unknown``); inf where unreachable
-        (Dijkstra of SciPy's csgraph)."""
+        passable cells (:meth:`passable` with ``radius``) from ``xy`` (unknown cells too, with
+        ``unknown``); inf where unreachable (Dijkstra of SciPy's csgraph).  With ``within``, a box
+        (lo (2,), hi (2,)) in metres, only over the cells in it and the source's (inf beyond): the
+        cost follows the box, not the grid."""
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import dijkstra
 
         self.ensure(np.asarray(xy[:2]) - self.margin, np.asarray(xy[:2]) + self.margin)
-        start = tuple(self.cell(xy))
-        passable = self.passable(unknown)
-        passable[start] = True
-        ids = np.arange(passable.size).reshape(self.shape)
+        radius = self.robot_radius if radius is None else float(radius)
+        start = self.cell(xy)
+        lo, hi = np.zeros(2, int), np.array(self.shape)
+        if within is not None:
+            blo, bhi = self.cell(np.asarray(within[0], np.float64)[:2]), self.cell(np.asarray(within[1], np.float64)[:2])
+            lo, hi = np.minimum(blo, start), np.maximum(bhi, start) + 1
+        # The clearance needs the occupied cells within ``radius`` outside the window too.
+        pad = int(np.ceil(radius / self.res)) + 1
+        plo, phi = np.maximum(lo - pad, 0), np.minimum(hi + pad, self.shape)
+        passable = self._passable(self.grid[plo[0]:phi[0], plo[1]:phi[1]], unknown, radius)
+        passable = passable[lo[0] - plo[0]:hi[0] - plo[0], lo[1] - plo[1]:hi[1] - plo[1]]
+        shape = passable.shape
+        src = tuple(start - lo)
+        passable[src] = True
+        ids = np.arange(passable.size).reshape(shape)
         rows, cols, w = [], [], []
         for di, dj in _STEPS[:4]:  # each undirected edge once
-            a = passable[max(di, 0):self.shape[0] + min(di, 0), max(dj, 0):self.shape[1] + min(dj, 0)]
-            b = passable[max(-di, 0):self.shape[0] + min(-di, 0), max(-dj, 0):self.shape[1] + min(-dj, 0)]
-            ia = ids[max(di, 0):self.shape[0] + min(di, 0), max(dj, 0):self.shape[1] + min(dj, 0)]
-            ib = ids[max(-di, 0):self.shape[0] + min(-di, 0), max(-dj, 0):self.shape[1] + min(-dj, 0)]
+            a = passable[max(di, 0):shape[0] + min(di, 0), max(dj, 0):shape[1] + min(dj, 0)]
+            b = passable[max(-di, 0):shape[0] + min(-di, 0), max(-dj, 0):shape[1] + min(-dj, 0)]
+            ia = ids[max(di, 0):shape[0] + min(di, 0), max(dj, 0):shape[1] + min(dj, 0)]
+            ib = ids[max(-di, 0):shape[0] + min(-di, 0), max(-dj, 0):shape[1] + min(-dj, 0)]
             both = a & b
             rows.append(ia[both]); cols.append(ib[both])
             w.append(np.full(int(both.sum()), self.res * math.hypot(di, dj)))
         graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))),
                            shape=(passable.size, passable.size)).tocsr()
-        return dijkstra(graph, directed=False, indices=ids[start]).reshape(self.shape)
+        sub = dijkstra(graph, directed=False, indices=ids[src]).reshape(shape)
+        if within is None:
+            return sub
+        dist = np.full(self.shape, np.inf)
+        dist[lo[0]:hi[0], lo[1]:hi[1]] = sub
+        return dist
+
+    def lookup(self, dist, xy) -> np.ndarray:
+        """(M,) values of a field over the grid's cells (e.g. :meth:`distances`) at floor positions
+        (M, 2); inf off the grid."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        ij = self.cell(xy)
+        return np.where(self.contains(xy), dist[ij[:, 0], ij[:, 1]], np.inf)
 
     def path(self, dist, target_xy):
         """(K, 2) shortest grid path from the distance field's source to ``target_xy`` (cell

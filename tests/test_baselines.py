@@ -53,6 +53,32 @@ def test_distances_and_paths_equal_brute_force(seed, radius):
     assert len(fm.path(dist, fm.origin + (far + 0.5) * fm.res)) == 0
 
 
+@pytest.mark.parametrize("seed, radius, box, unknown", [(0, 0.1, ((0.4, 0.2), (1.6, 1.0)), False),
+                                                       (1, 0.15, ((1.2, 0.0), (2.5, 2.0)), True),
+                                                       (2, 0.0, ((0.9, 0.5), (1.2, 0.7)), True)])
+def test_distances_within_a_box_equal_brute_force_over_the_box(seed, radius, box, unknown):
+    """distances(within=, radius=): Dijkstra over the passable cells (clearance ``radius`` from
+    every occupied cell of the whole grid, inside the box or not) of the box and the source's
+    cell (which the second box leaves out), inf beyond."""
+    fm = random_map(seed, 0.0)
+    start = (1.03, 0.61)
+    dist = fm.distances(start, unknown, radius=radius, within=box)
+    occ = np.argwhere(fm.grid == OCCUPIED)
+    cells = np.indices(fm.shape).reshape(2, -1).T
+    near = np.min(np.hypot(cells[:, None, 0] - occ[None, :, 0], cells[:, None, 1] - occ[None, :, 1]), 1) * fm.res
+    free = (fm.grid != OCCUPIED) if unknown else (fm.grid == FREE)
+    passable = free & (near.reshape(fm.shape) > radius)
+    c = fm.cell(start)
+    lo, hi = np.minimum(fm.cell(box[0]), c), np.maximum(fm.cell(box[1]), c)
+    i, j = np.indices(fm.shape)
+    inside = (i >= lo[0]) & (i <= hi[0]) & (j >= lo[1]) & (j <= hi[1])
+    ref = brute_dijkstra(passable & inside, tuple(c), fm.res)
+    np.testing.assert_allclose(dist, ref)
+    assert np.isfinite(dist).sum() > 20 and not np.isfinite(dist[~inside]).any()
+    xy = np.array([start, (0.0, 0.0), (50.0, 1.0)])
+    np.testing.assert_allclose(fm.lookup(dist, xy), [0.0, dist[0, 0], np.inf])
+
+
 def test_clusters_follow_their_definition():
     fm = FrontierMap((np.zeros(3), np.array([2.0, 2.0, 2.0])), min_cluster=3)
     fm.grid[:] = FREE

@@ -798,6 +798,33 @@ def test_the_executed_segment_lies_in_space_the_robot_has_seen():
         explore.Explorer(scene, config.replace(SMALL, "first_segment", "blind"))
 
 
+def test_the_searchs_travel_bound_is_the_seen_floors_dijkstra_from_the_goal():
+    """``heuristic_travel`` "seen": the A*'s travel bound is the Dijkstra distance from the goal
+    over the cells of the seen grid not marked occupied and farther than the body's radius from
+    every occupied one, within the box of the robot and the goal widened by ``heuristic_margin``
+    (brute force), inf beyond; "straight": none; any other value fails."""
+    scene = sim.make_scene("box_room")  # 4 x 3 m
+    cfg = config.replace(SMALL, "heuristic_margin", 0.5)
+    ex = explore.Explorer(scene, cfg, seed=0, start=(1.0, 1.5, 0.0))
+    ex.observe()
+    goal = np.array([2.6, 1.2])
+    travel = ex.travel_to(goal)
+    fm = ex.seen
+    occ = np.argwhere(fm.grid == 2)
+    cells = np.indices(fm.shape).reshape(2, -1).T
+    near = np.min(np.hypot(*(cells[:, None, :] - occ[None]).transpose(2, 0, 1)), 1).reshape(fm.shape) * fm.res
+    lo, hi = fm.cell(np.minimum(goal, ex.state[:2]) - 0.5), fm.cell(np.maximum(goal, ex.state[:2]) + 0.5)
+    i, j = np.indices(fm.shape)
+    box = (i >= lo[0]) & (i <= hi[0]) & (j >= lo[1]) & (j <= hi[1])
+    ref = brute_dijkstra((fm.grid != 2) & (near > cfg.robot_radius) & box, tuple(fm.cell(goal)), fm.res)
+    xy = fm.centres(cells)
+    np.testing.assert_allclose(travel(xy), ref.reshape(-1))
+    assert np.isfinite(travel(ex.state[None, :2]))[0] and not np.isfinite(ref[~box]).any()
+    assert explore.Explorer(scene, config.replace(cfg, "heuristic_travel", "straight")).travel_to(goal) is None
+    with pytest.raises(ValueError, match="heuristic_travel"):
+        explore.Explorer(scene, config.replace(cfg, "heuristic_travel", "grid"))
+
+
 def _wholly_solid(scene, grid_map, cells):
     """(M,) bool: which cells (M, 2) of ``grid_map`` have all four corners off the free floor (in a
     solid or outside the walls): cells no body or ray can have been in."""

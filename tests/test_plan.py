@@ -1,5 +1,6 @@
 """Planner kernels against brute force, ODEs and their laws."""
 
+import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -9,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import rtguide_jax as rg
+from rtguide_jax.baselines import FREE, OCCUPIED, FrontierMap
 from rtguide_jax.plan import collision, graph, primitives, regions, search
 
 
@@ -224,12 +226,33 @@ def box_world():
     return rg.Gaussians.create(wall, np.full(len(wall), 0.02), np.zeros((len(wall), 3)), np.full(len(wall), 0.5))
 
 
-def test_astar_returns_the_exhaustive_optimum():
+def grid_of(g, lo, hi):
+    """A floor grid whose occupied cells hold the means of ``g``, every other cell free."""
+    fm = FrontierMap((np.asarray(lo, float), np.asarray(hi, float)))
+    fm.grid[:] = FREE
+    ij = fm.cell(np.asarray(g.means)[:, :2])
+    fm.grid[ij[:, 0], ij[:, 1]] = OCCUPIED
+    return fm
+
+
+def travel_field(g, goal, radius, lo=(-1.0, -5.0), hi=(5.0, 5.0)):
+    """The A*'s ``travel`` lower bound from a grid of ``g``: Dijkstra from the goal over the cells
+    farther than ``radius`` (at most the planner's margin) from every mean."""
+    fm = grid_of(g, lo, hi)
+    field = fm.distances(goal, radius=radius)
+    return lambda xy: fm.lookup(field, xy)
+
+
+@pytest.mark.parametrize("travel", [False, True])
+def test_astar_returns_the_exhaustive_optimum(travel):
+    """With the straight heuristic and with a floor grid's travel distance (admissible: the grid's
+    clearance is below the planner's margin), the exhaustive optimum."""
     cfg = search.PlannerConfig(resolution=None, goal_radius=0.45, n_traj=1, max_expansions=10**6, time_limit=math.inf)
     g = box_world()
     idx = collision.CollisionIndex.build(g, cfg.robot_radius)
     start, goal = np.array([0.5, 0.0, 0.3]), np.array([1.45, 0.85])
-    status, found, *_ = search.astar(start, goal, idx.check, cfg)
+    field = travel_field(g, goal, cfg.robot_radius - 0.05) if travel else None
+    status, found, *_ = search.astar(start, goal, idx.check, cfg, travel=field)
     assert status == "ok"
     controls = primitives.control_set()
     costs = np.asarray(primitives.control_cost(controls, 1.0, cfg.time_weight))
@@ -251,6 +274,35 @@ def test_astar_returns_the_exhaustive_optimum():
         frontier = nxt
     assert np.isfinite(best)
     assert found[0].cost == pytest.approx(best, abs=1e-5)
+
+
+def door_world():
+    """A wall across x = 1.5 with a 1.2 m doorway at y 1.6-2.8, 3.2 m to the side of the line
+    from the start to the goal."""
+    ys = np.arange(-4.0, 4.0, 0.05)
+    wall = np.stack([np.full_like(ys, 1.5), ys, np.full_like(ys, 0.3)], 1)
+    wall = wall[np.abs(wall[:, 1] - 2.2) > 0.6]
+    return rg.Gaussians.create(wall, np.full(len(wall), 0.02), np.zeros((len(wall), 3)), np.full(len(wall), 0.5))
+
+
+def test_the_travel_heuristic_leads_through_a_doorway_with_the_same_optimum():
+    """Behind a wall whose doorway lies off the straight line: the travel heuristic reaches the
+    same trajectory cost with a third of the straight heuristic's expansions or fewer, and cut
+    short, its best partial trajectory ends nearer the goal by travel (towards the doorway, not
+    against the wall the straight line meets)."""
+    g = door_world()
+    cfg = search.PlannerConfig(robot_radius=0.2, resolution=(0.2, 2 * math.pi / 16), max_expansions=20000,
+                               time_limit=math.inf)
+    idx = collision.CollisionIndex.build(g, cfg.robot_radius)
+    start, goal = np.array([0.3, -1.0, 0.0]), np.array([3.0, -1.0])
+    travel = travel_field(g, goal, cfg.robot_radius)
+    straight, led = (search.plan(start, goal, idx.check, None, cfg, travel=t) for t in (None, travel))
+    assert straight.status == led.status == "ok"
+    assert led.chosen.cost == pytest.approx(straight.chosen.cost, rel=1e-6)
+    assert led.expansions * 3 <= straight.expansions
+    short = dataclasses.replace(cfg, max_expansions=300)
+    ends = [search.astar(start, goal, idx.check, short, travel=t)[2].states[-1] for t in (None, travel)]
+    assert travel(np.array([ends[1][:2]]))[0] + 1.0 < travel(np.array([ends[0][:2]]))[0]
 
 
 def test_chosen_trajectory_never_collides_and_maximises_utility():

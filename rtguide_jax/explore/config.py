@@ -139,6 +139,14 @@ class ExploreConfig:
     # "map", the map's collision check only (the paper, whose map holds only what was seen: a
     # solid never in view is free to it).
     first_segment: str = "seen"
+    # The distance in the A*'s heuristic: "seen", the larger of the straight distance to the goal
+    # and the travel distance from the goal over the floor cells not seen occupied (the explorer's
+    # ``seen`` grid, with the body's radius of clearance, over the box of the robot and the goal
+    # widened by ``heuristic_margin``): Hybrid A*'s "holonomic with obstacles" heuristic (Dolgov et
+    # al. 2010), which leads the search through a doorway where the straight one fills the pocket
+    # before the wall and runs out of expansions; "straight", the paper's.
+    heuristic_travel: str = "seen"
+    heuristic_margin: float = 2.0  # metres
 
 
 def replace(cfg, path: str, value):
@@ -249,6 +257,9 @@ FLAGS = (
     Flag("--first-segment", "first_segment", str, None,
          "what the executed segment must pass besides the map's collision check: seen (it lies in floor "
          "space the depth images showed free) or map (the map's check only, as the paper)", ("seen", "map")),
+    Flag("--heuristic-travel", "heuristic_travel", str, None,
+         "the A*'s heuristic distance: seen (the travel distance around the obstacles seen, on the floor grid) "
+         "or straight (the paper's)", ("seen", "straight")),
     Flag("--iterations", "mapper.iterations", int, _at_least_one, "mapping iterations per frame"),
     Flag("--width", "camera.width", int, _at_least_one, "image width in pixels"),
     Flag("--height", "camera.height", int, _at_least_one, "image height in pixels"),
@@ -303,7 +314,7 @@ V1_KEYS = {"policy": "policy", "uncertainty_rule": "uncertainty.rule", "target_h
 V1_MISSING = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200,
               "first_segment": "map", "footprint_reach": False}
 # Settings added to version-2 configs since: a checkpoint that lacks one was made with this value.
-V2_MISSING = {"first_segment": "map", "planner.footprint_reach": False}
+V2_MISSING = {"first_segment": "map", "planner.footprint_reach": False, "heuristic_travel": "straight"}
 
 
 def fill_v2(d: dict) -> dict:

@@ -29,6 +29,7 @@ from rtguide_jax.types import Intrinsics, camera_pose
 UNCERTAINTY_RULES = ("displacement", "per_step")
 AFTER_FINISH = ("refine", "stop")
 FIRST_SEGMENT = ("seen", "map")
+HEURISTIC_TRAVEL = ("seen", "straight")
 # Metres beyond the body's radius that the robot's own footprint marks known on the seen grid: the
 # camera looks out from the body's centre with a 90-degree cone, so the band beside the body is
 # never in view; a disc of sqrt(2) times the radius covers what a straight segment of the body
@@ -68,6 +69,8 @@ class Explorer:
             raise ValueError(f"unknown after_finish {cfg.after_finish!r}; use {' or '.join(AFTER_FINISH)}")
         if cfg.first_segment not in FIRST_SEGMENT:
             raise ValueError(f"unknown first_segment {cfg.first_segment!r}; use {' or '.join(FIRST_SEGMENT)}")
+        if cfg.heuristic_travel not in HEURISTIC_TRAVEL:
+            raise ValueError(f"unknown heuristic_travel {cfg.heuristic_travel!r}; use {' or '.join(HEURISTIC_TRAVEL)}")
         self.scene, self.cfg, self.seed = scene, cfg, seed
         self.intr = Intrinsics.from_fov(cfg.camera.width, cfg.camera.height, cfg.camera.hfov)
         self.mapper = mapping.OnlineMapper(self.intr, cfg.mapper, seed=seed, capacity=cfg.capacity)
@@ -153,7 +156,8 @@ class Explorer:
         first = turned = None
         if self.cfg.first_segment == "seen":
             first, turned = self.seen_segments, functools.partial(self.seen_segments, unknown=True)
-        res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner, first, turned)
+        travel = self.travel_to(decision.goal)
+        res = search.plan(self.state, decision.goal, pmap.collides, utility, pmap.planner, first, turned, travel)
         # The robot sits inside the inflated map (an obstacle seen late): escape with the bare
         # footprint for this step, then the full margin again.  If the bare footprint holds it too
         # (a surface mapped within its body's reach only once it stood there, e.g. beside a goal in
@@ -163,13 +167,27 @@ class Explorer:
         if res.status == "start_in_collision":
             for body in ESCAPE_BODIES:
                 tight = pmap.escape(body * pmap.planner.robot_radius)
-                res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first, turned)
+                res = search.plan(self.state, decision.goal, tight.collides, utility, tight.planner, first, turned,
+                                  travel)
                 self.last_index = tight.index  # the index this plan was checked against (contacts)
                 if res.status != "start_in_collision":
                     break
         self.last_plan = res
         self._clock["search_s"] += time.perf_counter() - t2
         return res, decision
+
+    def travel_to(self, goal) -> Callable | None:
+        """The A*'s ``travel`` lower bound towards ``goal`` (``heuristic_travel`` "seen"): metres
+        from each point to the goal over the cells of :attr:`seen` not marked occupied, farther
+        than the body's radius from every occupied one, within the box of the robot and the goal
+        widened by ``heuristic_margin``; None with "straight"."""
+        if self.cfg.heuristic_travel != "seen" or not self.seen.grid.size:
+            return None
+        goal = np.asarray(goal, np.float64)[:2]
+        m = self.cfg.heuristic_margin
+        lo, hi = np.minimum(goal, self.state[:2]) - m, np.maximum(goal, self.state[:2]) + m
+        field = self.seen.distances(goal, unknown=True, radius=self.cfg.robot_radius, within=(lo, hi))
+        return functools.partial(self.seen.lookup, field)
 
     def mark_footprint(self) -> None:
         """Marks where the body stands (with ``SEEN_BODY_MARGIN``) known free on :attr:`seen`."""

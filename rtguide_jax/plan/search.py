@@ -2,7 +2,8 @@
 
 Cost of a trajectory: lambda_t tau + integral of u^T u; heuristic lambda_t |p_goal - p| / v_max
 (the paper's minimum-time heuristic, scaled by lambda_t so it stays admissible for any
-lambda_t).  Each expansion collision-checks all children of the node in one batched call.  The
+lambda_t), or with ``travel`` a floor grid's travel distance around the obstacles in place of
+the straight |p_goal - p| where larger (Hybrid A*'s "holonomic with obstacles" heuristic).  Each expansion collision-checks all children of the node in one batched call.  The
 first ``n_traj`` goal-reaching trajectories are kept; the one with the largest sum of xi over its
 segment end states (all candidates' states scored in one ``view_utility`` call) is chosen.  A
 time or expansion limit returns the best partial answer; no path is a status, not an exception.
@@ -106,7 +107,7 @@ def sample_points(samples, heights):
 class _Search:
     """The A*'s open list, closed set and node store (nodes: (state, g, parent, control))."""
 
-    def __init__(self, start, goal_xy, cfg: PlannerConfig):
+    def __init__(self, start, goal_xy, cfg: PlannerConfig, travel: Callable | None = None):
         if cfg.heuristic not in ("min_time", "min_cost"):
             raise ValueError(f"unknown heuristic {cfg.heuristic!r}")
         self.cfg = cfg
@@ -114,6 +115,7 @@ class _Search:
         self.costs = np.asarray(primitives.control_cost(self.controls, cfg.dt, cfg.time_weight))
         self.goal = np.asarray(goal_xy, np.float64)[:2]
         self.h_scale = cost_per_metre(cfg)
+        self.travel = travel
         self.nodes = [(start, 0.0, -1, -1)]
         # Nodes the start reaches by turning in place alone (the start itself excluded): a segment
         # from one of them may be the next one the robot executes, after the turn.
@@ -125,7 +127,17 @@ class _Search:
         self.tie = 1
 
     def h(self, s) -> float:
-        return self.h_scale * max(0.0, float(np.linalg.norm(s[:2] - self.goal)) - self.cfg.goal_radius)
+        return float(self.hs(np.asarray(s)[None])[0])
+
+    def hs(self, states) -> np.ndarray:
+        """(N,) heuristic of (N, >= 2) states: the cost per metre times the distance to the goal
+        region, the straight one or, with ``travel``, the larger of it and ``travel``'s (where
+        finite)."""
+        d = np.linalg.norm(states[:, :2] - self.goal, axis=1)
+        if self.travel is not None:
+            t = np.asarray(self.travel(states[:, :2]), np.float64)
+            d = np.where(np.isfinite(t), np.maximum(d, t), d)
+        return self.h_scale * np.maximum(0.0, d - self.cfg.goal_radius)
 
     def key(self, s):
         if self.cfg.resolution is None:
@@ -174,6 +186,7 @@ class _Search:
             test = first if idx == 0 else turned if idx in self.turned else None
             if test is not None:
                 hit[b] |= ~np.asarray(test(samples[b]), bool)
+        hcs = self.hs(ends.reshape(-1, 3).astype(np.float64)).reshape(hit.shape)
         for b, idx in enumerate(batch):
             g_cost = self.nodes[idx][1]
             for c in range(len(controls)):
@@ -187,7 +200,7 @@ class _Search:
                 self.nodes.append((child, g_child, idx, c))
                 if controls[c, 0] == 0.0 and (idx == 0 or idx in self.turned):
                     self.turned.add(len(self.nodes) - 1)
-                hc = self.h(child)
+                hc = float(hcs[b, c])
                 heapq.heappush(self.heap, (g_child + hc, self.tie, len(self.nodes) - 1))
                 self.tie += 1
                 if hc < self.best_h:
@@ -207,7 +220,7 @@ class _Search:
 
 
 def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None,
-          turned: Callable | None = None):
+          turned: Callable | None = None, travel: Callable | None = None):
     """A* over the primitive tree.  ``collides(points (M, 3)) -> (M,) bool``; ``first(samples
     (K, S, 3)) -> (K,) bool``, where given, is a second test for the primitives from the start
     (e.g. that the segment the robot executes before its next frame lies in space seen free);
@@ -215,13 +228,18 @@ def astar(start, goal_xy, collides: Callable, cfg: PlannerConfig = PlannerConfig
     turning in place alone: after such a turn the robot plans again from where it stands, and
     its next segment meets ``first`` then, so a plan whose moving segment fails what no turn can
     change (e.g. an obstacle already seen) would be refused one step on, and the robot, turning
-    towards it and away again, would dither in place.
+    towards it and away again, would dither in place.  ``travel(points (M, 2)) -> (M,)``, where
+    given, is a lower bound on the travel distance from each point to the goal around the
+    obstacles (metres; inf where unknown): the heuristic takes the larger of it and the straight
+    distance, the "holonomic with obstacles" heuristic of Hybrid A* (Dolgov et al. 2010, a 2-D
+    Dijkstra from the goal).  It leads the search through a doorway instead of filling the pocket
+    before the wall that the straight heuristic points into; admissible, it keeps the optimum.
 
     Returns (status, list of goal trajectories (best first), best partial trajectory, expansions,
     checked points).
     """
     start = np.asarray(start, np.float64)
-    search = _Search(start, goal_xy, cfg)
+    search = _Search(start, goal_xy, cfg, travel)
     start_points = sample_points(start[None, None, :], cfg.check_heights)
     checked = len(start_points)
     if bool(np.any(collides(start_points))):
@@ -281,14 +299,14 @@ def goal_on_path(path_xy, robot_xy, horizon: float):
 
 def plan(start, goal_xy, collides: Callable, utility: Callable | None = None,
          cfg: PlannerConfig = PlannerConfig(), first: Callable | None = None,
-         turned: Callable | None = None) -> PlanResult:
+         turned: Callable | None = None, travel: Callable | None = None) -> PlanResult:
     """A* candidates, then the one with the largest sum of xi at its segment end states (eq. 11).
 
     ``utility(states (P, 3)) -> (P,)`` scores robot states (x, y, theta) in one batched call;
-    ``first`` and ``turned`` as in :func:`astar`.
+    ``first``, ``turned`` and ``travel`` as in :func:`astar`.
     """
     t0 = time.perf_counter()
-    status, found, partial, expansions, checked = astar(start, goal_xy, collides, cfg, first, turned)
+    status, found, partial, expansions, checked = astar(start, goal_xy, collides, cfg, first, turned, travel)
     candidates = found if found else ([partial] if partial is not None and len(partial.controls) else [])
     utilities = np.zeros(len(candidates))
     chosen = None
