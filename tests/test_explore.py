@@ -15,7 +15,7 @@ import pytest
 import rtguide_jax as rg
 from rtguide_jax import cli, explore, io as rio, sim
 from rtguide_jax.explore import config
-from rtguide_jax.plan import search
+from rtguide_jax.plan import graph, search
 from rtguide_jax.policies import Commitment, RTGuide
 from rtguide_jax.policies.base import Decision
 from configs import SMALL
@@ -489,7 +489,6 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     score wins, and the guidance path runs cell to cell through passable cells to it."""
 
     from rtguide_jax.baselines import FREE, OCCUPIED, UNKNOWN, FrontierMap
-    from rtguide_jax.plan import graph
 
     fm = FrontierMap((np.zeros(3), np.array([3.0, 3.0, 2.6])), resolution=0.05, robot_radius=0.2)
     fm.grid[:] = FREE
@@ -527,6 +526,34 @@ def test_grid_links_reach_viewpoints_behind_a_doorway():
     tree2 = np.array([0.0, 1.0, 0.0])
     assert RTGuide.grid_links(stub, stub.state, vps, om, 1, ["tree"], tree2,
                               fm.distances(stub.state[:2], unknown=True)) == (1, ["tree"], False)
+
+
+def test_region_viewpoints_the_robot_has_just_taken_are_no_candidates():
+    """``guidance.taken_radius``: RT-GuIDE's region viewpoints are those it samples without the
+    filter (same random state) less the ones within the radius and yaw of a frame's pose of the
+    last ``taken_steps`` steps; a pose older than that takes nothing."""
+    scene = sim.make_scene("box_room")
+    cfg = config.replace(SMALL, "guidance.taken_steps", 3)
+    ex = explore.Explorer(scene, cfg, seed=0, start=(1.0, 1.5, 0.0))
+    for _ in range(5):
+        ex.step()
+    inner = ex.policy.inner
+    pmap = ex.planning_map()
+    state = inner.rng.bit_generator.state
+    inner.cfg = config.replace(cfg, "guidance.taken_radius", 0.0)
+    off = inner.candidates(ex, pmap)
+    # Frames from beside three of the viewpoints, turned a little: the last two recent, the first old.
+    v = off.viewpoints
+    for k, step in ((0, 0), (3, ex.step_count), (7, ex.step_count - 1)):
+        ex.log.append({"x": v[k, 0] + 0.3, "y": v[k, 1] - 0.2, "theta": v[k, 2] + 0.5, "step": step, "event": "test"})
+    inner.rng.bit_generator.state = state
+    inner.cfg = cfg
+    on = inner.candidates(ex, pmap)
+    gc = cfg.guidance
+    poses = [(e["x"], e["y"], e["theta"]) for e in ex.log if e["step"] > ex.step_count - gc.taken_steps]
+    taken = graph.views_taken(off.viewpoints, poses, radius=gc.taken_radius, yaw=math.radians(gc.taken_yaw))
+    np.testing.assert_array_equal(on.viewpoints, off.viewpoints[~taken])
+    assert taken[3] and taken[7] and not taken[0]
 
 
 def _commitment(**kwargs):

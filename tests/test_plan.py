@@ -431,6 +431,23 @@ def test_cost_benefit_picks_its_definition():
     assert int(np.argmax(s)) == 2
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_views_taken_equal_a_loop_over_the_poses(seed):
+    """A viewpoint is taken when one pose lies within the radius and its heading within the yaw
+    tolerance, the wrap at +-pi included."""
+    rng = np.random.default_rng(seed)
+    vps = np.c_[rng.uniform(0, 3, (200, 2)), rng.uniform(-4, 4, 200)]
+    poses = np.c_[rng.uniform(0, 3, (30, 2)), rng.uniform(-4, 4, 30)]
+    got = graph.views_taken(vps, poses, radius=0.5, yaw=math.radians(45))
+    ref = [any(math.hypot(v[0] - p[0], v[1] - p[1]) <= 0.5
+               and abs((v[2] - p[2] + math.pi) % (2 * math.pi) - math.pi) <= math.radians(45) for p in poses) for v in vps]
+    np.testing.assert_array_equal(got, ref)
+    assert 0 < got.sum() < len(vps)
+    # Across the wrap: headings 3.1 and -3.1 are 0.08 rad apart.
+    assert graph.views_taken([[0.0, 0.0, 3.1]], [[0.1, 0.0, -3.1]], radius=0.5, yaw=0.1)[0]
+    assert not graph.views_taken([[0.0, 0.0, 3.1]], [], radius=0.5, yaw=0.1).any()
+
+
 def test_guidance_graph_plans_to_the_best_viewpoint():
     gg = graph.GuidanceGraph(spacing=0.5)
     for x in np.arange(0, 3.01, 0.25):

@@ -60,6 +60,15 @@ class GuidanceConfig:
     # known region: the regions in view, whose Gaussians the mapper is moving, hold no lead over
     # the boundary at equal distance); "mean", the map's mean uncertainty u.
     boundary_omega: str = "max"
+    # A region's viewpoint within ``taken_radius`` metres and ``taken_yaw`` degrees of heading of
+    # a pose the robot took a frame from in its last ``taken_steps`` steps is no candidate: the map
+    # has that image (ours).  The paper's Omega scores a region, not a view, and the displacement
+    # of the Gaussians in view does not settle under the mapper's constant step size, so a region
+    # in view stays the most uncertain and the robot takes its views again and again (warehouse0,
+    # a start inside a shop: 900 s without leaving it).  0: off (the paper).
+    taken_radius: float = 0.5  # metres
+    taken_yaw: float = 45.0  # degrees: half the camera's field of view
+    taken_steps: int = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -314,7 +323,8 @@ V1_KEYS = {"policy": "policy", "uncertainty_rule": "uncertainty.rule", "target_h
 V1_MISSING = {"distance_scale": 4.0, "check_column": 0.0, "time_limit": 1.0, "max_expansions": 1200,
               "first_segment": "map", "footprint_reach": False}
 # Settings added to version-2 configs since: a checkpoint that lacks one was made with this value.
-V2_MISSING = {"first_segment": "map", "planner.footprint_reach": False, "heuristic_travel": "straight"}
+V2_MISSING = {"first_segment": "map", "planner.footprint_reach": False, "heuristic_travel": "straight",
+              "guidance.taken_radius": 0.0}
 
 
 def fill_v2(d: dict) -> dict:

@@ -51,6 +51,19 @@ def cost_benefit(omega, distance, *, scale: float = 1.0):
     return np.where(np.isfinite(distance), omega * np.exp(-distance / scale), 0.0)
 
 
+def views_taken(viewpoints, poses, *, radius: float, yaw: float) -> np.ndarray:
+    """(V,) bool: which viewpoints (V, 3) (x, y, yaw) lie within ``radius`` metres and ``yaw``
+    radians of heading of one of the ``poses`` (P, 3) the robot took a frame from: their image
+    is, up to that overlap, one the map already has."""
+    vps = np.asarray(viewpoints, np.float64).reshape(-1, 3)
+    poses = np.asarray(poses, np.float64).reshape(-1, 3)
+    if not len(vps) or not len(poses):
+        return np.zeros(len(vps), bool)
+    near = np.hypot(vps[:, None, 0] - poses[None, :, 0], vps[:, None, 1] - poses[None, :, 1]) <= radius
+    turn = np.abs(np.angle(np.exp(1j * (vps[:, None, 2] - poses[None, :, 2])))) <= yaw
+    return np.any(near & turn, axis=1)
+
+
 def viewing_distance(size: float, hfov: float, vfov: float) -> float:
     """Shortest distance from a cube's centre to a camera that fits the cube in its field of view."""
     return 0.5 * size / math.tan(0.5 * min(hfov, vfov)) + 0.5 * size

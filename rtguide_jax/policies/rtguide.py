@@ -78,6 +78,11 @@ class RTGuide(PolicyBase):
         vps, om, rid = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, world.intr,
                                                size=gc.region_size, n_per_region=gc.viewpoints_per_region,
                                                top_regions=gc.top_regions, rng=self.rng, return_regions=True)
+        if gc.taken_radius > 0 and len(vps):
+            since = world.step_count - gc.taken_steps
+            poses = [(e["x"], e["y"], e["theta"]) for e in getattr(world, "log", []) if e["step"] > since]
+            fresh = ~graph.views_taken(vps, poses, radius=gc.taken_radius, yaw=math.radians(gc.taken_yaw))
+            vps, om, rid = vps[fresh], om[fresh], rid[fresh]
         # Unknown cells count as traversable, as the Gaussian map's free space does (the A* then
         # plans against the map); cells near a seen obstacle (robot radius) do not.
         dist = self.floor.distances(world.state[:2], unknown=True) if self.floor is not None else None
