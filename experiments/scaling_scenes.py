@@ -11,7 +11,8 @@ process, so the ratios hold on a shared machine.
                                          [--report-only]
 
 --closed-loop runs the cells of experiments/table3.py's grid "large" (RT-GuIDE with boundary
-viewpoints and Frontier on each scene, 80 x 60, the A* bounded by expansions; checkpointed under
+viewpoints and Frontier on each scene, 80 x 60 and densify stride 1 (the grid's settings), the A*
+bounded by expansions; checkpointed under
 results/table3_runs/CELL/ and resumed from there; the table in
 results/table3_closed_loop_large_scenes.md), then takes each cell's distance from the start, the
 farthest distance so far and the coverage (2000 samples, every 10 steps) over simulated time,
@@ -118,7 +119,7 @@ def closed_loop(args):
     tag = "_large_scenes"
     argv = ["--grid", "large", "--scenes", *[f"{sc}:{args.budget:g}" for sc in args.scenes],
             "--seeds", *[str(s) for s in args.seeds],
-            "--set", "camera.width=80", "camera.height=60", "--tag", tag, "--out", args.out, "--workers", str(args.workers)]
+            "--tag", tag, "--out", args.out, "--workers", str(args.workers)]  # the grid's settings: 80 x 60, stride 1
     if args.methods:
         argv += ["--methods", *args.methods]
     if args.report_only:  # the finished cells as they are, of whichever commit (the table names them)

@@ -57,9 +57,11 @@ GRIDS = {
     # The large procedural scenes (issue: the paper's outdoor sizes): a 500 m^2 plaza and a
     # 1500 m^2 warehouse at 900 s, RT-GuIDE with viewpoints on the known space's boundary against
     # Frontier; the coverage of 2000 samples every 10 steps, for the coverage-over-time plot of
-    # experiments/scaling_scenes.py --closed-loop.
+    # experiments/scaling_scenes.py --closed-loop.  At 80 x 60 and a Gaussian per pixel (densify
+    # stride 1): plaza0 RT-GuIDE at stride 2 covered 0.477 against 0.841 at stride 1 (60faa29).
     "large": dict(scenes=[("plaza0", 900.0), ("warehouse0", 900.0)], methods=["rtguide_boundary", "frontier"],
-                  seeds=[0, 1, 2], primary="rtguide_boundary", coverage_every=10),
+                  seeds=[0, 1, 2], primary="rtguide_boundary", coverage_every=10,
+                  settings={"camera.height": 60, "camera.width": 80, "mapper.densify_stride": 1}),
 }
 PRIMARY = "rtguide"  # the method the paired differences are taken from (a grid may name another)
 # The metrics of the table: (field, label, digits, better: +1 higher, -1 lower).
@@ -392,7 +394,8 @@ def main(argv=None):
                     help="run the cells as Ray tasks: 'auto' (a running cluster), an address, or 'local' (a new local instance)")
     ap.add_argument("--set", nargs="+", default=[], metavar="PATH=VALUE", dest="settings",
                     help="settings of every method's ExploreConfig (dotted paths, JSON values), e.g. camera.width=80 "
-                         "camera.height=60; recorded in the table")
+                         "camera.height=60, over the grid's own (the grid 'large' has 80 x 60 and densify stride 1); "
+                         "recorded in the table")
     ap.add_argument("--checkpoint-every", type=int, default=10, metavar="STEPS")
     ap.add_argument("--coverage-every", type=int, default=None, metavar="STEPS",
                     help="record the coverage of 2000 samples every STEPS steps in each row (coverage_over_time); "
@@ -422,7 +425,7 @@ def main(argv=None):
             ap.error("--coverage-every must be >= 0")
         grid["coverage_every"] = args.coverage_every
     try:
-        grid["settings"] = parse_settings(args.settings)
+        grid["settings"] = dict(sorted({**grid.get("settings", {}), **parse_settings(args.settings)}.items()))
         from common import method_config
 
         method_config(grid["methods"][0], settings=grid["settings"])  # an unknown setting is an error here

@@ -229,6 +229,14 @@ def test_table3_writes_the_same_json_from_local_workers_and_from_ray(tmp_path):
     assert "| box_room | rtguide | 1 |" in (tmp_path / "local" / "table3_closed_loop.md").read_text()
 
 
+def test_table3_takes_the_grids_settings_under_those_given(tmp_path):
+    """The grid "large" runs at 80 x 60 and densify stride 1 unless ``--set`` says otherwise, and
+    its table records the settings its cells ran with."""
+    _table3(tmp_path, "--grid", "large", "--scenes", "box_room:1", "--report-only", "--set", "camera.width=48")
+    grid = json.loads((tmp_path / "table3_closed_loop.json").read_text())["grid"]
+    assert grid["settings"] == {"camera.height": 60, "camera.width": 48, "mapper.densify_stride": 1}
+
+
 def _commit_field(repo: Path) -> str:
     code = "import common; print(common.provenance('', 'step_trace.py')['commit'])"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
