@@ -20,7 +20,10 @@ each scene's first seed, at the info image size and at 160x120.
 
 Usage:  python experiments/heuristic_validation.py [--scenes ...] [--seeds 0 1 2] [--steps 100]
 Each (scene, seed) run is written to experiments/results/heuristic_validation_runs/ when it
-finishes and skipped when the command is run again; the summary files
+finishes and skipped when the command is run again; a run cut off goes on from its last step
+(heuristic_validation_partial[TAG]/SCENE_seedN.json, written after every step: the views taken so
+far, the rows and the random state; the map is rebuilt by mapping those views again, which is
+deterministic, at a frame's cost a step instead of the links' scoring); the summary files
 experiments/results/heuristic_validation[TAG].json / .md / .png are rewritten from every finished
 run whose settings match.  Nothing depends on wall time except the timing figures.
 """
@@ -136,7 +139,24 @@ def proxy_check(scene, mapper, u, views, grid, intr, n_surface=200_000):
             "spearman_geometric_error_depth_error": rho(geo[m], depth_err[m] / seen[m])}
 
 
-def run(scene_name, seed, args, timing: bool):
+def run_settings(args) -> dict:
+    """The settings that make a run (what a finished or cut-off run must match)."""
+    return {k: v for k, v in vars(args).items()
+            if k not in ("out", "report_only", "tag", "scenes", "seeds", "timing_scenes", "stop_after")}
+
+
+def _write_json(path: str, obj) -> None:
+    """Written whole or not at all (a temp file renamed over the old one)."""
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f)
+    os.replace(tmp, path)
+
+
+def run(scene_name, seed, args, timing: bool, partial: str | None = None, stop_after: int | None = None):
+    """One view-selection run.  ``partial``: the file of a cut-off run to go on from (when it holds
+    this run's settings) and to write after every step; ``stop_after``: return None after that
+    many steps of this call (a cut-off run, for the tests)."""
     scene = sim.make_scene(scene_name)
     grid = Grid(scene)
     intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
@@ -160,7 +180,21 @@ def run(scene_name, seed, args, timing: bool):
 
     observe(view)
     path, visited, steps, scatter, timings = [view], {view}, [], [], {}
-    for step in range(args.steps):
+    key = {"scene": scene_name, "seed": seed, "settings": run_settings(args)}
+    if partial and os.path.exists(partial):
+        with open(partial) as f:
+            saved = json.load(f)
+        if {k: saved.get(k) for k in key} == key:
+            for v in saved["path"][1:]:  # the same frames mapped again give the same map
+                v = tuple(v)
+                visited.add(v)
+                path.append(v)
+                observe(v)
+            view = path[-1]
+            steps, scatter, timings = saved["steps"], saved["scatter"], saved["timing"]
+            rng.bit_generator.state = saved["rng"]
+    done_now = 0
+    for step in range(len(steps), args.steps):
         near = grid.neighbours(view)
         if not near:
             break
@@ -187,6 +221,12 @@ def run(scene_name, seed, args, timing: bool):
         path.append(view)
         observe(view)
         print(f"{scene_name} seed {seed} step {step}: {len(cands)} candidates, {wall:.1f} s", flush=True)
+        if partial:
+            _write_json(partial, {**key, "path": [list(map(int, v)) for v in path], "steps": steps, "scatter": scatter,
+                                  "timing": timings, "rng": rng.bit_generator.state})
+        done_now += 1
+        if stop_after is not None and done_now >= stop_after:
+            return None
     proxy = proxy_check(scene, mapper, unc.value, path, grid, intr)
     return {"scene": scene_name, "seed": seed, "steps": steps, "scatter": scatter, "timing": timings,
             "proxy": proxy, "path": [list(map(int, v)) for v in path]}
@@ -313,7 +353,7 @@ def plot(path, runs):
     plt.close(fig)
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", nargs="+", default=["room0", "room1", "room2", "room3", "room4", "apartment"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -332,17 +372,19 @@ def main():
     ap.add_argument("--tag", default="")
     ap.add_argument("--report-only", action="store_true", help="run nothing: rewrite the summary from finished runs")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
-    args = ap.parse_args()
-    settings = {k: v for k, v in vars(args).items()
-                if k not in ("out", "report_only", "tag", "scenes", "seeds", "timing_scenes")}
+    ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: cut a run off
+    args = ap.parse_args(argv)
+    settings = run_settings(args)
     run_dir = os.path.join(args.out, f"{PREFIX}_runs{args.tag}")
+    partial_dir = os.path.join(args.out, f"{PREFIX}_partial{args.tag}")
     os.makedirs(run_dir, exist_ok=True)
+    os.makedirs(partial_dir, exist_ok=True)
     machine = machine_info()
     commit = os.popen("git rev-parse --short HEAD 2>/dev/null").read().strip()
 
     def finished():
         runs = []
-        for name in sorted(os.listdir(run_dir)):
+        for name in sorted(n for n in os.listdir(run_dir) if n.endswith(".json")):
             with open(os.path.join(run_dir, name)) as f:
                 r = json.load(f)
             if all(r["settings"].get(k) == settings[k] for k in KEEP):
@@ -356,15 +398,16 @@ def main():
                 continue
             try:
                 timed = seed == args.seeds[0] and (args.timing_scenes is None or scene_name in args.timing_scenes)
-                res = run(scene_name, seed, args, timing=timed)
+                partial = os.path.join(partial_dir, f"{scene_name}_seed{seed}.json")
+                res = run(scene_name, seed, args, timing=timed, partial=partial, stop_after=args.stop_after)
             except ImportError as e:  # the mesh extra is missing
                 print(f"skipping {scene_name}: {e}")
                 break
+            if res is None:  # cut off (--stop-after): the partial file holds it
+                return
             res.update(settings=settings, machine=machine, commit=commit)
-            tmp = path + ".tmp"
-            with open(tmp, "w") as f:
-                json.dump(res, f)
-            os.replace(tmp, path)
+            _write_json(path, res)
+            os.remove(partial)
     runs = finished()
     if runs:
         slim = [{k: v for k, v in r.items() if k != "path"} for r in runs]

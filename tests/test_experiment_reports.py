@@ -237,6 +237,34 @@ def test_table3_takes_the_grids_settings_under_those_given(tmp_path):
     assert grid["settings"] == {"camera.height": 60, "camera.width": 48, "mapper.densify_stride": 1}
 
 
+def test_heuristic_validation_cut_off_resumes_to_the_uninterrupted_run(tmp_path):
+    """A view-selection run of heuristic_validation.py cut off after its first step goes on from
+    its partial file (the map rebuilt from the views taken) and ends with the rows, path, scores
+    and proxy statistics of a run never cut off; the partial file is gone once it finishes."""
+    script = ROOT / "experiments" / "heuristic_validation.py"
+    env = dict(_env(), JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"))
+    base = ["--scenes", "box_room", "--seeds", "0", "--steps", "2", "--iterations", "2", "--width", "32",
+            "--height", "24", "--info-width", "16", "--info-height", "12", "--timing-scenes", "none", "--scatter-every", "1"]
+
+    def run(out, *extra):
+        proc = subprocess.run([sys.executable, str(script), *base, "--out", str(out), *extra], capture_output=True,
+                              text=True, env=env, cwd=ROOT, timeout=TIMEOUT_S)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+
+    run(tmp_path / "whole")
+    run(tmp_path / "cut", "--stop-after", "1")
+    partial = tmp_path / "cut" / "heuristic_validation_partial" / "box_room_seed0.json"
+    assert json.loads(partial.read_text())["path"] and not (tmp_path / "cut" / "heuristic_validation_runs" /
+                                                            "box_room_seed0.json").exists()
+    run(tmp_path / "cut")
+    assert not partial.exists()
+    a, b = (json.loads((tmp_path / d / "heuristic_validation_runs" / "box_room_seed0.json").read_text())
+            for d in ("whole", "cut"))
+    strip = lambda r: [{k: v for k, v in s.items() if k != "all_links_s"} for s in r["steps"]]  # noqa: E731
+    assert len(a["steps"]) == 2 and strip(a) == strip(b)
+    assert a["path"] == b["path"] and a["scatter"] == b["scatter"] and a["proxy"] == b["proxy"]
+
+
 def _commit_field(repo: Path) -> str:
     code = "import common; print(common.provenance('', 'step_trace.py')['commit'])"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
