@@ -13,6 +13,7 @@ import os
 import platform
 import shutil
 import subprocess
+import tempfile
 import time
 
 import jax
@@ -60,6 +61,16 @@ def code_commit(*scripts: str, length: int | None = None) -> str:
     paths = ["rtguide_jax", "experiments/common.py"] + [os.path.relpath(os.path.abspath(s), ROOT) for s in scripts]
     dirty = git("status", "--porcelain", "--untracked-files=no", "--", *paths)
     return head + ("+dirty" if dirty else "")
+
+
+def write_json(path: str, obj, **dump) -> None:
+    """``obj`` as JSON (``json.dump``'s keyword arguments ``dump``) and a newline, written whole or
+    not at all: a temp file beside ``path`` renamed over it."""
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, **dump)
+        f.write("\n")
+    os.replace(tmp, path)
 
 
 def provenance(note: str, script: str) -> dict:

@@ -41,7 +41,7 @@ from scipy import spatial, stats
 
 import rtguide_jax as rg
 from rtguide_jax import info, mapping, sim
-from common import machine_info, median_time  # beside this script
+from common import machine_info, median_time, write_json  # beside this script
 from view_selection import Grid, pad_poses
 
 PREFIX = "heuristic_validation"
@@ -145,14 +145,6 @@ def run_settings(args) -> dict:
             if k not in ("out", "report_only", "tag", "scenes", "seeds", "timing_scenes", "stop_after")}
 
 
-def _write_json(path: str, obj) -> None:
-    """Written whole or not at all (a temp file renamed over the old one)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f)
-    os.replace(tmp, path)
-
-
 def run(scene_name, seed, args, timing: bool, partial: str | None = None, stop_after: int | None = None):
     """One view-selection run.  ``partial``: the file of a cut-off run to go on from (when it holds
     this run's settings) and to write after every step; ``stop_after``: return None after that
@@ -222,7 +214,7 @@ def run(scene_name, seed, args, timing: bool, partial: str | None = None, stop_a
         observe(view)
         print(f"{scene_name} seed {seed} step {step}: {len(cands)} candidates, {wall:.1f} s", flush=True)
         if partial:
-            _write_json(partial, {**key, "path": [list(map(int, v)) for v in path], "steps": steps, "scatter": scatter,
+            write_json(partial, {**key, "path": [list(map(int, v)) for v in path], "steps": steps, "scatter": scatter,
                                   "timing": timings, "rng": rng.bit_generator.state})
         done_now += 1
         if stop_after is not None and done_now >= stop_after:
@@ -378,7 +370,6 @@ def main(argv=None):
     run_dir = os.path.join(args.out, f"{PREFIX}_runs{args.tag}")
     partial_dir = os.path.join(args.out, f"{PREFIX}_partial{args.tag}")
     os.makedirs(run_dir, exist_ok=True)
-    os.makedirs(partial_dir, exist_ok=True)
     machine = machine_info()
     commit = os.popen("git rev-parse --short HEAD 2>/dev/null").read().strip()
 
@@ -398,6 +389,7 @@ def main(argv=None):
                 continue
             try:
                 timed = seed == args.seeds[0] and (args.timing_scenes is None or scene_name in args.timing_scenes)
+                os.makedirs(partial_dir, exist_ok=True)
                 partial = os.path.join(partial_dir, f"{scene_name}_seed{seed}.json")
                 res = run(scene_name, seed, args, timing=timed, partial=partial, stop_after=args.stop_after)
             except ImportError as e:  # the mesh extra is missing
@@ -406,7 +398,7 @@ def main(argv=None):
             if res is None:  # cut off (--stop-after): the partial file holds it
                 return
             res.update(settings=settings, machine=machine, commit=commit)
-            _write_json(path, res)
+            write_json(path, res)
             os.remove(partial)
     runs = finished()
     if runs:

@@ -34,13 +34,12 @@ import json
 import math
 import os
 import sys
-import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 import multiprocessing
 
 import numpy as np
 
-from common import METHODS, TIMING_FIELDS, code_commit, machine_info, parse_settings  # beside this script
+from common import METHODS, TIMING_FIELDS, code_commit, machine_info, parse_settings, write_json  # beside this script
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PREFIX = "table3_closed_loop"
@@ -63,6 +62,7 @@ GRIDS = {
                   seeds=[0, 1, 2], primary="rtguide_boundary", coverage_every=10,
                   settings={"camera.height": 60, "camera.width": 80, "mapper.densify_stride": 1}),
 }
+JSON = dict(indent=1, sort_keys=True)  # how the rows and tables are written (diff-friendly)
 PRIMARY = "rtguide"  # the method the paired differences are taken from (a grid may name another)
 # The metrics of the table: (field, label, digits, better: +1 higher, -1 lower).
 METRICS = [("psnr", "PSNR [dB]", 2, 1), ("ssim", "SSIM", 3, 1), ("lpips", "LPIPS", 3, -1),
@@ -80,15 +80,6 @@ def cells_of(grid: dict) -> list[dict]:
     holds whole (scene, seed) blocks, the pairs of the paired differences)."""
     return [dict(scene=sc, budget=float(b), method=m, seed=int(s))
             for sc, b in grid["scenes"] for s in grid["seeds"] for m in grid["methods"]]
-
-
-def _write_json(path: str, obj) -> None:
-    """Written whole or not at all (a temp file renamed over the old one)."""
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def run_cell(cell: dict, out: str, commit: str, checkpoint_every: int, cache_dir: str | None,
@@ -112,7 +103,7 @@ def run_cell(cell: dict, out: str, commit: str, checkpoint_every: int, cache_dir
     row = json.loads(json.dumps(row, default=float))  # plain JSON types
     row.update(budget=cell["budget"], commit=commit, settings=settings or {}, coverage_every=coverage_every)
     save_run(folder, ex, row)
-    _write_json(os.path.join(folder, "row.json"), row)
+    write_json(os.path.join(folder, "row.json"), row, **JSON)
     return row
 
 
@@ -247,12 +238,12 @@ def report(args, grid: dict, commit: str) -> None:
     det = [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in rows]
     stats = summarise(det, grid)
     base = os.path.join(args.out, f"{PREFIX}{args.tag}")
-    _write_json(base + ".json", dict(grid=grid, commits=commits, primary=grid.get("primary", PRIMARY), rows=det, missing=missing,
-                                     targets=targets(det), **stats))
-    _write_json(base + "_timing.json", dict(
+    write_json(base + ".json", dict(grid=grid, commits=commits, primary=grid.get("primary", PRIMARY), rows=det, missing=missing,
+                                    targets=targets(det), **stats), **JSON)
+    write_json(base + "_timing.json", dict(
         machine=machine_info(), date=datetime.date.today().isoformat(),
         rows=[{"cell": cell_name(r["scene"], r["method"], r["seed"]), **{k: r[k] for k in TIMING_FIELDS if k in r}}
-              for r in rows]))
+              for r in rows]), **JSON)
     write_markdown(base + ".md", det, grid, stats, missing, commits)
     if rows:
         plot(base + ".png", det, grid, stats, args.out)

@@ -3,9 +3,10 @@
 Cost of a trajectory: lambda_t tau + integral of u^T u; heuristic lambda_t |p_goal - p| / v_max
 (the paper's minimum-time heuristic, scaled by lambda_t so it stays admissible for any
 lambda_t), or with ``travel`` a floor grid's travel distance around the obstacles in place of
-the straight |p_goal - p| where larger (Hybrid A*'s "holonomic with obstacles" heuristic).  Each expansion collision-checks all children of the node in one batched call.  The
-first ``n_traj`` goal-reaching trajectories are kept; the one with the largest sum of xi over its
-segment end states (all candidates' states scored in one ``view_utility`` call) is chosen.  A
+the straight |p_goal - p| where larger (Hybrid A*'s "holonomic with obstacles" heuristic).  Each
+expansion collision-checks all children of the node in one batched call.  The first ``n_traj``
+goal-reaching trajectories are kept; the one with the largest sum of xi over its segment end
+states (all candidates' states scored in one ``view_utility`` call) is chosen.  A
 time or expansion limit returns the best partial answer; no path is a status, not an exception.
 """
 
