@@ -308,6 +308,10 @@ def cmd_evaluate(args) -> int:
 
     args.scene, args.scene_file = saved.get("scene", "apartment0"), saved.get("scene_file")
     try:
+        ev = report.saved_evaluation_settings(saved)
+    except (TypeError, ValueError, OverflowError) as e:
+        return _fail(f"{args.dir}/metrics.json: {e}")
+    try:
         scene = _load_scene(args)
         g = rio.read_ply(path)
     except ValueError as e:
@@ -316,8 +320,11 @@ def cmd_evaluate(args) -> int:
     if os.path.isfile(traj):  # the misses by distance to the path, and their plot
         with open(traj, newline="") as f:
             path_xy = [(float(r["x"]), float(r["y"])) for r in csv.DictReader(f)]
-    result = report.evaluate_map(g, scene, seed=saved.get("seed", 0), path_xy=path_xy,
+    result = report.evaluate_map(g, scene, seed=saved.get("seed", 0), n_views=ev["test_views"], width=ev["width"],
+                                 height=ev["height"], hfov=ev["hfov"], coverage_samples=ev["coverage_samples"],
+                                 accuracy_samples=ev["accuracy_samples"], path_xy=path_xy,
                                  misses_png=os.path.join(args.dir, "misses.png") if path_xy else None)
+    result["evaluation_settings"] = ev
     with open(os.path.join(args.dir, "evaluation.json"), "w") as f:
         json.dump(result, f, indent=2)
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.items() if k != "misses"}))

@@ -43,13 +43,53 @@ def write_map_files(out: str, explorer, result: dict) -> None:
         w.writeheader()
         w.writerows(explorer.log)
     with open(os.path.join(out, "metrics.json"), "w") as f:
-        json.dump(result, f, indent=2)
+        json.dump({**result, "evaluation_settings": evaluation_settings(explorer)}, f, indent=2)
     plot_topdown(os.path.join(out, "topdown.png"), explorer)
 
 
+def evaluation_settings(explorer) -> dict:
+    """How the run's metrics were taken (its camera, the test views, the surface samples): what
+    ``rtguide evaluate`` needs to give the same figures from map.ply."""
+    cam, ev = explorer.cfg.camera, explorer.cfg.evaluation
+    return {"width": int(cam.width), "height": int(cam.height), "hfov": float(cam.hfov),
+            "test_views": int(ev.test_views), "coverage_samples": int(ev.coverage_samples),
+            "accuracy_samples": int(ev.accuracy_samples)}
+
+
+def saved_evaluation_settings(saved: dict) -> dict:
+    """:func:`evaluation_settings` of a run from its metrics.json; for a file written before they
+    were recorded, the explorer's defaults under the run's camera settings where the file has them
+    (the experiments' ``settings``, e.g. camera.width=80), else the defaults."""
+    from rtguide_jax.explore import config
+
+    cfg = config.ExploreConfig()
+    out = {"width": cfg.camera.width, "height": cfg.camera.height, "hfov": cfg.camera.hfov,
+           "test_views": cfg.evaluation.test_views, "coverage_samples": cfg.evaluation.coverage_samples,
+           "accuracy_samples": cfg.evaluation.accuracy_samples}
+    legacy = saved.get("settings") if isinstance(saved.get("settings"), dict) else {}
+    for key in ("width", "height", "hfov"):
+        if f"camera.{key}" in legacy:
+            out[key] = legacy[f"camera.{key}"]
+    for key in ("test_views", "coverage_samples", "accuracy_samples"):
+        if f"evaluation.{key}" in legacy:
+            out[key] = legacy[f"evaluation.{key}"]
+    recorded = saved.get("evaluation_settings") or {}
+    if not isinstance(recorded, dict):
+        raise ValueError(f"evaluation_settings must be an object, not {recorded!r}")
+    out.update(recorded)
+    for key, value in out.items():
+        ok = 0.0 < float(value) < 180.0 if key == "hfov" else (float(value) == int(value) and int(value) >= 1)
+        if not ok:
+            raise ValueError(f"evaluation setting {key} = {value!r} is out of range")
+        out[key] = float(value) if key == "hfov" else int(value)
+    return out
+
+
 def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160, height: int = 120,
+                 hfov: float = 90.0, coverage_samples: int = 20000, accuracy_samples: int | None = None,
                  path_xy=None, misses_png: str | None = None) -> dict:
-    """Metrics of a saved map against the scene (same test poses as the run that made it).
+    """Metrics of a saved map against the scene: the test poses, camera and surface samples of the
+    run that made it when given its :func:`evaluation_settings` (the defaults are the explorer's).
 
     With ``path_xy`` (the robot's (T, 2) positions, e.g. from trajectory.csv), ``result["misses"]``
     breaks the uncovered surface samples down by their distance to the path and to the map
@@ -58,7 +98,7 @@ def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160
     from rtguide_jax import render as rr
     from rtguide_jax.types import Intrinsics, Pose
 
-    intr = Intrinsics.from_fov(width, height, 90.0)
+    intr = Intrinsics.from_fov(int(width), int(height), float(hfov))
     poses = scene.test_poses(n_views, seed=10_000 + seed)
     rows = []
     for i in range(n_views):
@@ -69,8 +109,9 @@ def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160
     result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
     active = np.asarray(g.active) > 0.5
     means = np.asarray(g.means)[active]
-    pts = sim.observable_samples(scene, 20000, seed=0, intr=intr)
-    result.update(metrics.coverage(means, pts, accuracy_points=scene.surface_samples(metrics.ACCURACY_SAMPLES, seed=1)))
+    pts = sim.observable_samples(scene, int(coverage_samples), seed=0, intr=intr)
+    dense = scene.surface_samples(int(accuracy_samples or metrics.ACCURACY_SAMPLES), seed=1)
+    result.update(metrics.coverage(means, pts, accuracy_points=dense))
     result["n_gaussians"] = int(active.sum())
     if path_xy is not None:
         missed, result["misses"] = metrics.coverage_misses(means, pts, path_xy)

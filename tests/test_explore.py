@@ -193,7 +193,9 @@ def _free_port():
 def test_cli_explore_end_to_end(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    # A camera other than the default: rtguide evaluate must take the run's (metrics.json says it).
     code = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "explore", "--scene", "box_room", "--budget", "3",
+                           "--width", "64", "--height", "48", "--test-views", "6",
                            "--plan-time-limit", "inf", "--out", str(out), "--quiet", "--rerun", str(out / "run.rrd"),
                            "--viz", "--viz-port", str(_free_port())], env=env, capture_output=True, text=True, timeout=900)
     assert code.returncode == 0, code.stderr[-2000:]
@@ -210,9 +212,43 @@ def test_cli_explore_end_to_end(tmp_path):
     assert ev.returncode == 0, ev.stderr[-2000:]
     ev_json = json.load(open(out / "evaluation.json"))
     assert ev_json["n_gaussians"] == m["n_gaussians"]
-    assert ev_json["coverage"] == pytest.approx(m["coverage"], abs=1e-6)  # the run's own figure
+    assert m["evaluation_settings"]["width"] == 64 and m["evaluation_settings"]["test_views"] == 6
+    assert ev_json["evaluation_settings"] == m["evaluation_settings"]
+    for key in ("psnr", "ssim", "depth_rmse", "coverage", "accuracy_cm"):  # the run's own figures
+        assert ev_json[key] == pytest.approx(m[key], rel=1e-4, abs=1e-5), key
     assert (out / "misses.png").exists() and "missed surface samples" in ev.stdout
     assert sum(r["samples"] for r in ev_json["misses"]["by_path_distance"]) == ev_json["misses"]["samples"]
+
+
+def test_evaluation_settings_of_a_metrics_file_written_before_they_were_recorded():
+    """rtguide evaluate on an older run folder: the explorer's defaults, under the camera and
+    evaluation settings an experiment's metrics.json lists (Table III cells: ``settings``)."""
+    from rtguide_jax import report
+
+    cfg = explore.ExploreConfig()
+    default = report.saved_evaluation_settings({"scene": "room0", "seed": 0})
+    assert default == {"width": cfg.camera.width, "height": cfg.camera.height, "hfov": cfg.camera.hfov,
+                       "test_views": cfg.evaluation.test_views, "coverage_samples": cfg.evaluation.coverage_samples,
+                       "accuracy_samples": cfg.evaluation.accuracy_samples}
+    cell = report.saved_evaluation_settings({"settings": {"camera.width": 80, "camera.height": 60,
+                                                          "mapper.densify_stride": 1, "evaluation.test_views": 5}})
+    assert cell == {**default, "width": 80, "height": 60, "test_views": 5}
+    recorded = {**default, "width": 48, "hfov": 70.0}
+    assert report.saved_evaluation_settings({"settings": {"camera.width": 80}, "evaluation_settings": recorded}) == recorded
+
+
+@pytest.mark.parametrize("bad", [{"width": 0}, {"hfov": 180.0}, {"test_views": 2.5}, {"height": float("inf")},
+                                 {"coverage_samples": "many"}])
+def test_cli_evaluate_refuses_bad_evaluation_settings_in_one_line(tmp_path, capsys, bad):
+    run = tmp_path / "run"
+    run.mkdir()
+    rio.write_ply(str(run / "map.ply"), rg.Gaussians.create(np.zeros((1, 3)), np.full(1, 0.05), np.full((1, 3), 0.5),
+                                                            np.full(1, 0.5)))
+    (run / "metrics.json").write_text(json.dumps({"scene": "box_room", "seed": 0, "evaluation_settings": bad}))
+    code = cli.main(["evaluate", str(run)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "metrics.json" in err[0], err
+    assert not (run / "evaluation.json").exists()
 
 
 def test_cli_planner_limits_reach_the_search_and_make_runs_repeat(tmp_path):
