@@ -14,8 +14,16 @@ Table III cell's) the mapper is the run's, restored with the map it had, and the
 rendered at the last ``--frames`` poses of its log (every other one): the cost of a frame on a
 grown map, e.g. of a large scene late in a run; the camera and mapper settings are the run's.
 
+With ``--cell DIR`` (a finished closed-loop run's folder: ``rtguide explore --out DIR`` or a Table
+III cell, whose checkpoint is gone) the mapper starts from the run's final map.ply, with the
+camera and mapper settings its metrics.json lists, and maps frames rendered at the last
+``--frames`` poses of its trajectory.csv (every other one); the first ``--skip`` frames, which
+fill the keyframe window and grow the pair buffer, are left out of the medians.  The optimiser's
+moments start at zero there, which changes no step's cost.
+
 Usage:  python experiments/profile_mapper.py [--scene apartment0] [--frames 60] [--skip 40] [--devices 2] [--width 80 --height 60]
         python experiments/profile_mapper.py --checkpoint DIR --scene plaza0 --frames 16 --skip 2 [--cull]
+        python experiments/profile_mapper.py --cell DIR --frames 48 --skip 10
 Writes experiments/results/profile_mapper[_TAG].json.
 """
 
@@ -60,6 +68,9 @@ def parse_args():
                     help="MapperConfig.devices; on a CPU, split into that many devices (parallel.split_cpu)")
     ap.add_argument("--checkpoint", default=None, metavar="DIR",
                     help="profile the mapper of this closed-loop checkpoint (its map and settings) at its last poses")
+    ap.add_argument("--cell", default=None, metavar="DIR",
+                    help="profile a finished run's final map (DIR/map.ply) at the last poses of DIR/trajectory.csv, "
+                         "with the camera and mapper settings of DIR/metrics.json")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     return ap.parse_args()
@@ -69,10 +80,12 @@ def main():
     args = parse_args()
     if args.devices > 1 and parallel.split_cpu(args.devices) < args.devices:  # before the first array
         raise SystemExit(f"--devices {args.devices}: only {jax.local_device_count()} devices")
-    scene = sim.make_scene(args.scene)
-    if args.checkpoint:
-        m, intr, frames = from_checkpoint(args.checkpoint, scene, args.frames, cull=args.cull)
+    if args.cell:
+        m, intr, frames, args.scene = from_cell(args.cell, args.frames)
+    elif args.checkpoint:
+        m, intr, frames = from_checkpoint(args.checkpoint, sim.make_scene(args.scene), args.frames, cull=args.cull)
     else:
+        scene = sim.make_scene(args.scene)
         intr = rg.Intrinsics.from_fov(args.width, args.height, 90.0)
         frames = render_frames(scene, intr, [rg.camera_pose(x, y, th, 0.5)
                                              for x, y, th in survey_poses(scene, 1.25, 8)[: args.frames]])
@@ -113,6 +126,35 @@ def from_checkpoint(folder: str, scene, n_frames: int, cull: bool = False):
     ex.load_state_dict(arrays, meta)
     poses = [ex.pose(np.array([r["x"], r["y"], r["theta"]])) for r in meta["log"][-n_frames::2]]
     return ex.mapper, ex.intr, render_frames(scene, ex.intr, poses)
+
+
+def from_cell(folder: str, n_frames: int):
+    """(mapper, intrinsics, frames, scene name) of a finished run's folder: a mapper of the run's
+    camera and mapper settings (the defaults under metrics.json's ``settings``) holding its final
+    map.ply, and RGB-D frames rendered at every other of the last ``n_frames`` poses of its
+    trajectory.csv."""
+    import csv
+
+    from rtguide_jax import io as rio
+    from rtguide_jax.explore import config
+
+    with open(os.path.join(folder, "metrics.json")) as f:
+        saved = json.load(f)
+    cfg = config.ExploreConfig()
+    for key, value in (saved.get("settings") or {}).items():
+        cfg = config.replace(cfg, key, value)
+    g = rio.read_ply(os.path.join(folder, "map.ply"))
+    intr = rg.Intrinsics.from_fov(cfg.camera.width, cfg.camera.height, cfg.camera.hfov)
+    m = mapping.OnlineMapper(intr, cfg.mapper, seed=int(saved.get("seed", 0)),
+                             capacity=1 << int(max(g.capacity, 1) - 1).bit_length())
+    m.gaussians = g.with_capacity(m.gaussians.capacity)
+    m.opt_state = m.optimizer.init(m.gaussians)
+    with open(os.path.join(folder, "trajectory.csv"), newline="") as f:
+        rows = list(csv.DictReader(f))
+    poses = [rg.camera_pose(float(r["x"]), float(r["y"]), float(r["theta"]), cfg.camera.height_m)
+             for r in rows[-n_frames::2]]
+    scene = sim.make_scene(saved["scene"])
+    return m, intr, render_frames(scene, intr, poses), saved["scene"]
 
 
 def render_frames(scene, intr, poses) -> list:
