@@ -1,6 +1,7 @@
 """What each step of a closed-loop run did: one method on one scene, every step's branch, the
 policy's target (RT-GuIDE: the committed viewpoint, whether it lies on the known space's
-boundary, how many region and boundary viewpoints were candidates, the blacklist's size), the
+boundary, how many region and boundary viewpoints were candidates and how many region viewpoints
+were just taken, the blacklist's size), the
 A*'s goal and first control, and how far the robot moved; with a plot of the trajectory coloured
 by the target's kind and a timeline of target changes and distance moved.  For diagnosing a
 method that explores badly (which steps stall, what it was heading for).
@@ -48,7 +49,8 @@ def trace(ex, budget: float, progress: bool = True) -> list[dict]:
         def candidates(world, pmap):
             c = orig(world, pmap)
             b = np.zeros(len(c.viewpoints), bool) if c.boundary is None else np.asarray(c.boundary, bool)
-            counts.update(region=int((~b).sum()), boundary=int(b.sum()))
+            taken = np.zeros(len(c.viewpoints), bool) if getattr(c, "taken", None) is None else np.asarray(c.taken, bool)
+            counts.update(region=int((~b & ~taken).sum()), boundary=int(b.sum()), taken=int(taken.sum()))
             return c
 
         inner.candidates = candidates

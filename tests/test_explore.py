@@ -17,6 +17,7 @@ from rtguide_jax import cli, explore, io as rio, sim
 from rtguide_jax.explore import config
 from rtguide_jax.plan import graph, search
 from rtguide_jax.policies import Commitment, RTGuide
+from rtguide_jax.policies import rtguide as rtguide_policy
 from rtguide_jax.policies.base import Decision
 from configs import SMALL
 from reference import brute_dijkstra
@@ -588,8 +589,44 @@ def test_region_viewpoints_the_robot_has_just_taken_are_no_candidates():
     gc = cfg.guidance
     poses = [(e["x"], e["y"], e["theta"]) for e in ex.log if e["step"] > ex.step_count - gc.taken_steps]
     taken = graph.views_taken(off.viewpoints, poses, radius=gc.taken_radius, yaw=math.radians(gc.taken_yaw))
-    np.testing.assert_array_equal(on.viewpoints, off.viewpoints[~taken])
-    assert taken[3] and taken[7] and not taken[0]
+    np.testing.assert_array_equal(on.viewpoints, off.viewpoints)  # the same sample, the taken ones marked
+    np.testing.assert_array_equal(on.taken, taken)
+    assert taken[3] and taken[7] and not taken[0] and off.taken is None
+    # The choice is among the others: the one the unmarked viewpoints alone give.
+    fresh = rtguide_policy.subset(on, ~taken)._replace(taken=None)
+    assert inner.choose(ex, pmap, on).chosen == inner.choose(ex, pmap, fresh).chosen is not None
+
+
+def test_views_just_taken_are_chosen_when_no_other_viewpoint_can_be():
+    """RTGuide.choose: when none of the viewpoints not just taken is collision-free and reachable
+    (here every one of them is moved out of the known space), the choice is the one among all of
+    them, which is the one among the taken ones; with one usable viewpoint left it is chosen, even
+    against taken ones scored a thousand times higher."""
+    scene = sim.make_scene("box_room")
+    ex = explore.Explorer(scene, SMALL, seed=0, start=(1.0, 1.5, 0.0))
+    for _ in range(4):
+        ex.step()
+    inner, pmap = ex.policy.inner, ex.planning_map()
+    c = inner.candidates(ex, pmap)
+    assert len(c.viewpoints) >= 4
+    taken = np.zeros(len(c.viewpoints), bool)
+    taken[::2] = True
+    away = c.viewpoints.copy()
+    away[~taken, :2] += 100.0  # outside the known box: no untaken viewpoint is usable
+    marked = c._replace(viewpoints=away, taken=taken)
+    only_taken = rtguide_policy.subset(marked, taken)._replace(taken=None)
+    assert inner.choose(ex, pmap, rtguide_policy.subset(marked, ~taken)._replace(taken=None)).chosen is None
+    chosen = inner.choose(ex, pmap, marked).chosen
+    assert chosen is not None and chosen == inner.choose(ex, pmap, only_taken).chosen
+    assert any(np.allclose(chosen[:3], v) for v in c.viewpoints[taken])
+    # One untaken viewpoint back in place: it is the choice, however well the taken ones score.
+    usable = [int(i) for i in np.flatnonzero(~taken)
+              if inner.choose(ex, pmap, rtguide_policy.subset(c, [i])._replace(taken=None)).chosen is not None]
+    assert usable
+    k = usable[0]
+    back = marked._replace(viewpoints=np.where(np.arange(len(away))[:, None] == k, c.viewpoints, away),
+                           omega=np.where(taken, 1e3, 1.0) * c.omega)
+    assert inner.choose(ex, pmap, back).chosen[:3] == tuple(float(v) for v in c.viewpoints[k])
 
 
 def _commitment(**kwargs):

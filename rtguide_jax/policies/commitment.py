@@ -60,10 +60,14 @@ class Commitment(PolicyBase):
                           <= BOUNDARY_RADIUS)
             held = float(np.max(c.omega[near])) if near.any() else 0.0
         vps, om, rid = self.keep_target(world, c.viewpoints, c.omega, c.region, c.region_omega, c.travel, held=held)
-        bnd = bnd[self.not_abandoned(c.viewpoints)]
+        far = self.not_abandoned(c.viewpoints)
+        bnd = bnd[far]
+        taken = None if c.taken is None else np.asarray(c.taken, bool)[far]
         if self.target is not None:
             bnd = np.append(bnd, self.target_boundary)
-        choice = self.inner.choose(world, pmap, c._replace(viewpoints=vps, omega=om, region=rid, boundary=bnd))
+            taken = None if taken is None else np.append(taken, False)  # the held target: not a view just taken
+        choice = self.inner.choose(world, pmap, c._replace(viewpoints=vps, omega=om, region=rid, boundary=bnd,
+                                                           taken=taken))
         if choice.chosen is None:
             if choice.reason != "no_candidates":
                 self.target = None

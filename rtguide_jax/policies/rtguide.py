@@ -29,6 +29,16 @@ class Candidates(NamedTuple):
     travel: Callable  # (x, y) -> the robot's travel distance there (metres)
     regions: regions.RegionUtilities
     boundary: np.ndarray | None = None  # (V,) bool, the viewpoints on the known space's boundary
+    # (V,) bool, the region viewpoints the robot has just taken a frame from (guidance.taken_radius):
+    # chosen only when none of the others can be (:meth:`RTGuide.choose`).  None: nothing taken.
+    taken: np.ndarray | None = None
+
+
+def subset(c: Candidates, keep) -> Candidates:
+    """``c`` with only the viewpoints ``keep`` (a (V,) bool or index array)."""
+    pick = (lambda a: None if a is None else np.asarray(a)[keep])  # noqa: E731
+    return c._replace(viewpoints=c.viewpoints[keep], omega=c.omega[keep], region=c.region[keep],
+                      boundary=pick(c.boundary), taken=pick(c.taken))
 
 
 class Choice(NamedTuple):
@@ -78,11 +88,11 @@ class RTGuide(PolicyBase):
         vps, om, rid = graph.sample_viewpoints(reg.centroids, reg.omega, reg.counts, world.intr,
                                                size=gc.region_size, n_per_region=gc.viewpoints_per_region,
                                                top_regions=gc.top_regions, rng=self.rng, return_regions=True)
+        taken = np.zeros(len(vps), bool)
         if gc.taken_radius > 0 and len(vps):
             since = world.step_count - gc.taken_steps
             poses = [(e["x"], e["y"], e["theta"]) for e in getattr(world, "log", []) if e["step"] > since]
-            fresh = ~graph.views_taken(vps, poses, radius=gc.taken_radius, yaw=math.radians(gc.taken_yaw))
-            vps, om, rid = vps[fresh], om[fresh], rid[fresh]
+            taken = graph.views_taken(vps, poses, radius=gc.taken_radius, yaw=math.radians(gc.taken_yaw))
         # Unknown cells count as traversable, as the Gaussian map's free space does (the A* then
         # plans against the map); cells near a seen obstacle (robot radius) do not.
         dist = self.floor.distances(world.state[:2], unknown=True) if self.floor is not None else None
@@ -101,11 +111,22 @@ class RTGuide(PolicyBase):
                 brid = (ijk[:, 0] * reg.dims[1] + ijk[:, 1]) * reg.dims[2] + ijk[:, 2]
                 bom = np.maximum(np.asarray(reg.omega)[brid], prior)
                 vps, om, rid = np.vstack([vps, bv]), np.concatenate([om, bom]), np.concatenate([rid, brid])
+        taken = np.r_[taken, np.zeros(len(vps) - len(taken), bool)]
         return Candidates(vps, om, rid, np.asarray(reg.omega), lambda x, y: self.travel(world.state, x, y, dist), reg,
-                          boundary)
+                          boundary, taken if taken.any() else None)
 
     def choose(self, world, pmap, c: Candidates) -> Choice:
-        """The best viewpoint by cost-benefit over the tree (and the floor grid) and the A*'s goal."""
+        """The best viewpoint by cost-benefit over the tree (and the floor grid) and the A*'s goal,
+        among the viewpoints not just taken (``c.taken``); among all of them when none of those
+        is collision-free and reachable (in a small room every view is taken in time, and the
+        rest lie by walls and furniture: turning in place for want of a goal is worse)."""
+        if c.taken is not None and np.any(c.taken):
+            first = self._choose(world, pmap, subset(c, ~np.asarray(c.taken, bool)))
+            if first.chosen is not None:
+                return first
+        return self._choose(world, pmap, c)
+
+    def _choose(self, world, pmap, c: Candidates) -> Choice:
         vps, om, rid, reg = c.viewpoints, c.omega, c.region, c.regions
         if len(vps) == 0:
             return Choice(Decision(None, [], True, reg), None, "no_candidates")
