@@ -350,6 +350,11 @@ def view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose, *, la
 # rounding of a plane is decided at the block level.
 
 BLOCK = 16  # Gaussians per block (16 and 32 were fastest for 1024 poses x 1e5 on 2 CPU cores)
+# (pose, block) pairs per step of the pair pass's loop: the pairs are padded to a bucket of
+# chunks (:func:`_bucket`), so the pass compiles once per bucket of chunks (1-3 in a closed loop,
+# whose 32 poses cut 0.3-8k pairs) and not once per bucket of pairs; the padding's dead pairs cost
+# 4096 x BLOCK visibility tests at most (under 1 ms on a CPU core).
+PAIR_CHUNK = 4096
 BOX_SLACK = 1e-4  # metres (plus 1e-5 of the box centre's norm) added to every block's box
 
 
@@ -518,11 +523,26 @@ def cut_pairs(cut, n_cut: int, pairs: int, host: bool | None = None):
 
 @functools.partial(jax.jit, static_argnames=("intr", "mode", "max_range"))
 def _pair_pass(blocks, pose_id, block_id, high, low, intr, R, t, lambda_xi, mode, max_range):
-    ph, pl = jax.vmap(lambda p, b: _block_counts(blocks.slots[b], intr, Pose(R[p], t[p]), mode, max_range))(
-        pose_id, block_id)
-    high = high + jax.ops.segment_sum(ph, pose_id, R.shape[0])
-    low = low + jax.ops.segment_sum(pl, pose_id, R.shape[0])
+    """The cut pairs, (C, PAIR_CHUNK) pose and block ids, Gaussian by Gaussian: a loop over C
+    chunks, so the program's shape follows C (a few buckets), not the count of pairs."""
+    def chunk(acc, ids):
+        p_ids, b_ids = ids
+        ph, pl = jax.vmap(lambda p, b: _block_counts(blocks.slots[b], intr, Pose(R[p], t[p]), mode, max_range))(
+            p_ids, b_ids)
+        return (acc[0] + jax.ops.segment_sum(ph, p_ids, R.shape[0]),
+                acc[1] + jax.ops.segment_sum(pl, p_ids, R.shape[0])), None
+
+    (high, low), _ = jax.lax.scan(chunk, (high, low), (pose_id, block_id))
     return high if mode == "sum" else high - lambda_xi * low
+
+
+def _block_bucket(n_counted: int, block: int) -> int:
+    """Blocks for ``n_counted`` Gaussians and the dead block: the power of two above
+    ceil(n_counted / block), at least 2.  Powers of two alone (no 1.5x steps): a closed-loop run
+    calls the utility every step on a map whose counted Gaussians rise and fall, and each bucket
+    compiles the block and pair passes anew (0.2-0.9 s on a 2-core CPU, ~8 buckets per run
+    with 1.5x steps); at most 2x the blocks needed, whose box tests cost little next to the pairs."""
+    return max(2, 1 << (-(-int(n_counted) // block)).bit_length())
 
 
 def _bucket(n: int, least: int) -> int:
@@ -537,8 +557,8 @@ def culled_view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose
                         host: bool | None = None, clock: dict | None = None) -> jax.Array:
     """:func:`view_utility` without occlusion, through :class:`UtilityBlocks`: the same answers.
 
-    Three compiled passes, each sized on the host by the one before (:func:`_bucket`: few
-    compiled shapes): the classes (how many Gaussians count) and their Morton codes; the blocks
+    Three compiled passes, each sized on the host by the one before (:func:`_block_bucket`,
+    :data:`PAIR_CHUNK`: few compiled shapes): the classes (how many Gaussians count) and their Morton codes; the blocks
     and each pose's box tests against them (how many (pose, block) pairs the frusta cut); those
     pairs, Gaussian by Gaussian.  ``host``: the sort and the pair list in NumPy (the default on
     the CPU) or in XLA.  The work follows the counted Gaussians and the blocks the frusta cut, not the
@@ -555,14 +575,15 @@ def culled_view_utility(g: Gaussians, uncertainty, intr: Intrinsics, poses: Pose
         return out
 
     cls, counted, codes = timed("classes_s", _classes, g, uncertainty, mode, ground_band)
-    n_blocks = _bucket(-(-int(counted) // block) + 1, 2)  # one more: the dead block
+    n_blocks = _block_bucket(int(counted), block)
     order = timed("sort_s", morton_order, codes, host)
     blocks, cut, high, low, n_cut = timed("blocks_and_box_tests_s", _block_pass, g, cls, uncertainty, order, intr,
                                           poses.R, poses.t, mode, max_range, n_blocks, block)
     n_cut = int(n_cut)
-    pose_id, block_id = timed("pair_list_s", cut_pairs, cut, n_cut, _bucket(n_cut, 64), host)
-    xi = timed("pairs_s", _pair_pass, blocks, pose_id, block_id, high, low, intr, poses.R, poses.t, lambda_xi, mode,
-               max_range)
+    n_chunks = _bucket(-(-n_cut // PAIR_CHUNK), 1)
+    pose_id, block_id = timed("pair_list_s", cut_pairs, cut, n_cut, n_chunks * PAIR_CHUNK, host)
+    xi = timed("pairs_s", _pair_pass, blocks, pose_id.reshape(n_chunks, PAIR_CHUNK),
+               block_id.reshape(n_chunks, PAIR_CHUNK), high, low, intr, poses.R, poses.t, lambda_xi, mode, max_range)
     if clock is not None:
         clock.update(counted=int(counted), blocks=n_blocks, cut_pairs=n_cut)
     return xi

@@ -182,3 +182,28 @@ def test_footprint_reach_equals_brute_force_and_spares_only_faint_gaussians(heig
     opaque = rg.Gaussians.create(means, np.asarray(g.radii)[:n], np.zeros((n, 3)), np.maximum(alpha, 0.36), capacity=512)
     np.testing.assert_array_equal(np.asarray(collision.hit_counts(pts, opaque, ROBOT, column=column, footprint=True)),
                                   brute_counts(pts, opaque, column=column))
+
+
+@pytest.mark.parametrize("heights", [None, (0.3,)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gaussians_just_inside_and_outside_the_reach_on_every_bearing(heights, seed):
+    """Gaussians of one size (every reach the class's largest: the tightest cells) centred just
+    inside and just outside the reach of each point on 64 bearings, the diagonals included,
+    where the query's runs end at the ball of the reach instead of the block of cells around
+    the point: every hit found, none added (brute force)."""
+    rng = np.random.default_rng(seed)
+    pts = np.c_[rng.uniform(0.5, 2.5, (16, 2)), np.full(16, 0.3)].astype(np.float32)
+    radius = 0.03
+    reach = ROBOT + 3.0 * radius
+    bearings = np.linspace(0.0, 2 * np.pi, 64, endpoint=False) + rng.uniform(0, 0.1)
+    means = []
+    for p in pts:
+        for f in (0.995, 1.005):
+            means.append(np.c_[p[0] + f * reach * np.cos(bearings), p[1] + f * reach * np.sin(bearings), np.full(64, 0.3)])
+    means = np.concatenate(means)
+    g = rg.Gaussians.create(means, np.full(len(means), radius), np.zeros((len(means), 3)), np.full(len(means), 0.5),
+                            capacity=4096)
+    idx = collision.CollisionIndex.build(g, ROBOT, heights=heights)
+    expected = brute_counts(pts, g)
+    assert expected.min() >= 64  # each point's own inner ring at least
+    np.testing.assert_array_equal(np.asarray(idx.hit_counts(pts)), expected)

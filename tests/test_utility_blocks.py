@@ -138,5 +138,40 @@ def test_a_growing_map_compiles_once_per_bucket():
         g, u, poses = random_map(rng, n, box=3.0, bad=0.0)
         info.culled_view_utility(g, u, INTR, poses, jnp.float32(1.0), "count", 5.0, 0.1, block=16)
         counted = int(info._classes(g, u, "count", 0.1)[1])
-        buckets.add(info._bucket(-(-counted // 16) + 1, 2))
+        buckets.add(info._block_bucket(counted, 16))
     assert info._block_pass._cache_size() == len(buckets) < 10
+
+
+@pytest.mark.parametrize("chunk", [16, 100])
+def test_pairs_over_several_chunks_equal_the_dense_answers(monkeypatch, chunk):
+    """The pair pass's loop over chunks of cut pairs (many chunks with a small PAIR_CHUNK, the
+    last one padded with dead pairs) gives the dense path's counts and sums."""
+    monkeypatch.setattr(info, "PAIR_CHUNK", chunk)
+    rng = np.random.default_rng(5)
+    for mode in ("count", "sum"):
+        g, u, poses = random_map(rng, 450, box=2.0)
+        clock = {}
+        culled = info.culled_view_utility(g, u, INTR, poses, jnp.float32(1.0), mode, 5.0, 0.1, block=4, clock=clock)
+        dense = info.view_utility(g, u, INTR, poses, mode=mode, culled=False)
+        assert clock["cut_pairs"] > 3 * chunk  # several chunks, and a partly dead last one
+        if mode == "count":
+            np.testing.assert_array_equal(np.asarray(culled), np.asarray(dense))
+        else:
+            np.testing.assert_allclose(np.asarray(culled), np.asarray(dense), rtol=1e-5, atol=1e-4)
+
+
+def test_the_pair_pass_compiles_once_per_bucket_of_chunks_not_per_count_of_pairs():
+    """Pose sets that cut from tens to hundreds of (pose, block) pairs of one map: one compiled
+    pair pass (the pairs pad to one chunk), however many pairs each cuts."""
+    rng = np.random.default_rng(3)
+    g, u, _ = random_map(rng, 400, box=3.0, bad=0.0)
+    info._pair_pass.clear_cache()
+    cuts = set()
+    for spread in (0.2, 1.0, 3.0, 6.0, 12.0):
+        xs, ys = rng.uniform(-spread, spread, POSES), rng.uniform(-spread, spread, POSES)
+        poses = rg.camera_pose(xs, ys, rng.uniform(-np.pi, np.pi, POSES), 0.5)
+        clock = {}
+        info.culled_view_utility(g, u, INTR, poses, jnp.float32(1.0), "count", 5.0, 0.1, block=4, clock=clock)
+        cuts.add(clock["cut_pairs"])
+    assert len(cuts) >= 4 and max(cuts) > 4 * max(min(cuts), 1)
+    assert info._pair_pass._cache_size() == 1

@@ -9,11 +9,11 @@ chance constraint: how many hits count).  Two kernels with identical answers:
   points, scanning the Gaussians in chunks so memory stays bounded);
 * ``CollisionIndex``: grids built once per map update, one per reach class (an octave of the
   reach, the last class holding every larger one, and a class's cells as large as its largest
-  reach), so a query looks at the 27 cells around a point in each class's grid and its
+  reach / SPLIT), so a query looks at the cells near a point in each class's grid and its
   candidates are the Gaussians near the point, whatever the mix of sizes.  Built with
   ``heights`` (the planner's check heights), it is a *slab* index instead: 2-D grids over the
   ground plane of the Gaussians whose influence ball reaches the height range, classed by the
-  radius of the ball's widest cut there, and a query looks at the 9 cells around a point's
+  radius of the ball's widest cut there, and a query looks at the cells near a point's
   column; only Gaussians near the checked heights are candidates.  The final test is the same
   3-D distance test either way, so the answers are those of ``check``.
 
@@ -161,10 +161,11 @@ class CollisionIndex:
 
     Obstacles are sorted into ``LEVELS`` classes by their reach r (the influence radius; for a
     slab index, the radius of the ball's widest cut within the slab), one octave of r each (see
-    ``_class_of``), and each class gets a grid with cells at least as large as its largest reach.
-    So a point's neighbourhood of cells (3 x 3 x 3 in each grid; 3 x 3 in a slab's 2-D grids)
-    holds every Gaussian that can hit it, and a cell holds a Gaussian only if its reach is within
-    about a factor of two of the cell: a query's candidates are the Gaussians near the points,
+    ``_class_of``), and each class gets a grid with cells at least 1 / SPLIT of its largest
+    reach (:data:`SPLIT_SLAB`).  So a point's neighbourhood of cells (those within SPLIT cells per
+    axis that the ball of its class's reach meets) holds every Gaussian that can hit it, and a
+    cell holds a Gaussian only if its reach is within about a factor of two of the class's
+    largest: a query's candidates are the Gaussians near the points,
     whatever the mix of sizes (huge Gaussians have a grid of their own, with large cells, and are
     candidates only of the points around them).  The number of classes is fixed, so every map of
     one capacity has the same shapes (up to the bucket of its cells).  Queries test their (point,
@@ -294,14 +295,31 @@ CLASS_SAMPLE = 1 << 16
 # smallest few (a slab's grazing cuts) join it rather than push the classes below the bulk of
 # the map (they are found: class 0's cells are its largest reach).
 SMALL_FRACTION = 0.05
-# A class's grid has at most max(LEVEL_MIN_CELLS, CELLS_PER_GAUSSIAN * its Gaussians) cells (its
-# cells grow past its largest reach where the reaches are tiny against the map's extent), so the
-# cell offsets stay within a few times the map's capacity.
+# A class's grid has at most max(LEVEL_MIN_CELLS SPLIT^2, CELLS_PER_GAUSSIAN SPLIT x its
+# Gaussians) cells (its cells grow past its largest reach / SPLIT where the reaches are tiny
+# against the map's extent), so the cell offsets stay within a few times the map's capacity.
 LEVEL_MIN_CELLS = 1 << 12
 CELLS_PER_GAUSSIAN = 2
 # Floor of the cell-offset bucket: an exploration's index changes shape mostly when the map's
 # capacity does (each new shape recompiles the query, ~1.5 s on a 2-core CPU).
 MIN_CELLS = 1 << 15
+# Cells per reach along each axis: a class's cells are its largest reach / SPLIT wide (with the
+# margins below), so the Gaussians that can hit a point lie within SPLIT cells of its cell along
+# each axis, and a query takes, per offset across the run axis, only the run of cells that the
+# ball of the class's reach about the point meets there (bounded by the distance to that
+# column of cells).  Finer cells fit that ball more tightly: the cells a query reads cover
+# about 9 R^2 for 1, 5.5 R^2 for 2, 4.7 R^2 for 3 (slab), against pi R^2 for the disc itself,
+# while the runs per point grow as 2 SPLIT + 1 (slab) or its square (3-D grid, whose runs go
+# along z).  Slab 3: the planner's reaches (robot radius + lambda_g r) are nearly one size, so the
+# candidates near walls fall by half; 3-D 1.
+SPLIT_SLAB = 3
+SPLIT_GRID = 1
+
+
+def _split(planar: bool) -> int:
+    return SPLIT_SLAB if planar else SPLIT_GRID
+
+
 # Relative and absolute margins of a cell over its class's largest reach, and the most cells
 # along one axis: float32 rounding of a cell index (about 2.4e-7 of it, at most ~1e-3 of a cell
 # at 4096 cells, plus the rounding of coordinates up to ~1 km) cannot lose a neighbour.
@@ -390,8 +408,9 @@ def _grids(count, largest, lo, hi, *, planar, zlo):
     for lvl in range(LEVELS):
         if count[lvl] <= 0:
             continue
-        edge = largest[lvl] * (1.0 + CELL_MARGIN[0]) + CELL_MARGIN[1]
-        budget = max(LEVEL_MIN_CELLS, CELLS_PER_GAUSSIAN * int(count[lvl]))
+        edge = (largest[lvl] * (1.0 + CELL_MARGIN[0]) + CELL_MARGIN[1]) / _split(planar)
+        split = _split(planar)
+        budget = max(LEVEL_MIN_CELLS * split * split, CELLS_PER_GAUSSIAN * split * int(count[lvl]))
         while (np.prod(np.ceil(extent[:axes] / edge)) > budget
                or np.max(np.ceil(extent[:axes] / edge)) > MAX_AXIS_CELLS):
             edge *= 1.25
@@ -409,11 +428,12 @@ def _level_offsets(dims):
     return ends - sizes, ends[-1]
 
 
-def _cell_coords(points, origin, cell, dims):
+def _cell_coords(points, origin, cell, dims, outside: int = 1):
     """(..., 3) int32 cell coordinates of points (..., 3) in a grid (its corner (3,), edge (),
-    cells (3,)), clamped to one cell outside the grid (so far points cannot overflow int32)."""
+    cells (3,)), clamped to ``outside`` + 1 cells outside the grid (so far points cannot overflow
+    int32, and no cell within ``outside`` of a clamped one lies in the grid)."""
     f = jnp.floor((points - origin) / cell)
-    return jnp.clip(f, -2.0, (dims + 1).astype(jnp.float32)).astype(jnp.int32)
+    return jnp.clip(f, -1.0 - outside, (dims + outside).astype(jnp.float32)).astype(jnp.int32)
 
 
 @functools.partial(jax.jit, static_argnames=("bucket", "planar", "host"))
@@ -456,8 +476,9 @@ QUERY_MIN_POINTS = 1 << 11
 
 @functools.partial(jax.jit, static_argnames=("planar", "column", "chunk"))
 def query(points, origin, cell, dims, order, start, centres, reach_sq, planar=False, column=0.0, chunk=QUERY_CHUNK):
-    """Hits per point from the cells around it in every class's grid (3 x 3 x 3; 3 x 3 in a slab's
-    2-D grids); returns (counts, candidate pairs tested).  ``column`` > 0 (slab): distances to each
+    """Hits per point from the cells around it in every class's grid (those within SPLIT cells
+    that the ball of the class's reach meets, see :data:`SPLIT_SLAB`); returns (counts,
+    candidate pairs tested).  ``column`` > 0 (slab): distances to each
     point's vertical segment.  The arrays are a :class:`CollisionIndex`'s ``query_arrays()``,
     passed one by one so that the sharded query (``parallel.index_hit_counts``) can replicate
     them.  A point with a non-finite coordinate takes no candidates and gets N hits, the number
@@ -468,24 +489,38 @@ def query(points, origin, cell, dims, order, start, centres, reach_sq, planar=Fa
     # every grid first, as the padding points are, so that it takes no candidates.
     finite = finite_points(points)
     points = jnp.where(finite[:, None], points, _far(origin))
-    # A ball of reach <= cell around p has its centre in the 3 x 3 x 3 block of cells around p's
-    # cell (in a slab, its cut's centre in the 3 x 3 block of the one-cell-high grid).  Cells are
-    # numbered with the last axis fastest (z; y in a slab), so the block is 9 (3) runs of up to 3
-    # consecutive cells, whose Gaussians are consecutive in ``order``: one (point, run) pair each.
-    ijk = _cell_coords(points[:, None, :], origin[None], cell[None, :, None], dims[None])  # (M, L, 3)
+    # A ball of reach R <= SPLIT cells about p has its centre within SPLIT cells of p's cell
+    # along each axis.  Cells are numbered with the last axis fastest (z; y in a slab), so for
+    # each offset across that axis (the head: (dx, dy) in a grid, dx in a slab) the cells the
+    # ball meets are one run of consecutive cells along it, whose Gaussians are consecutive in
+    # ``order``: one (point, run) pair each.  The run is bounded by the ball: at head distance
+    # e (cell units, from p to the head's column of cells) it spans p's coordinate +- sqrt(R^2
+    # - e^2), with R = SPLIT in cell units (the cells carry the margins over the largest reach,
+    # CELL_MARGIN, far above the rounding of these coordinates).
+    k_cells = _split(planar)
+    ijk = _cell_coords(points[:, None, :], origin[None], cell[None, :, None], dims[None], k_cells)  # (M, L, 3)
+    local = (points[:, None, :] - origin[None]) / cell[None, :, None]  # (M, L, 3) in cells
     d = dims[None, :, None, :]  # (1, L, 1, 3)
     axis = 1 if planar else 2  # the runs' axis
-    near = (-1, 0, 1)
+    near = tuple(range(-k_cells, k_cells + 1))
     across = jnp.array([(a, b) for a in near for b in ((0,) if planar else near)], jnp.int32)  # (k, 2)
     head = ijk[:, :, None, :2] + across[None, None]  # (M, L, k, 2) the other axes' cells
     if planar:
         head = head.at[..., 1].set(0)
-    run = ijk[:, :, None, axis]
-    low = jnp.maximum(run - 1, 0)
-    high = jnp.minimum(run + 1, d[..., axis] - 1)
     other = (0,) if planar else (0, 1)
+    gap_sq = 0.0
+    for a in other:  # squared distance (cells) from p to the head's column, along the head axes
+        lo_a = head[..., a].astype(jnp.float32)
+        x = local[:, :, None, a]
+        gap = jnp.maximum(0.0, jnp.maximum(lo_a - x, x - (lo_a + 1.0)))
+        gap_sq = gap_sq + gap * gap
+    half = jnp.sqrt(jnp.maximum(float(k_cells * k_cells) - gap_sq, 0.0))
+    x = jnp.clip(local[:, :, None, axis], -1.0 - k_cells, d[..., axis].astype(jnp.float32) + k_cells)
+    run = ijk[:, :, None, axis]
+    low = jnp.maximum(jnp.maximum(jnp.floor(x - half).astype(jnp.int32), run - k_cells), 0)
+    high = jnp.minimum(jnp.minimum(jnp.floor(x + half).astype(jnp.int32), run + k_cells), d[..., axis] - 1)
     inside = jnp.all(jnp.stack([(head[..., a] >= 0) & (head[..., a] < d[..., a]) for a in other]), axis=0)
-    inside = inside & (low <= high)
+    inside = inside & (low <= high) & (gap_sq <= float(k_cells * k_cells))
     base, _ = _level_offsets(dims)
     base = base[None, :, None]
     if planar:  # cells ix * ny + iy (nz = 1)
