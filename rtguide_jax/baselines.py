@@ -110,6 +110,15 @@ class FrontierMap:
         start = self.cell(t[:2])
         stop = self.cell(end[:, :2])
         n = int(np.max(np.abs(stop - start).max(1), initial=1)) + 1
+        occ = stop[hit]
+        # Rays with the same last cell and the same obstacle flag mark the same cells (all start
+        # at the camera's cell and take n samples): one of each (the rows of an image column
+        # that meet one wall share their last cell).  The cells marked are the same set.
+        if len(stop):
+            lo = stop.min(0)
+            key = ((stop[:, 0] - lo[0]) * (int(stop[:, 1].max() - lo[1]) + 1) + (stop[:, 1] - lo[1])) * 2 + obstacle
+            _, first = np.unique(key, return_index=True)
+            stop, obstacle = stop[first], obstacle[first]
         f = np.linspace(0.0, 1.0, n)[None, :, None]
         cells = np.round(start[None, None, :] + f * (stop - start)[:, None, :]).astype(int)  # (R, n, 2)
         # Free along the ray, excluding its last cell when that cell holds the obstacle.
@@ -118,7 +127,6 @@ class FrontierMap:
         free_cells = cells[~last]
         known_occ = self.grid[free_cells[:, 0], free_cells[:, 1]] == OCCUPIED
         self.grid[free_cells[~known_occ, 0], free_cells[~known_occ, 1]] = FREE
-        occ = stop[hit]
         self.grid[occ[:, 0], occ[:, 1]] = OCCUPIED
 
     def known_free(self, xy) -> np.ndarray:

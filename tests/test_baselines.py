@@ -169,3 +169,64 @@ def test_known_free_and_marked_discs_equal_their_definitions(growing):
     ii, jj = np.indices(before.shape)
     inside = np.hypot(fm.origin[0] + (ii + 0.5) * fm.res - centre[0], fm.origin[1] + (jj + 0.5) * fm.res - centre[1]) <= radius
     np.testing.assert_array_equal(fm.grid, np.where(inside & (before != OCCUPIED), FREE, before))
+
+
+def reference_integrate(fm, depth, pose, intr):
+    """FrontierMap.integrate ray by ray: each cast ray rasterised into n cells between the
+    camera's cell and its last (n from the longest ray of the frame), marked free unless known
+    occupied before the frame (its last cell not, when it holds an obstacle in range), then
+    the returns within ``obstacle_range`` occupied."""
+    R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+    rays = []
+    for i in range(fm.stride // 2, intr.height, fm.stride):
+        for j in range(fm.column_stride // 2, intr.width, fm.column_stride):
+            d = float(depth[i, j])
+            valid = d > 0
+            d = d if valid else fm.max_range
+            ray = np.array([(j + 0.5 - intr.cx) / intr.fx, (i + 0.5 - intr.cy) / intr.fy, 1.0])
+            end = R @ (ray * d) + t
+            obstacle = valid and fm.band[0] < end[2] < fm.band[1] and d <= fm.max_range
+            if d > fm.max_range:
+                end = R @ (ray * fm.max_range) + t
+            rays.append((end, obstacle, obstacle and d <= fm.obstacle_range))
+    if fm.growing:
+        xy = np.array([r[0][:2] for r in rays] + [t[:2]])
+        fm.ensure(xy.min(0) - fm.margin, xy.max(0) + fm.margin)
+    start = fm.cell(t[:2])
+    stops = [fm.cell(r[0][:2]) for r in rays]
+    n = max([int(np.abs(s - start).max()) for s in stops] + [1]) + 1
+    before = fm.grid.copy()
+    for (end, obstacle, hit), stop in zip(rays, stops):
+        for k, f in enumerate(np.linspace(0.0, 1.0, n)):
+            if k == n - 1 and obstacle:
+                continue
+            c = np.round(start + f * (stop - start)).astype(int)
+            if before[c[0], c[1]] != OCCUPIED:
+                fm.grid[c[0], c[1]] = FREE
+    for (end, obstacle, hit), stop in zip(rays, stops):
+        if hit:
+            fm.grid[stop[0], stop[1]] = OCCUPIED
+
+
+@pytest.mark.parametrize("growing,obstacle_range", [(False, None), (True, None), (False, 1.2)])
+def test_integrate_equals_the_ray_by_ray_reference_over_a_sequence_of_frames(growing, obstacle_range):
+    """Depth frames of a procedural room along a short path (walls, furniture, returns beyond
+    the range, missing pixels): the grid after each frame equals the ray-by-ray reference's."""
+    from rtguide_jax import sim
+
+    scene = sim.make_scene("room0")
+    intr = rg.Intrinsics.from_fov(40, 30, 90.0)
+    rng = np.random.default_rng(2)
+    bounds = None if growing else (np.array([-1.0, -1.0, 0]), np.array([7.0, 7.0, 2.0]))
+    fast, slow = (FrontierMap(bounds, ray_stride=3, max_range=3.0, obstacle_range=obstacle_range) for _ in range(2))
+    xy = scene.sample_free(5, rng, 0.25)
+    for k, (x, y) in enumerate(xy):
+        pose = rg.camera_pose(float(x), float(y), float(rng.uniform(-np.pi, np.pi)), 0.5)
+        _, depth = scene.render(intr, pose)
+        depth = np.asarray(depth).copy()
+        depth[rng.random(depth.shape) < 0.05] = 0.0  # missing returns
+        fast.integrate(depth, pose, intr)
+        reference_integrate(slow, depth, pose, intr)
+        np.testing.assert_array_equal(fast.origin, slow.origin)
+        np.testing.assert_array_equal(fast.grid, slow.grid)
+        assert (fast.grid == OCCUPIED).sum() > 0 and (fast.grid == FREE).sum() > 0
