@@ -6,6 +6,14 @@ apartments; the simulator's render is the world's, not the robot's, and is left 
 
     python experiments/step_profile.py [--scene apartment0] [--budget 60] [--set camera.width=80 ...]
     -> experiments/results/step_profile_{scene}{tag}.json, .png
+
+With ``--baseline DIR`` (a checkout of another commit of this repository, e.g. ``git worktree
+add /tmp/base 0eed103``) the same profile runs ``--rounds`` times for each version, alternating
+(baseline, this, baseline, this, ...), each in its own process with its own library and its own
+copy of this script; the JSON is this version's last run with an ``ab`` entry: every round's
+median compute per step of both, and their ratio (this / baseline, medians over the rounds).
+On a machine whose speed drifts by a quarter from one run to the next, the ratio is the
+measurement; the absolute figures are the machine's of that hour.
 """
 
 from __future__ import annotations
@@ -14,6 +22,9 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
+import sys
+import tempfile
 
 import numpy as np
 
@@ -34,7 +45,12 @@ def main():
     ap.add_argument("--tag", default="")
     ap.add_argument("--note", default="")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument("--baseline", default=None, metavar="DIR",
+                    help="a checkout of another commit: profile both, alternating, and record the ratio")
+    ap.add_argument("--rounds", type=int, default=2, help="runs of each version with --baseline (default 2)")
     args = ap.parse_args()
+    if args.baseline is not None:
+        return ab(args)
     try:
         settings = common.parse_settings(args.set)
     except ValueError as e:
@@ -64,6 +80,52 @@ def main():
     plot(ex.history, stem + ".png", out)
     shutil.rmtree(os.path.join(args.out, "_step_profile_tmp"), ignore_errors=True)
     print(json.dumps({k: out[k] for k in ("median_s", "compute_per_step_median_s", "target")}, indent=2))
+
+
+def ab(args):
+    """``--baseline``: ``--rounds`` profiles of each version, alternating, each in a process of
+    its own; this version's last JSON and PNG, with the ``ab`` entry (see the module docstring)."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    base = os.path.abspath(args.baseline)
+    if not os.path.isfile(os.path.join(base, "experiments", "step_profile.py")):
+        raise SystemExit(f"--baseline {args.baseline}: no experiments/step_profile.py there (a checkout of this repository?)")
+    if args.rounds < 1:
+        raise SystemExit(f"--rounds must be >= 1, got {args.rounds}")
+    common_args = ["--scene", args.scene, "--budget", str(args.budget), "--seed", str(args.seed),
+                   "--skip", str(args.skip), "--tag", args.tag, "--note", args.note]
+    if args.set:
+        common_args += ["--set", *args.set]
+    rounds = {"baseline": [], "this": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            for label, root in (("baseline", base), ("this", here)):
+                out = os.path.join(tmp, f"{label}_{r}")
+                env = dict(os.environ, PYTHONPATH=root)
+                print(f"round {r + 1}/{args.rounds}: {label} ({root})", flush=True)
+                subprocess.run([sys.executable, os.path.join(root, "experiments", "step_profile.py"), *common_args,
+                                "--out", out], env=env, check=True, stdout=subprocess.DEVNULL)
+                with open(os.path.join(out, f"step_profile_{args.scene}{args.tag}.json")) as f:
+                    rounds[label].append(json.load(f))
+        last = rounds["this"][-1]
+        summary = {label: {"commit": runs[0]["machine"]["commit"],
+                           "compute_per_step_median_s": [r["compute_per_step_median_s"] for r in runs],
+                           "compute_per_step_mean_s": [r["compute_per_step_mean_s"] for r in runs],
+                           "median_s": [r["median_s"] for r in runs],
+                           "run": [r["run"] for r in runs]}
+                   for label, runs in rounds.items()}
+        med = {label: float(np.median(v["compute_per_step_median_s"])) for label, v in summary.items()}
+        summary["order"] = "baseline, this, alternating, each round"
+        summary["ratio_compute_per_step_median"] = med["this"] / med["baseline"]
+        summary["same_runs"] = all(a == b for a, b in zip(summary["this"]["run"], summary["baseline"]["run"]))
+        last["ab"] = summary
+        os.makedirs(args.out, exist_ok=True)
+        stem = os.path.join(args.out, f"step_profile_{args.scene}{args.tag}")
+        with open(stem + ".json", "w") as f:
+            json.dump(last, f, indent=2)
+        shutil.copy(os.path.join(tmp, f"this_{args.rounds - 1}", f"step_profile_{args.scene}{args.tag}.png"),
+                    stem + ".png")
+    print(json.dumps({k: summary[k] for k in ("ratio_compute_per_step_median", "same_runs")}
+                     | {label: summary[label]["compute_per_step_median_s"] for label in ("baseline", "this")}, indent=2))
 
 
 def plot(history, path, out):
