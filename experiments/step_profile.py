@@ -9,7 +9,7 @@ apartments; the simulator's render is the world's, not the robot's, and is left 
 
 With ``--baseline DIR`` (a checkout of another commit of this repository, e.g. ``git worktree
 add /tmp/base 0eed103``) the same profile runs ``--rounds`` times for each version, alternating
-(baseline, this, baseline, this, ...), each in its own process with its own library and its own
+(baseline, this, this, baseline, ...: a drift of the machine's speed cancels), each in its own process with its own library and its own
 copy of this script; the JSON is this version's last run with an ``ab`` entry: every round's
 median compute per step of both, and their ratio (this / baseline, medians over the rounds).
 On a machine whose speed drifts by a quarter from one run to the next, the ratio is the
@@ -98,7 +98,8 @@ def ab(args):
     rounds = {"baseline": [], "this": []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
-            for label, root in (("baseline", base), ("this", here)):
+            pair = (("baseline", base), ("this", here))
+            for label, root in (pair if r % 2 == 0 else pair[::-1]):  # ABBA: a drift of the machine cancels
                 out = os.path.join(tmp, f"{label}_{r}")
                 env = dict(os.environ, PYTHONPATH=root)
                 print(f"round {r + 1}/{args.rounds}: {label} ({root})", flush=True)
@@ -114,7 +115,7 @@ def ab(args):
                            "run": [r["run"] for r in runs]}
                    for label, runs in rounds.items()}
         med = {label: float(np.median(v["compute_per_step_median_s"])) for label, v in summary.items()}
-        summary["order"] = "baseline, this, alternating, each round"
+        summary["order"] = "baseline then this in even rounds, this then baseline in odd ones (ABBA)"
         summary["ratio_compute_per_step_median"] = med["this"] / med["baseline"]
         summary["same_runs"] = all(a == b for a, b in zip(summary["this"]["run"], summary["baseline"]["run"]))
         last["ab"] = summary
