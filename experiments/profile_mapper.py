@@ -140,13 +140,11 @@ def from_cell(folder: str, n_frames: int):
 
     with open(os.path.join(folder, "metrics.json")) as f:
         saved = json.load(f)
-    cfg = config.ExploreConfig()
-    for key, value in (saved.get("settings") or {}).items():
-        cfg = config.replace(cfg, key, value)
+    cfg = config.from_dict(saved.get("settings") or {})
     g = rio.read_ply(os.path.join(folder, "map.ply"))
     intr = rg.Intrinsics.from_fov(cfg.camera.width, cfg.camera.height, cfg.camera.hfov)
     m = mapping.OnlineMapper(intr, cfg.mapper, seed=int(saved.get("seed", 0)),
-                             capacity=1 << int(max(g.capacity, 1) - 1).bit_length())
+                             capacity=rg.capacity_bucket(g.capacity, minimum=1))
     m.gaussians = g.with_capacity(m.gaussians.capacity)
     m.opt_state = m.optimizer.init(m.gaussians)
     with open(os.path.join(folder, "trajectory.csv"), newline="") as f:

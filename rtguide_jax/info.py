@@ -54,7 +54,7 @@ from rtguide_jax.render.binning import bin_gaussians
 from rtguide_jax.render.compositing import composite, contribution_counts, jacobian_moments, tile_pixels
 from rtguide_jax.render.projection import ALPHA_MIN, project
 from rtguide_jax.render.renderer import check_inputs, default_max_pairs
-from rtguide_jax.types import Gaussians, Intrinsics, Pose
+from rtguide_jax.types import Gaussians, Intrinsics, Pose, capacity_bucket
 
 HIGH, OTHER, LOW, EXCLUDED = 2, 1, 0, -1
 
@@ -542,7 +542,7 @@ def _block_bucket(n_counted: int, block: int) -> int:
     calls the utility every step on a map whose counted Gaussians rise and fall, and each bucket
     compiles the block and pair passes anew (0.2-0.9 s on a 2-core CPU, ~8 buckets per run
     with 1.5x steps); at most 2x the blocks needed, whose box tests cost little next to the pairs."""
-    return max(2, 1 << (-(-int(n_counted) // block)).bit_length())
+    return capacity_bucket(-(-int(n_counted) // block) + 1, minimum=2)
 
 
 def _bucket(n: int, least: int) -> int:

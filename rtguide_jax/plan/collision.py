@@ -408,8 +408,8 @@ def _grids(count, largest, lo, hi, *, planar, zlo):
     for lvl in range(LEVELS):
         if count[lvl] <= 0:
             continue
-        edge = (largest[lvl] * (1.0 + CELL_MARGIN[0]) + CELL_MARGIN[1]) / _split(planar)
         split = _split(planar)
+        edge = (largest[lvl] * (1.0 + CELL_MARGIN[0]) + CELL_MARGIN[1]) / split
         budget = max(LEVEL_MIN_CELLS * split * split, CELLS_PER_GAUSSIAN * split * int(count[lvl]))
         while (np.prod(np.ceil(extent[:axes] / edge)) > budget
                or np.max(np.ceil(extent[:axes] / edge)) > MAX_AXIS_CELLS):
