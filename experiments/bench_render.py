@@ -172,11 +172,9 @@ def bench_config(scene, n, res, reps, baselines):
 
 
 def machine():
-    return {
-        "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(), "jax": jax.__version__, "device": str(jax.devices()[0]),
-        "backend": jax.default_backend(),
-    }
+    """What the figures were measured on, with the date and commit (``common.provenance``)."""
+    return dict(common.provenance("", __file__), processor=platform.processor() or platform.machine(),
+                device=str(jax.devices()[0]))
 
 
 def plot(rows, path):
