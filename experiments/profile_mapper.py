@@ -6,7 +6,8 @@ blocked on), keyframe selection and pruning.  Then, on the final map, one value_
 mapping loss over the last 8 survey views for several pair-buffer sizes (the sort and expansion
 of the (tile, Gaussian) buffer), and one iteration taken apart on the mapper's last window
 (projection, binning, forward render, the loss's forward and value_and_grad, the Adam update),
-each as a median over the window's views.  Run it with ``PYTHONPATH`` pointing at another
+each as a median over 3 interleaved rounds of the window's views (the train step's ratio
+to a forward and backward render taken per round and view).  Run it with ``PYTHONPATH`` pointing at another
 checkout to compare code versions on the same machine, back to back.
 
 With ``--checkpoint DIR`` (a closed-loop run's checkpoint: ``rtguide explore --checkpoint`` or a
@@ -46,7 +47,7 @@ from rtguide_jax import mapping, parallel, sim
 
 sys.path.insert(0, os.path.dirname(__file__))
 from map_survey import survey_poses  # noqa: E402
-from common import machine_info  # noqa: E402
+from common import provenance  # noqa: E402
 
 
 def parse_args():
@@ -100,7 +101,7 @@ def main():
     print("one iteration by part (ms, median over the window):", json.dumps(parts), flush=True)
     walk = walk_profile(m, intr, frames[-8:])
     print("where the compositing walk goes (means over the last 8 views):", json.dumps(walk), flush=True)
-    out = {"machine": machine_info(),
+    out = {"machine": provenance("", __file__),
            "settings": {k: v for k, v in vars(args).items() if k != "out"},
            "code": os.path.dirname(rg.__file__),
            "camera": [intr.width, intr.height], "mapper": dataclasses.asdict(m.cfg),
@@ -280,6 +281,9 @@ def walk_profile(m, intr, frames, chunk: int = 8, groups: int = 16):
     return {k: round(float(np.mean(v)), 4) for k, v in out.items()}
 
 
+ROUNDS = 3  # interleaved rounds of iteration_parts over the window's views
+
+
 def iteration_parts(m, intr, last):
     """Times (ms) of an iteration's parts on the window the mapper would use for ``last``."""
     from rtguide_jax import render
@@ -304,23 +308,28 @@ def iteration_parts(m, intr, last):
         "render_value_and_grad": jax.jit(jax.value_and_grad(lambda g, fr: _render_scalar(g, intr, fr, cfg, mp))),
         "train_step": lambda g, fr: m._step(g, m.opt_state, fr, None, max_pairs=mp),
     }
-    out = {}
-    for name, f in fns.items():
-        ts = []
+    for f in fns.values():  # compiled (and warmed) for every view first
         for fr in window:
             jax.block_until_ready(f(g, fr))
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(g, fr))
-            ts.append(time.perf_counter() - t0)
-        out[name] = round(1e3 * float(np.median(ts)), 2)
+    # Interleaved: every round times each part on each view in turn, so the machine's drift
+    # (25% between hours here) falls on all parts alike and the ratio is taken per (round, view).
+    ts = {name: [] for name in fns}
+    for _ in range(ROUNDS):
+        for fr in window:
+            for name, f in fns.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(g, fr))
+                ts[name].append(time.perf_counter() - t0)
+    out = {name: round(1e3 * float(np.median(v)), 2) for name, v in ts.items()}
+    ratio = np.asarray(ts["train_step"]) / np.asarray(ts["render_value_and_grad"])
     grads = jax.tree_util.tree_map(jnp.ones_like, g)
     adam = jax.jit(lambda g, s, gr: optax.apply_updates(g, m.optimizer.update(gr, s, g)[0]))
     jax.block_until_ready(adam(g, m.opt_state, grads))
     t0 = time.perf_counter()
     jax.block_until_ready(adam(g, m.opt_state, grads))
     out["adam_update"] = round(1e3 * (time.perf_counter() - t0), 2)
-    out.update(max_pairs=mp, window_views=len(window),
-               train_step_over_render_value_and_grad=round(out["train_step"] / out["render_value_and_grad"], 3))
+    out.update(max_pairs=mp, window_views=len(window), rounds=ROUNDS,
+               train_step_over_render_value_and_grad=round(float(np.median(ratio)), 3))
     return out
 
 
