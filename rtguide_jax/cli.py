@@ -322,7 +322,7 @@ def cmd_evaluate(args) -> int:
             path_xy = [(float(r["x"]), float(r["y"])) for r in csv.DictReader(f)]
     result = report.evaluate_map(g, scene, seed=saved.get("seed", 0), n_views=ev["test_views"], width=ev["width"],
                                  height=ev["height"], hfov=ev["hfov"], coverage_samples=ev["coverage_samples"],
-                                 accuracy_samples=ev["accuracy_samples"], path_xy=path_xy,
+                                 accuracy_samples=ev["accuracy_samples"], lpips=ev["lpips"], path_xy=path_xy,
                                  misses_png=os.path.join(args.dir, "misses.png") if path_xy else None)
     result["evaluation_settings"] = ev
     with open(os.path.join(args.dir, "evaluation.json"), "w") as f:

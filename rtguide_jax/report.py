@@ -53,7 +53,7 @@ def evaluation_settings(explorer) -> dict:
     cam, ev = explorer.cfg.camera, explorer.cfg.evaluation
     return {"width": int(cam.width), "height": int(cam.height), "hfov": float(cam.hfov),
             "test_views": int(ev.test_views), "coverage_samples": int(ev.coverage_samples),
-            "accuracy_samples": int(ev.accuracy_samples)}
+            "accuracy_samples": int(ev.accuracy_samples), "lpips": bool(ev.lpips)}
 
 
 def saved_evaluation_settings(saved: dict) -> dict:
@@ -65,12 +65,12 @@ def saved_evaluation_settings(saved: dict) -> dict:
     cfg = config.ExploreConfig()
     out = {"width": cfg.camera.width, "height": cfg.camera.height, "hfov": cfg.camera.hfov,
            "test_views": cfg.evaluation.test_views, "coverage_samples": cfg.evaluation.coverage_samples,
-           "accuracy_samples": cfg.evaluation.accuracy_samples}
+           "accuracy_samples": cfg.evaluation.accuracy_samples, "lpips": cfg.evaluation.lpips}
     legacy = saved.get("settings") if isinstance(saved.get("settings"), dict) else {}
     for key in ("width", "height", "hfov"):
         if f"camera.{key}" in legacy:
             out[key] = legacy[f"camera.{key}"]
-    for key in ("test_views", "coverage_samples", "accuracy_samples"):
+    for key in ("test_views", "coverage_samples", "accuracy_samples", "lpips"):
         if f"evaluation.{key}" in legacy:
             out[key] = legacy[f"evaluation.{key}"]
     recorded = saved.get("evaluation_settings") or {}
@@ -78,6 +78,10 @@ def saved_evaluation_settings(saved: dict) -> dict:
         raise ValueError(f"evaluation_settings must be an object, not {recorded!r}")
     out.update(recorded)
     for key, value in out.items():
+        if key == "lpips":
+            if not isinstance(value, bool):
+                raise ValueError(f"evaluation setting lpips = {value!r} is not true or false")
+            continue
         ok = 0.0 < float(value) < 180.0 if key == "hfov" else (float(value) == int(value) and int(value) >= 1)
         if not ok:
             raise ValueError(f"evaluation setting {key} = {value!r} is out of range")
@@ -87,7 +91,7 @@ def saved_evaluation_settings(saved: dict) -> dict:
 
 def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160, height: int = 120,
                  hfov: float = 90.0, coverage_samples: int = 20000, accuracy_samples: int | None = None,
-                 path_xy=None, misses_png: str | None = None) -> dict:
+                 lpips: bool = True, path_xy=None, misses_png: str | None = None) -> dict:
     """Metrics of a saved map against the scene: the test poses, camera and surface samples of the
     run that made it when given its :func:`evaluation_settings` (the defaults are the explorer's).
 
@@ -105,8 +109,8 @@ def evaluate_map(g, scene, *, seed: int = 0, n_views: int = 20, width: int = 160
         pose = Pose(poses.R[i], poses.t[i])
         rgb, depth = scene.render(intr, pose)
         out = rr.render(g, intr, pose)
-        rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
-    result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+        rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth, with_lpips=lpips))
+    result = metrics.mean_metrics(rows)
     active = np.asarray(g.active) > 0.5
     means = np.asarray(g.means)[active]
     pts = sim.observable_samples(scene, int(coverage_samples), seed=0, intr=intr)

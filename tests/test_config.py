@@ -22,7 +22,7 @@ def test_every_flag_sets_a_setting_and_defaults_to_the_config():
     assert config.from_flags(args) == default  # no flag given: the dataclasses' defaults
     for f in config.FLAGS:
         config.get(default, f.path)  # every flag names a real setting
-        value = f.choices[-1] if f.choices else f.type(7)
+        value = f.choices[-1] if f.choices else f.type("off") if f.path == "evaluation.lpips" else f.type(7)
         cfg = config.from_flags(parser.parse_args([f.flag, str(value)]))
         assert config.get(cfg, f.path) == value
         assert config.differences(config.to_dict(default), cfg) == ([] if config.get(default, f.path) == value

@@ -194,9 +194,10 @@ def _free_port():
 def test_cli_explore_end_to_end(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    # A camera other than the default: rtguide evaluate must take the run's (metrics.json says it).
+    # A camera other than the default, and LPIPS off: rtguide evaluate must take the run's
+    # evaluation settings (metrics.json says them).
     code = subprocess.run([sys.executable, "-m", "rtguide_jax.cli", "explore", "--scene", "box_room", "--budget", "3",
-                           "--width", "64", "--height", "48", "--test-views", "6",
+                           "--width", "64", "--height", "48", "--test-views", "6", "--lpips", "off",
                            "--plan-time-limit", "inf", "--out", str(out), "--quiet", "--rerun", str(out / "run.rrd"),
                            "--viz", "--viz-port", str(_free_port())], env=env, capture_output=True, text=True, timeout=900)
     assert code.returncode == 0, code.stderr[-2000:]
@@ -214,7 +215,8 @@ def test_cli_explore_end_to_end(tmp_path):
     ev_json = json.load(open(out / "evaluation.json"))
     assert ev_json["n_gaussians"] == m["n_gaussians"]
     assert m["evaluation_settings"]["width"] == 64 and m["evaluation_settings"]["test_views"] == 6
-    assert ev_json["evaluation_settings"] == m["evaluation_settings"]
+    assert ev_json["evaluation_settings"] == m["evaluation_settings"] and m["evaluation_settings"]["lpips"] is False
+    assert np.isnan(m["lpips"]) and np.isnan(ev_json["lpips"])
     for key in ("psnr", "ssim", "depth_rmse", "coverage", "accuracy_cm"):  # the run's own figures
         assert ev_json[key] == pytest.approx(m[key], rel=1e-4, abs=1e-5), key
     assert (out / "misses.png").exists() and "missed surface samples" in ev.stdout
@@ -230,16 +232,17 @@ def test_evaluation_settings_of_a_metrics_file_written_before_they_were_recorded
     default = report.saved_evaluation_settings({"scene": "room0", "seed": 0})
     assert default == {"width": cfg.camera.width, "height": cfg.camera.height, "hfov": cfg.camera.hfov,
                        "test_views": cfg.evaluation.test_views, "coverage_samples": cfg.evaluation.coverage_samples,
-                       "accuracy_samples": cfg.evaluation.accuracy_samples}
+                       "accuracy_samples": cfg.evaluation.accuracy_samples, "lpips": True}
     cell = report.saved_evaluation_settings({"settings": {"camera.width": 80, "camera.height": 60,
                                                           "mapper.densify_stride": 1, "evaluation.test_views": 5}})
     assert cell == {**default, "width": 80, "height": 60, "test_views": 5}
-    recorded = {**default, "width": 48, "hfov": 70.0}
+    recorded = {**default, "width": 48, "hfov": 70.0, "lpips": False}
     assert report.saved_evaluation_settings({"settings": {"camera.width": 80}, "evaluation_settings": recorded}) == recorded
+    assert report.saved_evaluation_settings({"settings": {"evaluation.lpips": False}})["lpips"] is False
 
 
 @pytest.mark.parametrize("bad", [{"width": 0}, {"hfov": 180.0}, {"test_views": 2.5}, {"height": float("inf")},
-                                 {"coverage_samples": "many"}])
+                                 {"coverage_samples": "many"}, {"lpips": "yes"}, {"lpips": 1}])
 def test_cli_evaluate_refuses_bad_evaluation_settings_in_one_line(tmp_path, capsys, bad):
     run = tmp_path / "run"
     run.mkdir()

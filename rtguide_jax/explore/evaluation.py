@@ -44,10 +44,10 @@ class Evaluator:
             pose = Pose(poses.R[i], poses.t[i])
             rgb, depth = self.scene.render(self.intr, pose)
             out = mapper.render(pose)
-            rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
+            rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth, with_lpips=self.cfg.lpips))
             if i < 4:
                 shots.append((np.asarray(rgb), np.asarray(out.color), np.asarray(depth), np.asarray(out.depth)))
-        result = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+        result = metrics.mean_metrics(rows)
         result.update(self.coverage(mapper.gaussians))
         result["n_gaussians"] = int(np.asarray(mapper.gaussians.num_active()))
         return result, shots
