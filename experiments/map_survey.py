@@ -58,7 +58,7 @@ def evaluate(mapper, scene, intr, n_test: int, seed: int = 123):
         rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
         if i < 3:
             shots.append((np.asarray(rgb), np.asarray(out.color), np.asarray(depth), np.asarray(out.depth)))
-    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+    mean = metrics.mean_metrics(rows)
     active = np.asarray(mapper.gaussians.active) > 0.5
     surface = sim.observable_samples(scene, 20000, seed=0, intr=intr)
     geo = metrics.coverage(np.asarray(mapper.gaussians.means)[active], surface,

@@ -251,7 +251,7 @@ def run(scene_name, method, args, intr, info_intr, mesh):
         rgb, depth = clean.render(intr, pose)
         out = mapper.render(pose)
         rows.append(metrics.image_metrics(out.color, rgb, out.depth, depth))
-    res = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+    res = metrics.mean_metrics(rows)
     steady = times[2:] if len(times) > 4 else times
     res.update(scene=scene_name, method=method, steps=len(path) - 1,
                n_gaussians=int(np.asarray(mapper.gaussians.num_active())),

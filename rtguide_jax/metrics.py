@@ -9,6 +9,8 @@ noise (:data:`PSNR_MSE_FLOOR`), so a render that matches a blank ground truth ex
 
 from __future__ import annotations
 
+import warnings
+
 import chex
 import dm_pix
 import jax.numpy as jnp
@@ -78,14 +80,12 @@ def image_metrics(pred_rgb, true_rgb, pred_depth, true_depth, *, with_lpips: boo
 
 
 def mean_metrics(rows: list[dict]) -> dict:
-    """The mean of each of ``rows``' metrics over the rows where it is a number (NaN where it is
-    in none: e.g. LPIPS left out, or a depth RMSE with no valid pixel)."""
-    out = {}
-    for k in rows[0]:
-        v = np.asarray([r[k] for r in rows], np.float64)
-        v = v[~np.isnan(v)]
-        out[k] = float(v.mean()) if len(v) else float("nan")
-    return out
+    """The mean of each of ``rows``' metrics over the rows where it is a number (``np.nanmean``),
+    NaN without a warning where it is in none: e.g. LPIPS left out, or a depth RMSE with no valid
+    pixel."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # "Mean of empty slice"
+        return {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
 
 
 def depth_rmse(pred, target) -> float:
